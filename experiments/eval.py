@@ -12,21 +12,16 @@ import argparse
 import time
 
 from experiments import sim_study, tracked_baseline
+from experiments.cli import add_seed_args, seeds_from_args
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description="Run every evaluation and print the tables.")
-    p.add_argument("--seeds", type=int, default=40, help="number of seeds: 0..N-1 (default 40)")
-    p.add_argument("--seed-list", type=str, default=None, help="comma-separated explicit seeds (overrides --seeds)")
+    add_seed_args(p)
     p.add_argument("--results", default="results", help="results folder")
     p.add_argument("--only", default=None, help="comma-separated subset: sim_study,tracked_baseline")
     args = p.parse_args(argv)
-    if args.seed_list:
-        seeds = [int(s) for s in args.seed_list.split(",") if s.strip()]
-    else:
-        if args.seeds < 1:
-            raise SystemExit(f"--seeds must be >= 1, got {args.seeds}")
-        seeds = list(range(args.seeds))
+    seeds = seeds_from_args(p, args)
     experiments = {"sim_study": sim_study.run, "tracked_baseline": tracked_baseline.run}
     only = [x for x in args.only.split(",") if x] if args.only else list(experiments)
     unknown = sorted(set(only) - set(experiments))

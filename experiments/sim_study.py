@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import train as train_exp
+from experiments.cli import add_seed_args, seeds_from_args
 from magic_jax.basis import constant_phi
 from magic_jax.checkpoint import load_basis
 from magic_jax.control import make_controller
@@ -218,13 +219,12 @@ def report_markdown(summary: dict, reductions: dict) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, default=40)
-    p.add_argument("--seed-list", default=None)
+    add_seed_args(p)
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--out", default="results/sim_study")
     p.add_argument("--no-figures", action="store_true")
     args = p.parse_args(argv)
-    seeds = [int(s) for s in args.seed_list.split(",")] if args.seed_list else list(range(args.seeds))
+    seeds = seeds_from_args(p, args)
     config = default_config()
     if args.checkpoint:
         config["checkpoint"] = args.checkpoint

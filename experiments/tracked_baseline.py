@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.tracked_analytic import TerrainMap, TrackedAnalyticWorld, block_layout, one_hot_features
+from experiments.cli import add_seed_args, seeds_from_args
 from magic_jax.basis import constant_phi, terrain_oracle_basis
 from magic_jax.control import make_controller
 from magic_jax.metrics import cumulative_error_curve, seed_statistics
@@ -105,11 +106,10 @@ def run(seeds, config=None, out_dir="results/tracked_baseline", verbose=True) ->
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, default=40, help="number of seeds (0..N-1)")
-    p.add_argument("--seed-list", type=str, default=None, help="comma-separated explicit seeds")
+    add_seed_args(p)
     p.add_argument("--out", default="results/tracked_baseline")
     args = p.parse_args(argv)
-    seeds = [int(s) for s in args.seed_list.split(",")] if args.seed_list else list(range(args.seeds))
+    seeds = seeds_from_args(p, args)
     run(seeds, out_dir=args.out)
 
 

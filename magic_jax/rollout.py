@@ -97,30 +97,54 @@ def check_finite(traj: Trajectory, seeds=None) -> None:
         raise FloatingPointError(f"rollout produced NaN/inf in {rows.size} of {bad_any.shape[0]} runs: {where}{more}")
 
 
-def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_reference, keys, n_steps: int,
-                    check: bool = True) -> Trajectory:
-    """Validate the inputs, run ``monte_carlo`` under jit, and (if ``check``) fail loudly on NaN/inf.
+def validate_rollout_inputs(world, world_params, ctrl_params: ControllerParams, reference, keys,
+                            n_steps: int):
+    """Raise ``ValueError`` naming the field for bad closed-loop inputs, before anything is traced.
 
-    This is the entry point for users: bad gains or parameters raise ``ValueError`` naming the field
-    before anything is traced.
+    Checks the controller (gains, shapes, law), the world's parameters (``world.validate_params`` when the
+    world has one, else the analytic world's vehicle and terrain), ``n_steps``, that the controller's dt is the
+    world's control period, that ``keys`` is a batch of PRNG keys, and the reference. Returns ``keys`` as an
+    array. Every entry point that runs closed loops (``run_monte_carlo`` and the experiments) calls it.
     """
     from magic_jax.validation import validate_controller, validate_reference, validate_terrain, validate_vehicle
 
     validate_controller(ctrl_params)
+    if hasattr(world, "validate_params"):
+        world.validate_params(world_params)
     if hasattr(world_params, "vehicle"):
         validate_vehicle(world_params.vehicle)
+    if hasattr(world_params, "terrain"):
+        validate_terrain(world_params.terrain)
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     if not np.isclose(float(ctrl_params.dt), float(world.dt), rtol=1e-6, atol=0.0):
         raise ValueError(f"controller dt ({float(ctrl_params.dt)}) must equal the world's control period ({world.dt})")
+    keys = check_keys(keys)
+    validate_reference(reference)
+    return keys
+
+
+def check_keys(keys):
+    """``keys`` as an array, or ``ValueError`` unless it is a non-empty batch of PRNG keys."""
     keys = jnp.asarray(keys)
     typed = jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)
     if not ((typed and keys.ndim == 1) or (not typed and keys.ndim == 2 and keys.shape[-1] == 2)):
         raise ValueError(f"keys must be a batch of PRNG keys (jax.random.split(key, n)), got shape {keys.shape}"
                          f" and dtype {keys.dtype}")
-    validate_reference(make_reference(keys[0]))
-    if hasattr(world_params, "terrain"):
-        validate_terrain(world_params.terrain)
+    if keys.shape[0] < 1:
+        raise ValueError("keys must hold at least one PRNG key")
+    return keys
+
+
+def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_reference, keys, n_steps: int,
+                    check: bool = True) -> Trajectory:
+    """Validate the inputs, run ``monte_carlo`` under jit, and (if ``check``) fail loudly on NaN/inf.
+
+    This is the entry point for users: bad gains or parameters raise ``ValueError`` naming the field
+    before anything is traced (``validate_rollout_inputs``).
+    """
+    keys = check_keys(keys)
+    keys = validate_rollout_inputs(world, world_params, ctrl_params, make_reference(keys[0]), keys, n_steps)
     traj = _jitted_monte_carlo(world, make_reference, int(n_steps))(world_params, ctrl_params, keys)
     if check:
         check_finite(traj)
