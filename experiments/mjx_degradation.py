@@ -9,6 +9,12 @@ gains for this experiment); the DNN is the one trained on the slopes (`experimen
 retrained. 40 runs per controller (start pose noise, floor friction +-5 %); the same runs without the fault
 are reported too.
 
+Input limits: by default the controller does not clip u (the paper gives no limit); the vehicle limits itself,
+as the GVR-Bot's internal speed controller does (MJCF track-speed ctrlrange, torque forcerange). The faulted
+runs are repeated with a controller-side box |u_v| <= 1 m/s, |u_omega| <= 3 rad/s (``box_u_limits``), under
+which constant Phi loses control: its estimate of the switching plant passes close to singular, asks for more
+than 3 rad/s, is clipped, and the position error grows to metres. The report gives both.
+
     python -m experiments.mjx_degradation [--seeds 40] [--out results/mjx_degradation]
 """
 from __future__ import annotations
@@ -25,6 +31,7 @@ import numpy as np
 from envs.mjx_scenes import flat_scene
 from envs.mjx_tracked import MjxTrackedWorld, no_degradation, paper_degradation
 from experiments import mjx_slopes
+from experiments.cli import add_seed_args, seeds_from_args
 from magic_jax.reference import PositionReference, figure8_trajectory
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
 
@@ -41,7 +48,9 @@ def default_config() -> dict:
         "degradation": {"factor": 0.7, "period_s": 3.0, "duty": 0.5},
         "eval": {"init_noise": [0.05, 0.05, 0.03], "friction_jitter": [0.05]},
         "gains": dict(slopes["gains"]),
-        "u_limits": slopes["u_limits"],
+        "u_limits": slopes["u_limits"],   # None: no controller-side clip; the vehicle's actuators limit it
+        # Sensitivity: the same faulted runs with a controller-side box on (u_v, u_omega) (None to skip).
+        "box_u_limits": [[-1.0, -3.0], [1.0, 3.0]],
         "adaptation": dict(slopes["adaptation"]),
         "sysid_dir": slopes["sysid_dir"],
         "with_nominal": True,             # also run every controller without the fault
@@ -107,6 +116,34 @@ def figures(trajs: dict, dt: float, deg: dict, out_dir: str, n_runs: int):
     plt.close(fig)
 
 
+def sigma_figure(by_setting: dict, B, dt: float, deg: dict, path: str):
+    """Smallest singular value of B_n + Phi theta_hat over time (mean and every run) for the adaptive controllers."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = {"constant_phi": "tab:blue", "dnn_phi": "tab:red"}
+    fig, axes = plt.subplots(1, len(by_setting), figsize=(6.2 * len(by_setting), 3.6), sharey=True, squeeze=False)
+    for ax, (setting, trajs) in zip(axes[0], by_setting.items()):
+        for name in ("constant_phi", "dnn_phi"):
+            sig = np.linalg.svd(np.asarray(B)[None, None] + trajs[name].phi_theta, compute_uv=False)[..., -1]
+            t = np.arange(sig.shape[1]) * dt
+            for srun in sig:
+                ax.plot(t, srun, color=colours[name], lw=0.4, alpha=0.12)
+            ax.plot(t, sig.mean(0), color=colours[name], lw=1.8, label=name.replace("_", " "))
+        _shade_fault(ax, t[-1], deg)
+        ax.set_title(f"fault on, {setting}")
+        ax.set_xlabel("t [s]")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("min singular value of B_n + Phi theta_hat")
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
 def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, verbose=True) -> dict:
     config = copy.deepcopy(default_config() if config is None else config)
     say = print if verbose else (lambda *a, **k: None)
@@ -127,11 +164,14 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
     fault = paper_degradation().replace(factor=jnp.float32(d["factor"]), period=jnp.float32(d["period_s"]),
                                         duty=jnp.float32(d["duty"]))
     keys = jnp.stack([jax.random.key(int(s)) for s in seeds])
-    controllers = mjx_slopes.make_controllers(config, A, B, world.dt, basis, info)
-    scenarios, fault_trajs = {}, {}
-    for scen, deg in (("degraded", fault), ("nominal", no_degradation())):
-        if scen == "nominal" and not config["with_nominal"]:
-            continue
+    runs = [("degraded", fault, config["u_limits"])]
+    if config["with_nominal"]:
+        runs.append(("nominal", no_degradation(), config["u_limits"]))
+    if config.get("box_u_limits") is not None:
+        runs.append(("degraded_box_limits", fault, config["box_u_limits"]))
+    scenarios, fault_trajs, box_trajs = {}, {}, {}
+    for scen, deg, limits in runs:
+        controllers = mjx_slopes.make_controllers(dict(config, u_limits=limits), A, B, world.dt, basis, info)
         params_b = mjx_slopes.seed_world_params(world, base.replace(degradation=deg), seeds,
                                                 [f8["center"][0], f8["center"][1], psi0], e["init_noise"],
                                                 e["friction_jitter"])
@@ -139,14 +179,18 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
         for name in CONTROLLERS:
             tc = time.time()
             traj = mjx_slopes.closed_loop(world, params_b, controllers[name], reference, keys, n_steps)
-            stats[name] = mjx_slopes._stats(traj, world.dt)
+            stats[name] = mjx_slopes._stats(traj, world.dt, B=B, world=world)
             if scen == "degraded":
                 fault_trajs[name] = traj
-            say(f"  {scen:9s} {name:14s} {time.time() - tc:6.1f} s  position RMSE mean "
+            elif scen == "degraded_box_limits":
+                box_trajs[name] = traj
+            say(f"  {scen:19s} {name:14s} {time.time() - tc:6.1f} s  position RMSE mean "
                 f"{stats[name]['position_rmse']['mean']:.4f} m", flush=True)
         pd = stats["pd"]["position_rmse"]["mean"]
-        scenarios[scen] = {"controllers": stats, "position_rmse_improvement_pct_vs_pd": {
-            k: 100.0 * (pd - stats[k]["position_rmse"]["mean"]) / pd for k in ("constant_phi", "dnn_phi")}}
+        scenarios[scen] = {"controllers": stats, "u_limits": limits, "fault": scen != "nominal",
+                           "position_rmse_improvement_pct_vs_pd": {
+                               k: 100.0 * (pd - stats[k]["position_rmse"]["mean"]) / pd
+                               for k in ("constant_phi", "dnn_phi")}}
     scenarios["degraded"]["paper"] = {"position_rmse": PAPER_RMSE, "improvement_pct_vs_pd": PAPER_IMPROVEMENT_PCT}
     cfg_out = dict(config, sysid={"k1": vp.k1, "tau_v": vp.tau_v, "k2": vp.k2, "tau_omega": vp.tau_omega},
                    checkpoint_step=int(info["step"]), duration_s=duration, n_steps=n_steps)
@@ -155,47 +199,78 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
     write_summary(out_dir, summary)
     if figures_on:
         figures(fault_trajs, world.dt, d, out_dir, len(seeds))
+        if box_trajs:
+            sigma_figure({"no controller-side limit": fault_trajs, "box limit": box_trajs}, B, world.dt, d,
+                         os.path.join(out_dir, "sigma_min.png"))
     atomic_write_text(os.path.join(out_dir, "report.md"), report_markdown(summary))
     say(metrics_table(scenarios["degraded"]["controllers"], metrics=("position_rmse", "velocity_rmse")))
     return summary
 
 
+def _limits_text(limits) -> str:
+    if limits is None:
+        return "no controller-side limit (the vehicle's actuators limit the track speeds)"
+    (a, b), (c, d) = limits
+    return f"controller-side box u_v in [{a:g}, {c:g}] m/s, u_omega in [{b:g}, {d:g}] rad/s"
+
+
 def report_markdown(summary: dict) -> str:
     cfg, sc = summary["config"], summary["scenarios"]
     deg = sc["degraded"]
+    nominal = "nominal" in sc
     rows = ["| controller | position RMSE with fault, ours [m] (mean +- std) | improvement vs PD, ours | paper RMSE [m] "
-            "| paper improvement |" + (" without fault, ours [m] |" if "nominal" in sc else ""), "|---|---|---|---|---|"
-            + ("---|" if "nominal" in sc else "")]
+            "| paper improvement |" + (" without fault, ours [m] |" if nominal else ""),
+            "|---|---|---|---|---|" + ("---|" if nominal else "")]
     for name in CONTROLLERS:
         r = deg["controllers"][name]["position_rmse"]
         imp = deg["position_rmse_improvement_pct_vs_pd"].get(name)
         pimp = PAPER_IMPROVEMENT_PCT.get(name)
         row = (f"| {name} | {r['mean']:.3f} +- {r['std']:.3f} | {'-' if imp is None else f'{imp:.0f} %'} | "
                f"{PAPER_RMSE[name]:.3f} | {'-' if pimp is None else f'{pimp:.0f} %'} |")
-        if "nominal" in sc:
+        if nominal:
             n = sc["nominal"]["controllers"][name]["position_rmse"]
             row += f" {n['mean']:.3f} +- {n['std']:.3f} |"
         rows.append(row)
-    diag = ["| controller | steps with B_n + Phi theta near-singular (floor active) | steps with u saturated |",
-            "|---|---|---|"]
     n_total = summary["n_seeds"] * cfg["n_steps"]
-    for name in CONTROLLERS:
-        c = deg["controllers"][name]
-        diag.append(f"| {name} | {c['singular_steps']} of {n_total} | {c['saturated_steps']} of {n_total} |")
+    diag = ["| setting | controller | position RMSE [m] (mean +- std) | min singular value of B_n + Phi theta_hat "
+            "(median [p25, p75] over runs) | steps clipped by the controller | steps beyond the track-speed limit |",
+            "|---|---|---|---|---|---|"]
+    for scen in [k for k in ("degraded", "degraded_box_limits") if k in sc]:
+        for name in CONTROLLERS:
+            c = sc[scen]["controllers"][name]
+            r, sg = c["position_rmse"], c.get("min_sigma_B_hat")
+            sg_txt = "-" if sg is None else f"{sg['median']:.2f} [{sg['p25']:.2f}, {sg['p75']:.2f}]"
+            diag.append(f"| {_limits_text(sc[scen]['u_limits'])} | {name} | {r['mean']:.3f} +- {r['std']:.3f} | "
+                        f"{sg_txt} | {c['saturated_steps']} of {n_total} | {c.get('track_limit_steps', '-')} of "
+                        f"{n_total} |")
     notes = []
-    for name in CONTROLLERS:
-        c = deg["controllers"][name]
-        if c["saturated_steps"] > 0.1 * n_total:
-            notes.append(f"- **{name} fails under the fault in our simulator**: its B_n + Phi theta_hat drifts toward "
-                         f"singular (the singular-value floor is active in {c['singular_steps']} steps) and u "
-                         f"saturates in {100 * c['saturated_steps'] / n_total:.0f} % of the steps, after which the "
-                         f"position error grows to metres. We report it as measured; the paper gives no gains for "
-                         f"this experiment and we did not tune any.")
-    if "nominal" in sc:
+    for scen in [k for k in ("degraded", "degraded_box_limits") if k in sc]:
+        for name in CONTROLLERS:
+            c = sc[scen]["controllers"][name]
+            if scen == "degraded" and name == "dnn_phi":
+                s_dnn = c["phi_singular_values_median"]
+                notes.append(
+                    f"- **Why DNN Phi adapts little to the fault**: on concrete the slopes-trained basis, as an "
+                    f"(n m) x n_theta matrix, has singular values {', '.join(f'{x:.3g}' for x in s_dnn)} (median "
+                    f"over runs and steps; constant Phi's are all 1). B_hat moves by Phi times the change of "
+                    f"theta_hat, so in its weak directions the DNN moves B_hat orders of magnitude more slowly "
+                    f"than the constant basis, and the fault's cross-coupling needs exactly such directions.")
+            if c["saturated_steps"] > 0.1 * n_total or c["position_rmse"]["mean"] > 1.0:
+                notes.append(
+                    f"- **{name} loses control under the fault with a {_limits_text(sc[scen]['u_limits'])}**: "
+                    f"position RMSE {c['position_rmse']['mean']:.2f} m, u clipped in "
+                    f"{100 * c['saturated_steps'] / n_total:.0f} % of the steps. The plant switches every 1.5 s "
+                    f"between B_n and a faulted B with a much weaker second singular value; the "
+                    f"constant-Phi estimate lags the switching and passes close to singular even without a limit "
+                    f"(sigma_min.png), where `eq:main_controller` asks for |u_omega| beyond 3 rad/s. Without the "
+                    f"box the vehicle's own track-speed limit clips those few steps and the estimate recovers; with "
+                    f"the box, u is clipped, the loop loses authority, the position error grows to metres and "
+                    f"B_n + Phi theta_hat stays near singular. Reported as measured; no gain was tuned.")
+    if nominal:
         nom = {k: sc["nominal"]["controllers"][k]["position_rmse"]["mean"] for k in CONTROLLERS}
         if nom["dnn_phi"] > nom["pd"]:
             notes.append(f"- Without the fault the slopes-trained DNN Phi is worse than PD ({nom['dnn_phi']:.3f} vs "
-                         f"{nom['pd']:.3f} m): likely because its features on concrete lie outside its training data and its "
+                         f"{nom['pd']:.3f} m): its features on concrete lie outside its training data and its "
                          f"theta_0 is the slopes' best fit.")
     f8 = cfg["figure8"]
     return "\n".join([
@@ -203,26 +278,29 @@ def report_markdown(summary: dict) -> str:
         f"{summary['n_seeds']} runs per controller; figure 8 of {2 * f8['size']} m x {f8['size']} m, period "
         f"{f8['period_s']} s, {f8['laps']} laps on flat concrete; right track's commanded speed -"
         f"{cfg['degradation']['factor'] * 100:.0f} % on a {cfg['degradation']['period_s']} s step function, "
-        f"downstream of the controller; gains of tab:control_coeffs_slopes; DNN Phi from the slopes experiment "
-        f"(checkpoint step {cfg['checkpoint_step']}), not retrained. Device {summary['device']}, wall "
-        f"{summary['wall_s']:.0f} s.", "",
+        f"downstream of the controller; gains of tab:control_coeffs_slopes; {_limits_text(cfg['u_limits'])}; "
+        f"DNN Phi from the slopes experiment (checkpoint step {cfg['checkpoint_step']}), not retrained. Device "
+        f"{summary['device']}, wall {summary['wall_s']:.0f} s.", "",
         *rows, "",
+        "## Input limits, and why constant Phi can fail", "",
         *diag, "",
         *notes, *([""] if notes else []),
         "![tracking error](tracking_error.png) ![paths](paths.png)", "",
+        *(["![smallest singular value of the estimated control matrix](sigma_min.png)", ""]
+          if "degraded_box_limits" in sc else []),
         "## What differs from the paper", "",
-        "- The paper's figure-8 size and speed, and its GVR-Bot gains for this experiment, are not given: ours are "
-        "in the config. The vehicle is our MJCF, not the GVR-Bot; only the fault (70 %, 3 s, right track, "
-        "downstream of the controller) is the paper's.",
+        "- The paper's figure-8 size and speed, its GVR-Bot gains for this experiment and its input limits are not "
+        "given: ours are in the config. The vehicle is our MJCF, not the GVR-Bot; only the fault (70 %, 3 s, right "
+        "track, downstream of the controller) is the paper's.",
         "- 40 simulated runs (start pose noise, floor friction +-5 %) instead of hardware runs.", ""])
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, default=40)
+    add_seed_args(p)
     p.add_argument("--out", default="results/mjx_degradation")
     args = p.parse_args(argv)
-    run(list(range(args.seeds)), out_dir=args.out)
+    run(seeds_from_args(p, args), out_dir=args.out)
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ import numpy as np
 
 from envs.mjx_scenes import TERRAINS, slopes_scene
 from envs.mjx_tracked import MjxTrackedWorld
+from experiments.cli import add_seed_args, seeds_from_args
 from magic_jax import dataset
 from magic_jax.basis import constant_phi
 from magic_jax.control import make_controller
@@ -36,7 +37,7 @@ from magic_jax.metrics import seed_statistics
 from magic_jax.reference import PositionGains, PositionReference, line_trajectory
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
 from magic_jax.residual import residuals_from_log
-from magic_jax.rollout import check_finite, rollout, trajectory_metrics
+from magic_jax.rollout import check_finite, rollout, trajectory_metrics, validate_rollout_inputs
 from magic_jax.vehicle import nominal_matrices, wrap_angle
 
 PAPER_RMSE = {"constant_phi": (0.130, 0.038), "dnn_phi": (0.061, 0.022)}   # tab:tracking_error_mars_yard
@@ -63,7 +64,10 @@ def default_config() -> dict:
         "eval": {"start": [-1.0, 0.0], "end_x": 12.5, "speed": 0.4, "init_noise": [0.05, 0.05, 0.03],
                  "friction_jitter": [0.05, 0.10]},
         "gains": dict(SLOPES_GAINS),
-        "u_limits": [[-1.0, -3.0], [1.0, 3.0]],
+        # No controller-side clip of (u_v, u_omega): the paper gives none, and the vehicle limits itself (the
+        # MJCF's track-speed ctrlrange and torque forcerange, like the GVR-Bot's internal speed controller).
+        # A box here, e.g. [[-1, -3], [1, 3]], is a user choice; `experiments.mjx_degradation` reports it too.
+        "u_limits": None,
         "adaptation": {"law": "diagonal", "gamma_sign": -1, "discretisation": "exact"},
     }
 
@@ -175,16 +179,27 @@ def ensure_basis(config: dict, world, params, A, B, print_fn=print):
 def make_controllers(config: dict, A, B, dt, basis=None, info=None) -> dict:
     """PD, constant Phi and (if a basis is given) DNN Phi, all with `tab:control_coeffs_slopes`."""
     g, a = config["gains"], config["adaptation"]
-    lo, hi = config["u_limits"]
+    lo, hi = input_limits(config["u_limits"])
     common = dict(A=A, B=B, dt=dt, k_d=[g["k_dx"], g["k_domega"]], gamma0=g["gamma0"], Q=g["Q"], R=g["R"],
                   lam=g["lam"], law=a["law"], gamma_sign=a["gamma_sign"], discretisation=a["discretisation"],
-                  u_min=jnp.asarray(lo, jnp.float32), u_max=jnp.asarray(hi, jnp.float32))
+                  u_min=lo, u_max=hi)
     out = {"pd": make_controller(basis=constant_phi(), adapt=False, **common),
            "constant_phi": make_controller(basis=constant_phi(), **common)}
     if basis is not None:
         out["dnn_phi"] = make_controller(basis=basis, theta0=jnp.asarray(info["theta_converged"], jnp.float32),
                                          **common)
     return out
+
+
+def input_limits(u_limits):
+    """(u_min, u_max) arrays from ``None`` (no controller-side clip) or ``[[u_v_min, u_omega_min], [.._max]]``."""
+    if u_limits is None:
+        return jnp.full(2, -jnp.inf, jnp.float32), jnp.full(2, jnp.inf, jnp.float32)
+    lo, hi = (np.asarray(x, np.float64) for x in u_limits)
+    if lo.shape != (2,) or hi.shape != (2,) or np.isnan(lo).any() or np.isnan(hi).any() or not (lo < hi).all():
+        raise ValueError(f"u_limits must be None or [[u_v_min, u_omega_min], [u_v_max, u_omega_max]] with "
+                         f"min < max, got {u_limits}")
+    return jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)
 
 
 def position_gains(config: dict) -> PositionGains:
@@ -194,6 +209,8 @@ def position_gains(config: dict) -> PositionGains:
 
 def seed_world_params(world, base, seeds, init_pose, init_noise, jitter):
     """One params per seed: start pose noise (via the reset key) and per-terrain friction x U[1 - j, 1 + j]."""
+    if len(seeds) == 0:
+        raise ValueError("seeds must hold at least one seed")
     jitter = jnp.asarray(jitter, jnp.float32)
     out = []
     for s in seeds:
@@ -209,7 +226,16 @@ _JIT: dict = {}
 
 
 def closed_loop(world, params_b, cp, reference, keys, n_steps: int):
-    """vmap over seeds (world params and keys) of `magic_jax.rollout.rollout`, jitted once per world/length."""
+    """vmap over seeds (world params and keys) of `magic_jax.rollout.rollout`, jitted once per world/length.
+
+    The inputs are validated first (`magic_jax.rollout.validate_rollout_inputs`), so bad gains, keys or world
+    parameters raise a ``ValueError`` naming the field; a non-finite result raises ``FloatingPointError``.
+    """
+    keys = validate_rollout_inputs(world, params_b, cp, reference, keys, n_steps)
+    batch = {np.shape(x)[:1] for x in jax.tree.leaves(params_b)}
+    if batch != {keys.shape[:1]}:
+        raise ValueError(f"world params must be stacked with one entry per key (seed_world_params): leading axes "
+                         f"{sorted(batch)} for {keys.shape[0]} keys")
     key = (id(world), n_steps)
     if key not in _JIT:
         _JIT[key] = jax.jit(jax.vmap(lambda wp, cp, ref, k: rollout(world, wp, cp, ref, k, n_steps),
@@ -253,12 +279,35 @@ def tracking_error_figure(trajs: dict, dt: float, path: str, title: str, marks: 
     os.replace(tmp, path)
 
 
-def _stats(traj, dt) -> dict:
+def _stats(traj, dt, B=None, world=None) -> dict:
+    """Per-controller metrics over runs, plus what explains a failure.
+
+    ``singular_steps`` / ``saturated_steps``: steps where the singular-value floor was active / the
+    controller-side input limit clipped u. With ``B`` (the nominal B_n): ``min_sigma_B_hat``, the smallest
+    singular value of B_n + Phi theta_hat reached in each run (statistics over runs). With ``world``:
+    ``track_limit_steps``, steps where a commanded track speed exceeded the actuators' ctrlrange (the vehicle's
+    own limit, which MuJoCo applies by clamping).
+    """
     m = trajectory_metrics(traj, dt)
     out = {k: seed_statistics(np.asarray(v)) for k, v in m.items()}
     out["position_rmse_per_run"] = [float(x) for x in np.asarray(m["position_rmse"])]
     out["singular_steps"] = int(np.asarray(traj.singular).sum())
     out["saturated_steps"] = int(np.asarray(traj.saturated).sum())
+    if B is not None:
+        sig = np.linalg.svd(np.asarray(B)[None, None] + np.asarray(traj.phi_theta), compute_uv=False)
+        out["min_sigma_B_hat"] = seed_statistics(sig[..., -1].min(axis=1))
+    # How far one unit of theta moves B_hat: singular values of Phi as an (n m, n_theta) matrix, median over
+    # runs and steps (all 1 for the constant basis of eq:constant_phi).
+    phi = np.asarray(traj.phi)
+    s_phi = np.linalg.svd(phi.reshape(phi.shape[:2] + (-1, phi.shape[-1])), compute_uv=False)
+    out["phi_singular_values_median"] = [float(x) for x in np.median(s_phi.reshape(-1, s_phi.shape[-1]), axis=0)]
+    if world is not None:
+        u = np.asarray(traj.u)
+        hw = world.ids.half_track_width
+        tracks = np.stack([u[..., 0] - hw * u[..., 1], u[..., 0] + hw * u[..., 1]], axis=-1)
+        limit = float(np.abs(world.mj_model.actuator_ctrlrange).min())
+        out["track_limit_steps"] = int((np.abs(tracks) > limit).any(axis=-1).sum())
+        out["track_speed_limit"] = limit
     return out
 
 
@@ -349,10 +398,10 @@ def report_markdown(summary: dict, improvement: float) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, default=40)
+    add_seed_args(p)
     p.add_argument("--out", default="results/mjx_slopes")
     args = p.parse_args(argv)
-    run(list(range(args.seeds)), out_dir=args.out)
+    run(seeds_from_args(p, args), out_dir=args.out)
 
 
 if __name__ == "__main__":
