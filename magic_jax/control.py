@@ -123,12 +123,41 @@ def tracking_error(v, v_ref):
 def regularised_solve(B_hat, r, sigma_floor):
     """x with B_hat x ~= r through the SVD of B_hat, singular values floored at sigma_floor.
 
-    Returns (x, floor_active). Equal to solve(B_hat, r) whenever every singular value exceeds the floor.
+    x = V diag(1 / max(sigma_i, sigma_floor)) U^T r. Returns (x, floor_active). Equal to solve(B_hat, r)
+    whenever every singular value exceeds the floor. A 2 x 2 B_hat (the tracked vehicle) takes the closed
+    form of ``_regularised_solve_2x2``, the same x without a LAPACK call per matrix (the CPU closed loop
+    runs about 20 % faster at 40 and 1024 seeds, BENCHMARKS.md); any other shape goes through ``jnp.linalg.svd``.
     """
+    if B_hat.shape == (2, 2):
+        return _regularised_solve_2x2(B_hat, r, sigma_floor)
     U, sig, Vt = jnp.linalg.svd(B_hat, full_matrices=False)
     floored = jnp.maximum(sig, sigma_floor)
     x = Vt.T @ ((U.T @ r) / floored)
     return x, jnp.min(sig) < sigma_floor
+
+
+def _rotation(angle):
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+
+
+def _regularised_solve_2x2(M, r, sigma_floor):
+    """``regularised_solve`` for a 2 x 2 matrix by its closed-form SVD, M = Rot(phi) diag(s1, s2) Rot(theta).
+
+    Split M = [[E, -H], [H, E]] + [[F, G], [G, -F]] (a scaled rotation plus a scaled reflection) with
+    Q = |(E, H)|, R = |(F, G)|, alpha = atan2(H, E), beta = atan2(G, F); then s1 = Q + R >= 0 and the signed
+    s2 = Q - R (|s2| is the second singular value), phi = (alpha + beta) / 2, theta = (alpha - beta) / 2.
+    Only hypot and atan2: no division by a singular value, so M = 0 is as well defined as in the SVD.
+    """
+    a, b, c, d = M[0, 0], M[0, 1], M[1, 0], M[1, 1]
+    E, F, G, H = (a + d) / 2, (a - d) / 2, (b + c) / 2, (c - b) / 2
+    Q, R = jnp.hypot(E, H), jnp.hypot(F, G)
+    alpha, beta = jnp.arctan2(H, E), jnp.arctan2(G, F)
+    s1, s2 = Q + R, Q - R
+    sign2 = jnp.where(s2 < 0, -1.0, 1.0).astype(M.dtype)
+    inv = jnp.stack([1.0 / jnp.maximum(s1, sigma_floor), sign2 / jnp.maximum(jnp.abs(s2), sigma_floor)])
+    x = _rotation((alpha - beta) / 2).T @ (inv * (_rotation((alpha + beta) / 2).T @ r))
+    return x, jnp.minimum(s1, jnp.abs(s2)) < sigma_floor
 
 
 def tracking_control(A, B_hat, k_d, s, v_ref, v_ref_dot, sigma_floor):

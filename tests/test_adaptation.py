@@ -179,3 +179,41 @@ def test_input_limits_clip_and_flag():
     u = np.asarray(traj.u)
     assert np.abs(u).max() <= 0.2 + 1e-7
     assert np.asarray(traj.saturated).any()
+
+
+def test_closed_form_2x2_solve_equals_the_svd_solve():
+    """The 2 x 2 closed form against NumPy's float64 SVD: random, rank-deficient, near-singular, zero, diagonal.
+
+    Where sigma_2 is resolvable in float32 the solutions agree. At sigma_2 = 0 the pairing of u_2 with v_2 (so the
+    sign of the floored direction) is arbitrary in any SVD; there M x = U diag(sigma / max(sigma, floor)) U^T r
+    and |x| still hold, and those are checked for every matrix.
+    """
+    rng = np.random.default_rng(3)
+    floor = 1e-3
+    mats = [rng.normal(size=(2, 2)) * 10.0 ** rng.uniform(-2, 1) for _ in range(300)]
+    for _ in range(100):                      # rank one, then nudged to sigma_2 just below / above the floor
+        U, _, Vt = np.linalg.svd(rng.normal(size=(2, 2)))
+        s2 = rng.choice([0.0, 0.3 * floor, 3.0 * floor])
+        mats.append(U @ np.diag([rng.uniform(0.5, 5.0), s2]) @ Vt)
+    mats += [np.zeros((2, 2)), np.diag([3.8, 2.1]), np.diag([-3.8, 2.1]), np.array([[0.0, 1.0], [1.0, 0.0]])]
+    Ms = np.stack(mats).astype(np.float32).astype(np.float64)     # exactly what the float32 solve sees
+    rs = rng.normal(size=(len(mats), 2)).astype(np.float32).astype(np.float64)
+    x, flag = jax.jit(jax.vmap(lambda M, r: regularised_solve(M, r, floor)))(
+        jnp.asarray(Ms, jnp.float32), jnp.asarray(rs, jnp.float32))
+    n_direct = 0
+    for M, r, xi, fi in zip(Ms, rs, np.asarray(x, np.float64), np.asarray(flag)):
+        U, sig, Vt = np.linalg.svd(M)
+        fl = np.maximum(sig, floor)
+        bound = 1e-5 * np.linalg.norm(r) * max(sig[0], floor) / fl[1] ** 2     # float32 error of the solve
+        np.testing.assert_allclose(np.linalg.norm(xi), np.linalg.norm((U.T @ r) / fl), atol=bound + 1e-6)
+        np.testing.assert_allclose(M @ xi, U @ (sig / fl * (U.T @ r)), atol=bound * max(sig[0], floor) + 1e-6)
+        if sig[1] > 1e-5 * max(sig[0], floor):
+            np.testing.assert_allclose(xi, Vt.T @ ((U.T @ r) / fl), atol=bound + 1e-6)
+            n_direct += 1
+        if abs(sig[1] - floor) > 1e-5 * sig[0]:
+            assert bool(fi) == bool(sig[1] < floor)
+    assert n_direct > 350
+    # well conditioned: the plain inverse
+    B = np.array([[3.0, -0.5], [1.0, 2.0]])
+    np.testing.assert_allclose(np.asarray(regularised_solve(jnp.asarray(B), jnp.array([1.0, -2.0]), floor)[0]),
+                               np.linalg.solve(B, [1.0, -2.0]), rtol=1e-5)
