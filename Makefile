@@ -26,7 +26,7 @@ test-fast: $(STAMP)
 eval: $(STAMP)
 	$(VPY) -m experiments.eval --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
 
-# MJX experiments (issue 6): 7-10 min on this 2-core CPU on top of make eval's 16 min, so kept apart.
+# MJX experiments (issue 6): 471 s from a fresh clone on this 2-core CPU (log + training included), on top of make eval's 16 min, so kept apart.
 eval-mjx: $(STAMP)
 	$(VPY) -m experiments.sysid_mjx
 	$(VPY) -m experiments.mjx_slopes --seeds $(SEEDS)
