@@ -145,7 +145,12 @@ def sigma_figure(by_setting: dict, B, dt: float, deg: dict, path: str):
 
 
 def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, verbose=True) -> dict:
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must hold at least one seed")
     config = copy.deepcopy(default_config() if config is None else config)
+    for limits in (config["u_limits"], config.get("box_u_limits")):
+        mjx_slopes.input_limits(limits)         # a bad limit fails here, not after loading or training Phi
     say = print if verbose else (lambda *a, **k: None)
     t0 = time.time()
     world = MjxTrackedWorld(flat_scene(terrain_names=("concrete",)))
@@ -200,7 +205,8 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
     if figures_on:
         figures(fault_trajs, world.dt, d, out_dir, len(seeds))
         if box_trajs:
-            sigma_figure({"no controller-side limit": fault_trajs, "box limit": box_trajs}, B, world.dt, d,
+            sigma_figure({f"u_limits {config['u_limits']}": fault_trajs,
+                          f"u_limits {config['box_u_limits']}": box_trajs}, B, world.dt, d,
                          os.path.join(out_dir, "sigma_min.png"))
     atomic_write_text(os.path.join(out_dir, "report.md"), report_markdown(summary))
     say(metrics_table(scenarios["degraded"]["controllers"], metrics=("position_rmse", "velocity_rmse")))

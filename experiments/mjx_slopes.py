@@ -312,7 +312,11 @@ def _stats(traj, dt, B=None, world=None) -> dict:
 
 
 def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=True) -> dict:
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must hold at least one seed")
     config = copy.deepcopy(default_config() if config is None else config)
+    input_limits(config["u_limits"])           # a bad u_limits fails here, not after the training
     say = print if verbose else (lambda *a, **k: None)
     t0 = time.time()
     world, base = build_world(config)

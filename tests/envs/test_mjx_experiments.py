@@ -128,3 +128,18 @@ def test_stats_diagnostics(world):
     np.testing.assert_allclose(st["phi_singular_values_median"], 0.01 * np.ones(4), rtol=1e-5)
     np.testing.assert_allclose(st["min_sigma_B_hat"]["median"], 2.1, rtol=1e-6)
     assert st["track_limit_steps"] == 0
+
+
+def test_experiments_reject_bad_seeds_and_limits_before_any_work(tmp_path):
+    for run in (mjx_slopes.run, mjx_degradation.run):
+        with pytest.raises(ValueError, match="at least one seed"):
+            run([], out_dir=str(tmp_path))
+    bad = mjx_degradation.default_config()
+    bad["box_u_limits"] = [[1.0, 3.0], [-1.0, -3.0]]
+    with pytest.raises(ValueError, match="u_limits"):
+        mjx_degradation.run([0], bad, out_dir=str(tmp_path))
+    bad = mjx_slopes.default_config()
+    bad["u_limits"] = [[-1.0], [1.0]]
+    with pytest.raises(ValueError, match="u_limits"):
+        mjx_slopes.run([0], bad, out_dir=str(tmp_path))
+    assert not any(tmp_path.iterdir())          # nothing was written
