@@ -1,5 +1,4 @@
 """Checkpoints: exact save/restore, resume == uninterrupted, the sidecar, and clear errors."""
-import gc
 import json
 import os
 import shutil
@@ -134,9 +133,6 @@ def test_load_errors_name_both_values(tmp_path):
             os.remove(os.path.join(root, f))
     with pytest.raises(ValueError, match="could not be read"):
         ck.load_basis(tmp_path / "damaged")
-    # orbax leaves the aborted reads' coroutines for the garbage collector: collect them here, where the
-    # filter above applies, rather than as a warning in whichever test happens to run next
-    gc.collect()
 
 
 def test_resume_refuses_other_config_or_data(log, tmp_path):
