@@ -147,13 +147,18 @@ def _regularised_solve_2x2(M, r, sigma_floor):
     Split M = [[E, -H], [H, E]] + [[F, G], [G, -F]] (a scaled rotation plus a scaled reflection) with
     Q = |(E, H)|, R = |(F, G)|, alpha = atan2(H, E), beta = atan2(G, F); then s1 = Q + R >= 0 and the signed
     s2 = Q - R (|s2| is the second singular value), phi = (alpha + beta) / 2, theta = (alpha - beta) / 2.
-    Only hypot and atan2: no division by a singular value, so M = 0 is as well defined as in the SVD.
+    s2 is computed as det(M) / s1 (equal, since Q^2 - R^2 = det M), which keeps its relative accuracy when
+    s2 << s1 instead of cancelling in Q - R (for diag(1e3, 1.2e-3) the difference is 583.3 against 573.4). No division by a small singular value, so M = 0 is as well
+    defined as in the SVD.
     """
     a, b, c, d = M[0, 0], M[0, 1], M[1, 0], M[1, 1]
     E, F, G, H = (a + d) / 2, (a - d) / 2, (b + c) / 2, (c - b) / 2
     Q, R = jnp.hypot(E, H), jnp.hypot(F, G)
     alpha, beta = jnp.arctan2(H, E), jnp.arctan2(G, F)
-    s1, s2 = Q + R, Q - R
+    s1 = Q + R
+    positive = s1 > 0
+    safe = jnp.where(positive, s1, 1.0)
+    s2 = jnp.where(positive, (a / safe) * d - (b / safe) * c, 0.0)   # det / s1 without overflowing a * d
     sign2 = jnp.where(s2 < 0, -1.0, 1.0).astype(M.dtype)
     inv = jnp.stack([1.0 / jnp.maximum(s1, sigma_floor), sign2 / jnp.maximum(jnp.abs(s2), sigma_floor)])
     x = _rotation((alpha - beta) / 2).T @ (inv * (_rotation((alpha + beta) / 2).T @ r))

@@ -213,6 +213,11 @@ def test_closed_form_2x2_solve_equals_the_svd_solve():
         if abs(sig[1] - floor) > 1e-5 * sig[0]:
             assert bool(fi) == bool(sig[1] < floor)
     assert n_direct > 350
+    # widely spread singular values, sigma_2 just above the floor: the small one must keep its relative accuracy
+    for M in (np.diag([1e3, 1.2e-3]), np.array([[1e3, 1e-4], [0.0, 1.2e-3]]), np.diag([-40.0, 2e-3])):
+        x, _ = regularised_solve(jnp.asarray(M, jnp.float32), jnp.array([0.3, -0.7]), floor)
+        np.testing.assert_allclose(np.asarray(x), np.linalg.solve(M.astype(np.float32).astype(np.float64),
+                                                                  [0.3, -0.7]), rtol=1e-4)
     # well conditioned: the plain inverse
     B = np.array([[3.0, -0.5], [1.0, 2.0]])
     np.testing.assert_allclose(np.asarray(regularised_solve(jnp.asarray(B), jnp.array([1.0, -2.0]), floor)[0]),
