@@ -29,8 +29,8 @@ eval: $(STAMP)
 # MJX experiments (issue 6): 471 s from a fresh clone on this 2-core CPU (log + training included), on top of make eval's 16 min, so kept apart.
 eval-mjx: $(STAMP)
 	$(VPY) -m experiments.sysid_mjx
-	$(VPY) -m experiments.mjx_slopes --seeds $(SEEDS)
-	$(VPY) -m experiments.mjx_degradation --seeds $(SEEDS)
+	$(VPY) -m experiments.mjx_slopes --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
+	$(VPY) -m experiments.mjx_degradation --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
 
 train: $(STAMP)
 	$(VPY) -m experiments.train

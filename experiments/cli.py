@@ -20,13 +20,14 @@ def parse_seeds(seeds: int, seed_list: str | None = None) -> list[int]:
             raise ValueError(f"--seed-list must be comma-separated integers, got {seed_list!r}") from None
         if not out:
             raise ValueError(f"--seed-list holds no seeds: {seed_list!r}")
-        if min(out) < 0:
-            raise ValueError(f"seeds must be >= 0, got {min(out)}")
+        if min(out) < 0 or max(out) >= 2 ** 32:
+            bad = min(out) if min(out) < 0 else max(out)
+            raise ValueError(f"seeds must be in [0, 2**32) (jax.random.key wraps larger ones), got {bad}")
         if len(set(out)) != len(out):
             raise ValueError(f"--seed-list repeats seeds: {seed_list!r}")
         return out
-    if seeds < 1:
-        raise ValueError(f"--seeds must be >= 1, got {seeds}")
+    if seeds < 1 or seeds > 2 ** 32:
+        raise ValueError(f"--seeds must be in [1, 2**32], got {seeds}")
     return list(range(seeds))
 
 

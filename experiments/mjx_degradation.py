@@ -11,11 +11,11 @@ are reported too.
 
 Input limits: by default the controller does not clip u (the paper gives no limit); the vehicle limits itself,
 as the GVR-Bot's internal speed controller does (MJCF track-speed ctrlrange, torque forcerange). The faulted
-runs are repeated with a controller-side box |u_v| <= 1 m/s, |u_omega| <= 3 rad/s (``box_u_limits``), under
-which constant Phi loses control: its estimate of the switching plant passes close to singular, asks for more
-than 3 rad/s, is clipped, and the position error grows to metres. The report gives both.
+runs are repeated with a controller-side box |u_v| <= 1 m/s, |u_omega| <= 3 rad/s (``box_u_limits``). In our
+runs constant Phi loses control under the box (its estimate of the switching plant passes close to singular,
+where it asks for u outside the box) and tracks well without it; the report gives both, with the diagnostics.
 
-    python -m experiments.mjx_degradation [--seeds 40] [--out results/mjx_degradation]
+    python -m experiments.mjx_degradation [--seeds 40 | --seed-list 3,5] [--out results/mjx_degradation]
 """
 from __future__ import annotations
 
@@ -116,6 +116,46 @@ def figures(trajs: dict, dt: float, deg: dict, out_dir: str, n_runs: int):
     plt.close(fig)
 
 
+def fault_plant_fit(traj, dt: float, deg) -> dict:
+    """Least-squares control-matrix error dB (y = dB u) over a non-adaptive run, for fault-on and fault-off intervals.
+
+    y[k] is the residual of interval [k-1, k], driven by u[k-1] (`magic_jax.residual`); an interval counts as
+    fault-on when the fault is on at its start (the fault switches on control-step boundaries). Returns
+    ``{"on": dB, "off": dB}`` as nested lists (n, m), each with its B_n + dB singular values.
+    """
+    y = np.asarray(traj.y)[:, 1:].reshape(-1, np.shape(traj.y)[-1])
+    u = np.asarray(traj.u)[:, :-1]
+    t = np.arange(u.shape[1]) * dt
+    d = jax.tree.map(float, deg)
+    on = np.broadcast_to(d.enabled * ((np.mod(t, d.period) / d.period) < d.duty) > 0, u.shape[:2]).reshape(-1)
+    u = u.reshape(-1, u.shape[-1])
+    out = {}
+    for label, mask in (("on", on), ("off", ~on)):
+        if mask.sum() < 4 * u.shape[-1]:
+            continue
+        dB = np.linalg.lstsq(u[mask], y[mask], rcond=None)[0].T
+        out[label] = {"dB": dB.tolist()}
+    return out
+
+
+def theta_needed(traj, dB, theta0) -> dict:
+    """How far theta_hat must move for B_n + Phi theta to equal B_n + dB, against how far it moved.
+
+    Per logged step, theta* = argmin |Phi theta - dB| (least squares over the n m entries); returns the median
+    over runs and steps of |theta* - theta_0|, the relative residual of that fit, and the largest
+    |theta_hat - theta_0| reached.
+    """
+    phi = np.asarray(traj.phi, np.float64)
+    P = phi.reshape((-1,) + (phi.shape[-3] * phi.shape[-2], phi.shape[-1]))
+    target = np.asarray(dB, np.float64).reshape(-1)
+    th = np.einsum("skn,n->sk", np.linalg.pinv(P), target)
+    resid = np.linalg.norm(np.einsum("snk,sk->sn", P, th) - target, axis=-1) / max(np.linalg.norm(target), 1e-12)
+    theta0 = np.asarray(theta0, np.float64)
+    moved = np.linalg.norm(np.asarray(traj.theta, np.float64) - theta0, axis=-1)
+    return {"needed_median": float(np.median(np.linalg.norm(th - theta0, axis=-1))),
+            "fit_residual_median": float(np.median(resid)), "moved_max": float(moved.max())}
+
+
 def sigma_figure(by_setting: dict, B, dt: float, deg: dict, path: str):
     """Smallest singular value of B_n + Phi theta_hat over time (mean and every run) for the adaptive controllers."""
     import matplotlib
@@ -172,7 +212,7 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
     runs = [("degraded", fault, config["u_limits"])]
     if config["with_nominal"]:
         runs.append(("nominal", no_degradation(), config["u_limits"]))
-    if config.get("box_u_limits") is not None:
+    if config.get("box_u_limits") is not None and config["box_u_limits"] != config["u_limits"]:
         runs.append(("degraded_box_limits", fault, config["box_u_limits"]))
     scenarios, fault_trajs, box_trajs = {}, {}, {}
     for scen, deg, limits in runs:
@@ -184,7 +224,13 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
         for name in CONTROLLERS:
             tc = time.time()
             traj = mjx_slopes.closed_loop(world, params_b, controllers[name], reference, keys, n_steps)
-            stats[name] = mjx_slopes._stats(traj, world.dt, B=B, world=world)
+            stats[name] = mjx_slopes._stats(traj, world.dt, B=B, world=world, degradation=deg,
+                                            box=config.get("box_u_limits"))
+            if scen == "degraded" and name == "pd":
+                plant = fault_plant_fit(traj, world.dt, deg)
+            if scen == "degraded" and name != "pd" and "on" in plant:
+                stats[name]["theta_to_faulted_plant"] = theta_needed(traj, plant["on"]["dB"],
+                                                                     controllers[name].theta0)
             if scen == "degraded":
                 fault_trajs[name] = traj
             elif scen == "degraded_box_limits":
@@ -196,28 +242,39 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
                            "position_rmse_improvement_pct_vs_pd": {
                                k: 100.0 * (pd - stats[k]["position_rmse"]["mean"]) / pd
                                for k in ("constant_phi", "dnn_phi")}}
+    for fit in plant.values():
+        fit["B_singular_values"] = np.linalg.svd(np.asarray(B) + np.asarray(fit["dB"]), compute_uv=False).tolist()
+    scenarios["degraded"]["plant_fit_from_pd"] = plant
     scenarios["degraded"]["paper"] = {"position_rmse": PAPER_RMSE, "improvement_pct_vs_pd": PAPER_IMPROVEMENT_PCT}
     cfg_out = dict(config, sysid={"k1": vp.k1, "tau_v": vp.tau_v, "k2": vp.k2, "tau_omega": vp.tau_omega},
-                   checkpoint_step=int(info["step"]), duration_s=duration, n_steps=n_steps)
+                   checkpoint_step=int(info["step"]), duration_s=duration, n_steps=n_steps,
+                   B_n=np.asarray(B).tolist())
     summary = summary_dict("mjx_degradation", seeds, cfg_out, scenarios)
     summary["wall_s"] = time.time() - t0
     write_summary(out_dir, summary)
     if figures_on:
         figures(fault_trajs, world.dt, d, out_dir, len(seeds))
         if box_trajs:
-            sigma_figure({f"u_limits {config['u_limits']}": fault_trajs,
-                          f"u_limits {config['box_u_limits']}": box_trajs}, B, world.dt, d,
+            sigma_figure({_limits_text(config["u_limits"], short=True): fault_trajs,
+                          _limits_text(config["box_u_limits"], short=True): box_trajs}, B, world.dt, d,
                          os.path.join(out_dir, "sigma_min.png"))
     atomic_write_text(os.path.join(out_dir, "report.md"), report_markdown(summary))
     say(metrics_table(scenarios["degraded"]["controllers"], metrics=("position_rmse", "velocity_rmse")))
     return summary
 
 
-def _limits_text(limits) -> str:
+def _limits_text(limits, short=False) -> str:
     if limits is None:
-        return "no controller-side limit (the vehicle's actuators limit the track speeds)"
-    (a, b), (c, d) = limits
-    return f"controller-side box u_v in [{a:g}, {c:g}] m/s, u_omega in [{b:g}, {d:g}] rad/s"
+        return "no controller-side clip" if short else \
+            "no controller-side limit (the vehicle's actuators limit the track speeds)"
+    lo, hi = (np.asarray(x) for x in mjx_slopes.input_limits(limits))
+    if short:
+        return f"box |u_v| <= {hi[0]:g}, |u_omega| <= {hi[1]:g}" if np.allclose(lo, -hi) else f"box {limits}"
+    return (f"controller-side box u_v in [{lo[0]:g}, {hi[0]:g}] m/s, u_omega in [{lo[1]:g}, {hi[1]:g}] rad/s")
+
+
+def _fmt_matrix(M) -> str:
+    return "[" + ", ".join("[" + ", ".join(f"{x:.2f}" for x in row) + "]" for row in M) + "]"
 
 
 def report_markdown(summary: dict) -> str:
@@ -238,57 +295,84 @@ def report_markdown(summary: dict) -> str:
             row += f" {n['mean']:.3f} +- {n['std']:.3f} |"
         rows.append(row)
     n_total = summary["n_seeds"] * cfg["n_steps"]
+    box = cfg.get("box_u_limits")
+    fault_scens = [k for k in ("degraded", "degraded_box_limits") if k in sc]
     diag = ["| setting | controller | position RMSE [m] (mean +- std) | min singular value of B_n + Phi theta_hat "
-            "(median [p25, p75] over runs) | steps clipped by the controller | steps beyond the track-speed limit |",
-            "|---|---|---|---|---|---|"]
-    for scen in [k for k in ("degraded", "degraded_box_limits") if k in sc]:
+            "(median [p25, p75] over runs) | steps with the singular-value floor active | steps clipped by the "
+            "controller | steps beyond the track-speed limit | max abs u_v, u_omega |"
+            + (f" steps outside the box {box} |" if box is not None else ""),
+            "|---|---|---|---|---|---|---|---|" + ("---|" if box is not None else "")]
+    for scen in fault_scens:
         for name in CONTROLLERS:
             c = sc[scen]["controllers"][name]
             r, sg = c["position_rmse"], c.get("min_sigma_B_hat")
             sg_txt = "-" if sg is None else f"{sg['median']:.2f} [{sg['p25']:.2f}, {sg['p75']:.2f}]"
-            diag.append(f"| {_limits_text(sc[scen]['u_limits'])} | {name} | {r['mean']:.3f} +- {r['std']:.3f} | "
-                        f"{sg_txt} | {c['saturated_steps']} of {n_total} | {c.get('track_limit_steps', '-')} of "
-                        f"{n_total} |")
+            mu = c.get("max_abs_u")
+            diag.append(f"| {_limits_text(sc[scen]['u_limits'], short=True)} | {name} | {r['mean']:.3f} +- "
+                        f"{r['std']:.3f} | {sg_txt} | {c['singular_steps']} | {c['saturated_steps']} | "
+                        f"{c.get('track_limit_steps', '-')} | "
+                        f"{'-' if mu is None else f'{mu[0]:.2f}, {mu[1]:.2f}'} |"
+                        + (f" {c.get('steps_outside_box', '-')} |" if box is not None else ""))
+    diag.append(f"\nEach count is out of {n_total} control steps ({summary['n_seeds']} runs x {cfg['n_steps']}).")
     notes = []
-    for scen in [k for k in ("degraded", "degraded_box_limits") if k in sc]:
-        for name in CONTROLLERS:
+    plant = deg.get("plant_fit_from_pd", {})
+    period, duty = cfg["degradation"]["period_s"], cfg["degradation"]["duty"]
+    if "on" in plant and "off" in plant:
+        notes.append(
+            f"- **The faulted plant** (least squares of the PD runs' residuals, y = dB u): with the fault on, "
+            f"B_n + dB = {_fmt_matrix(np.asarray(cfg['B_n']) + np.asarray(plant['on']['dB']))} (singular values "
+            f"{', '.join(f'{x:.2f}' for x in plant['on']['B_singular_values'])}); with it off "
+            f"{_fmt_matrix(np.asarray(cfg['B_n']) + np.asarray(plant['off']['dB']))} (singular values "
+            f"{', '.join(f'{x:.2f}' for x in plant['off']['B_singular_values'])}). The fault is on for "
+            f"{duty * period:g} s of every {period:g} s.")
+    for name in ("constant_phi", "dnn_phi"):
+        need = deg["controllers"][name].get("theta_to_faulted_plant")
+        if need is not None:
+            s_phi = deg["controllers"][name]["phi_singular_values_median"]
+            notes.append(
+                f"- **{name}**: Phi's singular values (as an (n m) x n_theta matrix, median over runs and steps) "
+                f"{', '.join(f'{x:.3g}' for x in s_phi)}. Reaching the faulted plant needs |theta - theta_0| = "
+                f"{need['needed_median']:.3g} (median over steps; relative fit residual "
+                f"{need['fit_residual_median']:.2g}); |theta_hat - theta_0| reached at most "
+                f"{need['moved_max']:.3g}.")
+    pd_rmse = {scen: sc[scen]["controllers"]["pd"]["position_rmse"]["mean"] for scen in fault_scens}
+    for scen in fault_scens:
+        for name in ("constant_phi", "dnn_phi"):
             c = sc[scen]["controllers"][name]
-            if scen == "degraded" and name == "dnn_phi":
-                s_dnn = c["phi_singular_values_median"]
-                notes.append(
-                    f"- **Why DNN Phi adapts little to the fault**: on concrete the slopes-trained basis, as an "
-                    f"(n m) x n_theta matrix, has singular values {', '.join(f'{x:.3g}' for x in s_dnn)} (median "
-                    f"over runs and steps; constant Phi's are all 1). B_hat moves by Phi times the change of "
-                    f"theta_hat, so in its weak directions the DNN moves B_hat orders of magnitude more slowly "
-                    f"than the constant basis, and the fault's cross-coupling needs exactly such directions.")
-            if c["saturated_steps"] > 0.1 * n_total or c["position_rmse"]["mean"] > 1.0:
-                notes.append(
-                    f"- **{name} loses control under the fault with a {_limits_text(sc[scen]['u_limits'])}**: "
-                    f"position RMSE {c['position_rmse']['mean']:.2f} m, u clipped in "
-                    f"{100 * c['saturated_steps'] / n_total:.0f} % of the steps. The plant switches every 1.5 s "
-                    f"between B_n and a faulted B with a much weaker second singular value; the "
-                    f"constant-Phi estimate lags the switching and passes close to singular even without a limit "
-                    f"(sigma_min.png), where `eq:main_controller` asks for |u_omega| beyond 3 rad/s. Without the "
-                    f"box the vehicle's own track-speed limit clips those few steps and the estimate recovers; with "
-                    f"the box, u is clipped, the loop loses authority, the position error grows to metres and "
-                    f"B_n + Phi theta_hat stays near singular. Reported as measured; no gain was tuned.")
+            if c["position_rmse"]["mean"] <= 3.0 * pd_rmse[scen]:
+                continue
+            text = (f"- **{name} loses control under the fault with a {_limits_text(sc[scen]['u_limits'])}**: "
+                    f"position RMSE {c['position_rmse']['mean']:.2f} m against PD's {pd_rmse[scen]:.3f} m; u was "
+                    f"clipped in {100 * c['saturated_steps'] / n_total:.0f} % of the steps and the smallest singular "
+                    f"value of B_n + Phi theta_hat reached {c['min_sigma_B_hat']['median']:.2f} (median over runs).")
+            other = "degraded" if scen == "degraded_box_limits" else None
+            if other in sc:
+                o = sc[other]["controllers"][name]
+                if o["position_rmse"]["mean"] <= 3.0 * pd_rmse[other]:
+                    text += (f" Without the box the same controller reaches {o['position_rmse']['mean']:.3f} m; "
+                             f"there its smallest singular value dips to {o['min_sigma_B_hat']['median']:.2f}, it "
+                             f"asks for u outside the box in {o.get('steps_outside_box', '-')} steps (max |u_v| "
+                             f"{o['max_abs_u'][0]:.2f}, |u_omega| {o['max_abs_u'][1]:.2f}), and the actuators clamp "
+                             f"{o['track_limit_steps']} steps; with the box those steps are clipped in the "
+                             f"controller and the loop does not recover (sigma_min.png).")
+            notes.append(text + " Reported as measured; no gain was tuned.")
     if nominal:
         nom = {k: sc["nominal"]["controllers"][k]["position_rmse"]["mean"] for k in CONTROLLERS}
         if nom["dnn_phi"] > nom["pd"]:
             notes.append(f"- Without the fault the slopes-trained DNN Phi is worse than PD ({nom['dnn_phi']:.3f} vs "
-                         f"{nom['pd']:.3f} m): its features on concrete lie outside its training data and its "
-                         f"theta_0 is the slopes' best fit.")
+                         f"{nom['pd']:.3f} m), likely because its features on concrete lie outside its training data "
+                         f"and its theta_0 is the slopes' best fit.")
     f8 = cfg["figure8"]
     return "\n".join([
         "# Track degradation (tab:tracking_error_fault) in MuJoCo/MJX, ours beside the paper", "",
         f"{summary['n_seeds']} runs per controller; figure 8 of {2 * f8['size']} m x {f8['size']} m, period "
         f"{f8['period_s']} s, {f8['laps']} laps on flat concrete; right track's commanded speed -"
-        f"{cfg['degradation']['factor'] * 100:.0f} % on a {cfg['degradation']['period_s']} s step function, "
+        f"{cfg['degradation']['factor'] * 100:.0f} % on a {period} s step function, "
         f"downstream of the controller; gains of tab:control_coeffs_slopes; {_limits_text(cfg['u_limits'])}; "
         f"DNN Phi from the slopes experiment (checkpoint step {cfg['checkpoint_step']}), not retrained. Device "
         f"{summary['device']}, wall {summary['wall_s']:.0f} s.", "",
         *rows, "",
-        "## Input limits, and why constant Phi can fail", "",
+        "## Input limits and diagnostics", "",
         *diag, "",
         *notes, *([""] if notes else []),
         "![tracking error](tracking_error.png) ![paths](paths.png)", "",
@@ -298,7 +382,8 @@ def report_markdown(summary: dict) -> str:
         "- The paper's figure-8 size and speed, its GVR-Bot gains for this experiment and its input limits are not "
         "given: ours are in the config. The vehicle is our MJCF, not the GVR-Bot; only the fault (70 %, 3 s, right "
         "track, downstream of the controller) is the paper's.",
-        "- 40 simulated runs (start pose noise, floor friction +-5 %) instead of hardware runs.", ""])
+        f"- {summary['n_seeds']} simulated runs (start pose noise, floor friction +-5 %) instead of hardware runs.",
+        ""])
 
 
 def main(argv=None):

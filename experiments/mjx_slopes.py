@@ -14,7 +14,7 @@ gravel, each 6 m long along x, both tilted 12 deg across the path, the gravel on
    friction (+-5 % flagstone, +-10 % gravel, "raked between runs"). Position RMSE as in
    `tab:tracking_error_mars_yard`; tracking error over time like `fig:tracking_error_plot`.
 
-    python -m experiments.mjx_slopes [--seeds 40] [--out results/mjx_slopes]
+    python -m experiments.mjx_slopes [--seeds 40 | --seed-list 3,5] [--out results/mjx_slopes]
 """
 from __future__ import annotations
 
@@ -192,13 +192,18 @@ def make_controllers(config: dict, A, B, dt, basis=None, info=None) -> dict:
 
 
 def input_limits(u_limits):
-    """(u_min, u_max) arrays from ``None`` (no controller-side clip) or ``[[u_v_min, u_omega_min], [.._max]]``."""
+    """(u_min, u_max), shape (2,) each, from ``None`` (no controller-side clip) or ``[u_min, u_max]``, where each
+    bound is a number (both inputs) or ``[u_v, u_omega]``."""
     if u_limits is None:
         return jnp.full(2, -jnp.inf, jnp.float32), jnp.full(2, jnp.inf, jnp.float32)
-    lo, hi = (np.asarray(x, np.float64) for x in u_limits)
-    if lo.shape != (2,) or hi.shape != (2,) or np.isnan(lo).any() or np.isnan(hi).any() or not (lo < hi).all():
-        raise ValueError(f"u_limits must be None or [[u_v_min, u_omega_min], [u_v_max, u_omega_max]] with "
-                         f"min < max, got {u_limits}")
+    msg = (f"u_limits must be None or [u_min, u_max], each a number or [u_v, u_omega], with min < max, "
+           f"got {u_limits!r}")
+    try:
+        lo, hi = (np.broadcast_to(np.asarray(x, np.float64), (2,)) for x in u_limits)
+    except (TypeError, ValueError):
+        raise ValueError(msg) from None
+    if np.isnan(lo).any() or np.isnan(hi).any() or not (lo < hi).all():
+        raise ValueError(msg)
     return jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)
 
 
@@ -279,35 +284,56 @@ def tracking_error_figure(trajs: dict, dt: float, path: str, title: str, marks: 
     os.replace(tmp, path)
 
 
-def _stats(traj, dt, B=None, world=None) -> dict:
+def applied_track_commands(world, u, dt, degradation=None):
+    """(..., T, 2) left/right track speeds the servos are sent for logged (..., T, 2) inputs u, after the fault.
+
+    Mirrors `MjxTrackedWorld.step` (``track_speeds`` then ``degrade`` at t = k dt); this is what the actuators'
+    ctrlrange clamps. ``degradation`` is one unbatched `envs.mjx_tracked.Degradation` (None: no fault).
+    """
+    u = np.asarray(u, np.float64)
+    hw = world.ids.half_track_width
+    tracks = np.stack([u[..., 0] - hw * u[..., 1], u[..., 0] + hw * u[..., 1]], axis=-1)
+    if degradation is not None:
+        t = np.arange(u.shape[-2]) * dt
+        d = jax.tree.map(float, degradation)
+        on = d.enabled * ((np.mod(t, d.period) / d.period) < d.duty)
+        tracks[..., 1] *= 1.0 - d.factor * on
+    return tracks
+
+
+def _stats(traj, dt, B=None, world=None, degradation=None, box=None) -> dict:
     """Per-controller metrics over runs, plus what explains a failure.
 
     ``singular_steps`` / ``saturated_steps``: steps where the singular-value floor was active / the
-    controller-side input limit clipped u. With ``B`` (the nominal B_n): ``min_sigma_B_hat``, the smallest
-    singular value of B_n + Phi theta_hat reached in each run (statistics over runs). With ``world``:
-    ``track_limit_steps``, steps where a commanded track speed exceeded the actuators' ctrlrange (the vehicle's
-    own limit, which MuJoCo applies by clamping).
+    controller-side input limit clipped u. ``max_abs_u``: the largest |u_v|, |u_omega| commanded.
+    ``phi_singular_values_median``: singular values of Phi as an (n m, n_theta) matrix, median over runs and
+    steps (how far a unit of theta moves B_hat; all 1 for `eq:constant_phi`). With ``B`` (the nominal B_n):
+    ``min_sigma_B_hat``, the smallest singular value of B_n + Phi theta_hat reached in each run (statistics
+    over runs). With ``world``: ``track_limit_steps``, steps where a track speed sent to the servos (after the
+    ``degradation``, if any) exceeded the actuators' ctrlrange, which MuJoCo clamps. With ``box`` (a
+    ``u_limits`` value): ``steps_outside_box``, steps whose u lies outside that box.
     """
     m = trajectory_metrics(traj, dt)
     out = {k: seed_statistics(np.asarray(v)) for k, v in m.items()}
     out["position_rmse_per_run"] = [float(x) for x in np.asarray(m["position_rmse"])]
     out["singular_steps"] = int(np.asarray(traj.singular).sum())
     out["saturated_steps"] = int(np.asarray(traj.saturated).sum())
+    u = np.asarray(traj.u)
+    out["max_abs_u"] = [float(x) for x in np.abs(u).reshape(-1, u.shape[-1]).max(axis=0)]
+    phi = np.asarray(traj.phi)
+    s_phi = np.linalg.svd(phi.reshape(phi.shape[:-3] + (-1, phi.shape[-1])), compute_uv=False)
+    out["phi_singular_values_median"] = [float(x) for x in np.median(s_phi.reshape(-1, s_phi.shape[-1]), axis=0)]
     if B is not None:
         sig = np.linalg.svd(np.asarray(B)[None, None] + np.asarray(traj.phi_theta), compute_uv=False)
         out["min_sigma_B_hat"] = seed_statistics(sig[..., -1].min(axis=1))
-    # How far one unit of theta moves B_hat: singular values of Phi as an (n m, n_theta) matrix, median over
-    # runs and steps (all 1 for the constant basis of eq:constant_phi).
-    phi = np.asarray(traj.phi)
-    s_phi = np.linalg.svd(phi.reshape(phi.shape[:2] + (-1, phi.shape[-1])), compute_uv=False)
-    out["phi_singular_values_median"] = [float(x) for x in np.median(s_phi.reshape(-1, s_phi.shape[-1]), axis=0)]
     if world is not None:
-        u = np.asarray(traj.u)
-        hw = world.ids.half_track_width
-        tracks = np.stack([u[..., 0] - hw * u[..., 1], u[..., 0] + hw * u[..., 1]], axis=-1)
+        tracks = applied_track_commands(world, u, dt, degradation)
         limit = float(np.abs(world.mj_model.actuator_ctrlrange).min())
-        out["track_limit_steps"] = int((np.abs(tracks) > limit).any(axis=-1).sum())
+        out["track_limit_steps"] = int((np.abs(tracks) > limit + 1e-6).any(axis=-1).sum())
         out["track_speed_limit"] = limit
+    if box is not None:
+        lo, hi = (np.asarray(x) for x in input_limits(box))
+        out["steps_outside_box"] = int(((u < lo - 1e-6) | (u > hi + 1e-6)).any(axis=-1).sum())
     return out
 
 
@@ -339,7 +365,7 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
     for name in ("constant_phi", "dnn_phi"):
         tc = time.time()
         trajs[name] = closed_loop(world, params_b, controllers[name], reference, keys, n_steps)
-        stats[name] = _stats(trajs[name], world.dt)
+        stats[name] = _stats(trajs[name], world.dt, B=B, world=world)
         err2 = np.sum((trajs[name].pose[..., :2] - trajs[name].p_d) ** 2, axis=-1)
         stats[name]["segment_rmse"] = {k: float(np.sqrt(err2[:, sl].mean(1)).mean()) for k, sl in segments.items()}
         say(f"  slopes {name:14s} {time.time() - tc:6.1f} s  position RMSE mean {stats[name]['position_rmse']['mean']:.4f}"
@@ -395,7 +421,12 @@ def report_markdown(summary: dict, improvement: float) -> str:
             f"{st[n]['segment_rmse']['gravel_first_5s']:.3f} m, last 5 s {st[n]['segment_rmse']['last_5s']:.3f} m"
             for n in ("constant_phi", "dnn_phi")) + ". On the gravel the downhill creep is partly a lateral drift "
         "that a control-matrix correction cannot cancel (the vehicle crabs uphill to hold the line).",
-        "- 40 simulated runs instead of 5 hardware runs; the runs differ by start pose and friction jitter only.",
+        f"- {summary['n_seeds']} simulated runs instead of 5 hardware runs; the runs differ by start pose and friction "
+        "jitter only.",
+        f"- Input limits: {cfg['u_limits'] or 'none on the controller side'}; u was clipped by the controller in "
+        + ", ".join(f"{st[n]['saturated_steps']}" for n in ('constant_phi', 'dnn_phi')) + " steps (constant / DNN), "
+        "and a track speed sent to the servos exceeded their ctrlrange in "
+        + ", ".join(f"{st[n]['track_limit_steps']}" for n in ('constant_phi', 'dnn_phi')) + " steps.",
         "- Features come from the project's default encoder on procedural images (no DINO weights here).",
         "- The training log is a random-waypoint driver, not tele-operation; the training step count is ours.", ""])
 

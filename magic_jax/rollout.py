@@ -102,7 +102,7 @@ def validate_rollout_inputs(world, world_params, ctrl_params: ControllerParams, 
     """Raise ``ValueError`` naming the field for bad closed-loop inputs, before anything is traced.
 
     Checks the controller (gains, shapes, law), the world's parameters (``world.validate_params`` when the
-    world has one, else the analytic world's vehicle and terrain), ``n_steps``, that the controller's dt is the
+    world has one, and the vehicle and terrain when the params carry them), ``n_steps``, that the controller's dt is the
     world's control period, that ``keys`` is a batch of PRNG keys, and the reference. Returns ``keys`` as an
     array. Every entry point that runs closed loops (``run_monte_carlo`` and the experiments) calls it.
     """
@@ -128,7 +128,8 @@ def check_keys(keys):
     """``keys`` as an array, or ``ValueError`` unless it is a non-empty batch of PRNG keys."""
     keys = jnp.asarray(keys)
     typed = jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)
-    if not ((typed and keys.ndim == 1) or (not typed and keys.ndim == 2 and keys.shape[-1] == 2)):
+    raw = not typed and keys.dtype == jnp.uint32 and keys.ndim == 2 and keys.shape[-1] == 2
+    if not ((typed and keys.ndim == 1) or raw):
         raise ValueError(f"keys must be a batch of PRNG keys (jax.random.split(key, n)), got shape {keys.shape}"
                          f" and dtype {keys.dtype}")
     if keys.shape[0] < 1:

@@ -52,6 +52,7 @@ def inputs(world, n=2, **deg):
     ("k_d", "tracking.k_d"),
     ("R", "adaptation.R"),
     ("single_key", "batch of PRNG keys"),
+    ("float_keys", "batch of PRNG keys"),
     ("count", "one entry per key"),
     ("factor", "degradation factor"),
     ("k_p", "reference.gains.k_p"),
@@ -69,6 +70,8 @@ def test_closed_loop_rejects_bad_inputs_before_tracing(world, case, match):
         cp = controller(world.dt, R=-5.0)
     elif case == "single_key":
         keys = jax.random.key(0)
+    elif case == "float_keys":
+        keys = jnp.zeros((2, 2), jnp.float32)
     elif case == "count":
         keys = jnp.stack([jax.random.key(i) for i in range(3)])
     elif case == "k_p":
@@ -89,7 +92,9 @@ def test_input_limits():
     assert np.all(np.isneginf(lo)) and np.all(np.isposinf(hi))
     lo, hi = mjx_slopes.input_limits([[-1, -3], [1, 3]])
     np.testing.assert_array_equal(hi, [1.0, 3.0])
-    for bad in ([[1, -3], [-1, 3]], [[-1, -3, 0], [1, 3, 0]], [[np.nan, -3], [1, 3]]):
+    lo, hi = mjx_slopes.input_limits([-2, 2])                  # one number for both inputs
+    np.testing.assert_array_equal(lo, [-2.0, -2.0])
+    for bad in ([[1, -3], [-1, 3]], [[-1, -3, 0], [1, 3, 0]], [[np.nan, -3], [1, 3]], [1, 2, 3], "box", [[-1, -3]]):
         with pytest.raises(ValueError, match="u_limits"):
             mjx_slopes.input_limits(bad)
 
@@ -119,10 +124,18 @@ def test_stats_diagnostics(world):
     u = np.array([limit / 2, (limit / 2 + 0.1) / hw])
     phi = np.asarray(constant_phi().matrices)
     phi_theta = np.array([[0.0, 0.0], [0.0, -2.0]])           # B_hat = diag(3.8, 0.1)
-    st = mjx_slopes._stats(fake_trajectory(u, phi, phi_theta), 0.05, B=B, world=world)
+    st = mjx_slopes._stats(fake_trajectory(u, phi, phi_theta), 0.05, B=B, world=world, box=[[-1, -3], [1, 3]])
     np.testing.assert_allclose(st["phi_singular_values_median"], np.ones(4), rtol=1e-6)   # eq:constant_phi
     np.testing.assert_allclose(st["min_sigma_B_hat"]["median"], 0.1, rtol=1e-5)
-    assert st["track_limit_steps"] == 3 * 5 and st["track_speed_limit"] == limit
+    assert limit == 2.0                                # assets/gvrbot.xml: ctrlrange="-2 2" (track speed, m/s)
+    assert st["track_limit_steps"] == 3 * 5
+    assert u[1] > 3 and st["steps_outside_box"] == 3 * 5      # u_omega = 5.5 rad/s is outside the box
+    np.testing.assert_allclose(st["max_abs_u"], np.abs(u), rtol=1e-6)
+    # The fault scales the right track by 0.3 while on (the first 1.5 s of every 3 s). At dt = 1 s the fault is on
+    # at t = 0, 1, 3, 4 s, so only t = 2 and 5 s send the right track beyond the limit; the left never exceeds it.
+    deg = paper_degradation()
+    st = mjx_slopes._stats(fake_trajectory(u, phi, phi_theta, T=6), 1.0, world=world, degradation=deg)
+    assert st["track_limit_steps"] == 3 * 2            # t = 2 s and 5 s: phase 2/3 >= duty 0.5, fault off
     # a basis scaled by 0.01 moves B_hat 100 times less per unit of theta
     st = mjx_slopes._stats(fake_trajectory(np.zeros(2), 0.01 * phi, np.zeros((2, 2))), 0.05, B=B, world=world)
     np.testing.assert_allclose(st["phi_singular_values_median"], 0.01 * np.ones(4), rtol=1e-5)
@@ -139,7 +152,7 @@ def test_experiments_reject_bad_seeds_and_limits_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="u_limits"):
         mjx_degradation.run([0], bad, out_dir=str(tmp_path))
     bad = mjx_slopes.default_config()
-    bad["u_limits"] = [[-1.0], [1.0]]
+    bad["u_limits"] = [[-1.0, -3.0]]
     with pytest.raises(ValueError, match="u_limits"):
         mjx_slopes.run([0], bad, out_dir=str(tmp_path))
     assert not any(tmp_path.iterdir())          # nothing was written
