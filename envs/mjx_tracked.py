@@ -208,6 +208,11 @@ class MjxTrackedWorld:
         hw = self.ids.half_track_width
         return jnp.stack([u[0] - hw * u[1], u[0] + hw * u[1]])
 
+    def control_times(self, n_steps: int) -> jnp.ndarray:
+        """(n_steps,) the clock ``state.t`` at control steps 0..n_steps-1 after reset, accumulated in float32
+        exactly as ``step`` does (k * dt computed directly lands on the other side of some fault switches)."""
+        return jax.lax.scan(lambda t, _: (t + self.dt, t), jnp.zeros(()), None, length=n_steps)[1]
+
     @staticmethod
     def degradation_active(deg: Degradation, t: jnp.ndarray) -> jnp.ndarray:
         """1.0 while the fault is on at time t, else 0.0."""

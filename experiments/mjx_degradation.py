@@ -116,7 +116,7 @@ def figures(trajs: dict, dt: float, deg: dict, out_dir: str, n_runs: int):
     plt.close(fig)
 
 
-def fault_plant_fit(traj, dt: float, deg) -> dict:
+def fault_plant_fit(world, traj, deg) -> dict:
     """Least-squares control-matrix error dB (y = dB u) over a non-adaptive run, for fault-on and fault-off intervals.
 
     y[k] is the residual of interval [k-1, k], driven by u[k-1] (`magic_jax.residual`); an interval counts as
@@ -125,9 +125,8 @@ def fault_plant_fit(traj, dt: float, deg) -> dict:
     """
     y = np.asarray(traj.y)[:, 1:].reshape(-1, np.shape(traj.y)[-1])
     u = np.asarray(traj.u)[:, :-1]
-    t = np.arange(u.shape[1]) * dt
-    d = jax.tree.map(float, deg)
-    on = np.broadcast_to(d.enabled * ((np.mod(t, d.period) / d.period) < d.duty) > 0, u.shape[:2]).reshape(-1)
+    on_at = np.asarray(world.degradation_active(deg, world.control_times(u.shape[1]))) > 0   # the world's clock
+    on = np.broadcast_to(on_at, u.shape[:2]).reshape(-1)
     u = u.reshape(-1, u.shape[-1])
     out = {}
     for label, mask in (("on", on), ("off", ~on)):
@@ -227,7 +226,7 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
             stats[name] = mjx_slopes._stats(traj, world.dt, B=B, world=world, degradation=deg,
                                             box=config.get("box_u_limits"))
             if scen == "degraded" and name == "pd":
-                plant = fault_plant_fit(traj, world.dt, deg)
+                plant = fault_plant_fit(world, traj, deg)
             if scen == "degraded" and name != "pd" and "on" in plant:
                 stats[name]["theta_to_faulted_plant"] = theta_needed(traj, plant["on"]["dB"],
                                                                      controllers[name].theta0)

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.mjx_scenes import TERRAINS, slopes_scene
-from envs.mjx_tracked import MjxTrackedWorld
+from envs.mjx_tracked import MjxTrackedWorld, no_degradation
 from experiments.cli import add_seed_args, seeds_from_args
 from magic_jax import dataset
 from magic_jax.basis import constant_phi
@@ -284,21 +284,19 @@ def tracking_error_figure(trajs: dict, dt: float, path: str, title: str, marks: 
     os.replace(tmp, path)
 
 
-def applied_track_commands(world, u, dt, degradation=None):
+def applied_track_commands(world, u, degradation=None):
     """(..., T, 2) left/right track speeds the servos are sent for logged (..., T, 2) inputs u, after the fault.
 
-    Mirrors `MjxTrackedWorld.step` (``track_speeds`` then ``degrade`` at t = k dt); this is what the actuators'
-    ctrlrange clamps. ``degradation`` is one unbatched `envs.mjx_tracked.Degradation` (None: no fault).
+    The world's own ``track_speeds`` and ``degrade`` on its own clock (``control_times``), as in
+    `MjxTrackedWorld.step`; this is what the actuators' ctrlrange clamps. ``degradation`` is one unbatched
+    `envs.mjx_tracked.Degradation` (None: no fault).
     """
-    u = np.asarray(u, np.float64)
-    hw = world.ids.half_track_width
-    tracks = np.stack([u[..., 0] - hw * u[..., 1], u[..., 0] + hw * u[..., 1]], axis=-1)
-    if degradation is not None:
-        t = np.arange(u.shape[-2]) * dt
-        d = jax.tree.map(float, degradation)
-        on = d.enabled * ((np.mod(t, d.period) / d.period) < d.duty)
-        tracks[..., 1] *= 1.0 - d.factor * on
-    return tracks
+    u = jnp.asarray(u, jnp.float32)
+    deg = no_degradation() if degradation is None else degradation
+    per_step = jax.vmap(lambda t, u_t: world.degrade(deg, t, world.track_speeds(u_t)))
+    runs = u.reshape((-1,) + u.shape[-2:])
+    tracks = jax.vmap(per_step, in_axes=(None, 0))(world.control_times(u.shape[-2]), runs)
+    return np.asarray(tracks).reshape(u.shape)
 
 
 def _stats(traj, dt, B=None, world=None, degradation=None, box=None) -> dict:
@@ -327,7 +325,7 @@ def _stats(traj, dt, B=None, world=None, degradation=None, box=None) -> dict:
         sig = np.linalg.svd(np.asarray(B)[None, None] + np.asarray(traj.phi_theta), compute_uv=False)
         out["min_sigma_B_hat"] = seed_statistics(sig[..., -1].min(axis=1))
     if world is not None:
-        tracks = applied_track_commands(world, u, dt, degradation)
+        tracks = applied_track_commands(world, u, degradation)
         limit = float(np.abs(world.mj_model.actuator_ctrlrange).min())
         out["track_limit_steps"] = int((np.abs(tracks) > limit + 1e-6).any(axis=-1).sum())
         out["track_speed_limit"] = limit

@@ -131,11 +131,14 @@ def test_stats_diagnostics(world):
     assert st["track_limit_steps"] == 3 * 5
     assert u[1] > 3 and st["steps_outside_box"] == 3 * 5      # u_omega = 5.5 rad/s is outside the box
     np.testing.assert_allclose(st["max_abs_u"], np.abs(u), rtol=1e-6)
-    # The fault scales the right track by 0.3 while on (the first 1.5 s of every 3 s). At dt = 1 s the fault is on
-    # at t = 0, 1, 3, 4 s, so only t = 2 and 5 s send the right track beyond the limit; the left never exceeds it.
+    # The fault scales the right track by 0.3 while on (the first 1.5 s of every 3 s), so only the fault-off
+    # steps send the right track beyond the limit; the left never exceeds it. The count follows the world's own
+    # float32 clock: its t at step 30 is 1.4999996 s, so there the fault is still on (31 on, 29 off steps).
     deg = paper_degradation()
-    st = mjx_slopes._stats(fake_trajectory(u, phi, phi_theta, T=6), 1.0, world=world, degradation=deg)
-    assert st["track_limit_steps"] == 3 * 2            # t = 2 s and 5 s: phase 2/3 >= duty 0.5, fault off
+    st = mjx_slopes._stats(fake_trajectory(u, phi, phi_theta, T=60), world.dt, world=world, degradation=deg)
+    on = np.asarray(world.degradation_active(deg, world.control_times(60)))
+    np.testing.assert_array_equal(on, np.repeat([1.0, 0.0], [31, 29]))
+    assert st["track_limit_steps"] == 3 * 29
     # a basis scaled by 0.01 moves B_hat 100 times less per unit of theta
     st = mjx_slopes._stats(fake_trajectory(np.zeros(2), 0.01 * phi, np.zeros((2, 2))), 0.05, B=B, world=world)
     np.testing.assert_allclose(st["phi_singular_values_median"], 0.01 * np.ones(4), rtol=1e-5)

@@ -271,3 +271,12 @@ def test_bad_inputs_raise_before_tracing(sim):
         flat_scene(terrain_map=np.full((4, 4), 9))
     with pytest.raises(ValueError, match="unknown terrain"):
         flat_scene(terrain_names=("concrete", "lava"))
+
+
+def test_control_times_is_the_clock_that_step_advances(sim):
+    """`control_times` (used by the experiments' diagnostics) reproduces the float32 state.t of real steps."""
+    world = sim[0]
+    state, _ = run(sim, [uniform(world, CONCRETE)] * B, np.zeros((B, 2)), seconds=2)
+    times = np.asarray(world.control_times(2 * T + 1))
+    np.testing.assert_array_equal(np.asarray(state.t), np.full(B, times[-1]))
+    assert times[-1] != np.float32((2 * T) * world.dt)     # k * dt is not the world's clock
