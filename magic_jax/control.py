@@ -148,8 +148,8 @@ def _regularised_solve_2x2(M, r, sigma_floor):
     Q = |(E, H)|, R = |(F, G)|, alpha = atan2(H, E), beta = atan2(G, F); then s1 = Q + R >= 0 and the signed
     s2 = Q - R (|s2| is the second singular value), phi = (alpha + beta) / 2, theta = (alpha - beta) / 2.
     s2 is computed as det(M) / s1 (equal, since Q^2 - R^2 = det M), which keeps its relative accuracy when
-    s2 << s1 instead of cancelling in Q - R (for diag(1e3, 1.2e-3) the difference is 583.3 against 573.4). No division by a small singular value, so M = 0 is as well
-    defined as in the SVD.
+    s2 << s1 instead of cancelling in Q - R (for diag(1e3, 1.2e-3) the solve gives 583.3, not 573.4). No
+    division by a small singular value, so M = 0 is as well defined as in the SVD.
     """
     a, b, c, d = M[0, 0], M[0, 1], M[1, 0], M[1, 1]
     E, F, G, H = (a + d) / 2, (a - d) / 2, (b + c) / 2, (c - b) / 2

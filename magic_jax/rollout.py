@@ -102,9 +102,10 @@ def validate_rollout_inputs(world, world_params, ctrl_params: ControllerParams, 
     """Raise ``ValueError`` naming the field for bad closed-loop inputs, before anything is traced.
 
     Checks the controller (gains, shapes, law), the world's parameters (``world.validate_params`` when the
-    world has one, and the vehicle and terrain when the params carry them), ``n_steps``, that the controller's dt is the
-    world's control period, that ``keys`` is a batch of PRNG keys, and the reference. Returns ``keys`` as an
-    array. Every entry point that runs closed loops (``run_monte_carlo`` and the experiments) calls it.
+    world has one, and the vehicle and terrain when the params carry them), ``n_steps``, that the
+    controller's dt is the world's control period, that ``keys`` is a batch of PRNG keys, and the reference.
+    Returns ``keys`` as an array. Every entry point that runs closed loops (``run_monte_carlo`` and the
+    experiments) calls it.
     """
     from magic_jax.validation import validate_controller, validate_reference, validate_terrain, validate_vehicle
 
