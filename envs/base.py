@@ -4,7 +4,7 @@ A world is a stateless object whose methods are pure functions of explicit pytre
 
     params = world.default_params()
     state  = world.reset(params, key)
-    obs    = world.observe(params, state)          # Obs(pose, v, features, terrain)
+    obs    = world.observe(params, state)          # Obs(pose, v, x, features, terrain)
     state  = world.step(params, state, u)          # one control period (world.dt seconds)
 
 Everything a sweep may vary is a leaf of ``params`` so ``jax.vmap`` can batch it.
@@ -15,26 +15,20 @@ from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
-from flax import struct
 
-
-@struct.dataclass
-class Obs:
-    """What the controller sees at one control step."""
-
-    pose: jnp.ndarray      # (3,) p_x, p_y, psi in the inertial frame
-    v: jnp.ndarray         # (n,) body velocity, (v_x^B, omega) for the tracked vehicle
-    features: jnp.ndarray  # (p,) terrain features under the robot (E)
-    terrain: jnp.ndarray   # () int32 id of the terrain under the robot (-1 if the world has none); for plots only
+from magic_jax.interfaces import Obs  # noqa: F401 (re-exported: the observation every world returns)
 
 
 class World(Protocol):
     """Structural type of a world; see the module docstring."""
 
     dt: float           # control period [s]
-    n: int              # state (velocity) dimension
-    m: int              # input dimension
+    m: int              # dimension of the world's input u
     feature_dim: int    # p
+
+    # The adaptive subsystem's sizes (n, m of x_dot = A_n x + B_n u + (Phi theta) u) belong to the vehicle's
+    # control law (magic_jax.interfaces.VehicleLaw), not to the world: the car's world takes (u_v, delta) while
+    # its lateral law adapts on x = (v_y, omega) with u = delta.
 
     def default_params(self) -> Any: ...
 

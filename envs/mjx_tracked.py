@@ -296,7 +296,7 @@ class MjxTrackedWorld:
         r, c = _cell(params, pose[:2])
         feats = features_under_robot(params.feature_map, pose, params.cell_size, params.origin,
                                      self.ids.half_track_width)
-        return Obs(pose=pose, v=v, features=feats, terrain=params.terrain_map[r, c])
+        return Obs(pose=pose, v=v, x=v, features=feats, terrain=params.terrain_map[r, c])
 
     # ---------------------------------------------------------------------------------- diagnostics
     def wheel_surface_speed(self, state: MjxTrackedState) -> jnp.ndarray:

@@ -100,6 +100,14 @@ class TrackedAnalyticWorld:
         return TrackedWorldParams(vehicle=VehicleParams() if vehicle is None else vehicle, terrain=terrain,
                                   start_box=jnp.array([-1.0, 1.0, -1.0, 1.0]), obs_noise_std=jnp.zeros(2))
 
+    def validate_params(self, params: TrackedWorldParams) -> TrackedWorldParams:
+        """Raise ``ValueError`` naming the field for bad vehicle constants or terrain; returns params."""
+        from magic_jax.validation import validate_terrain, validate_vehicle
+
+        validate_vehicle(params.vehicle)
+        validate_terrain(params.terrain)
+        return params
+
     def reset(self, params: TrackedWorldParams, key) -> TrackedWorldState:
         k_pos, k_psi, k_next = jax.random.split(key, 3)
         box = params.start_box
@@ -143,7 +151,8 @@ class TrackedAnalyticWorld:
 
     def observe(self, params: TrackedWorldParams, state: TrackedWorldState) -> Obs:
         t = params.terrain
-        return Obs(pose=state.q, v=state.v + state.noise,
+        v = state.v + state.noise
+        return Obs(pose=state.q, v=v, x=v,
                    features=features_under_tracks(t, state.q, params.half_track_width, self.wrap_map),
                    terrain=terrain_under(t, state.q[:2], self.wrap_map))
 

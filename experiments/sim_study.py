@@ -106,9 +106,9 @@ def reference_fn(config: dict, n_steps: int, dt: float):
 
 def run_scenario(config, scenario, seeds, basis, info, verbose=True):
     world, wp, A, B, winfo = scenario_world(config, scenario)
-    if basis.feature_dim != world.feature_dim or basis.shape != (world.n, world.m, len(info["theta_r"])):
+    if basis.feature_dim != world.feature_dim or basis.shape != (A.shape[0], B.shape[1], len(info["theta_r"])):
         raise ValueError(f"checkpoint basis (feature_dim {basis.feature_dim}, shape {basis.shape}) does not match the "
-                         f"{scenario} world (feature_dim {world.feature_dim}, n = {world.n}, m = {world.m}); "
+                         f"{scenario} world (feature_dim {world.feature_dim}, n = {A.shape[0]}, m = {B.shape[1]}); "
                          f"retrain with make train or pass the matching --checkpoint")
     n_steps = int(round(config["duration_s"] / world.dt))
     keys = jnp.stack([jax.random.key(int(s)) for s in seeds])

@@ -117,8 +117,8 @@ def piecewise_constant_inputs(key, num_steps: int, u_low, u_high, hold_min: int,
     return values[seg]
 
 
-def collect(world, params, key, *, num_trajectories: int, num_steps: int, A, B, u_low, u_high,
-            hold_s=(0.5, 3.0), lpf_tau: float = 0.0, return_poses: bool = False):
+def collect(world, params, key, *, num_trajectories: int, num_steps: int, model=None, A=None, B=None, u_low,
+            u_high, hold_s=(0.5, 3.0), lpf_tau: float = 0.0, return_poses: bool = False):
     """Drive ``world`` (any object with the World protocol of envs/base.py) with random piecewise-constant
     inputs and log (x, u, E, y).
 
@@ -126,24 +126,33 @@ def collect(world, params, key, *, num_trajectories: int, num_steps: int, A, B, 
       world, params: the world and its params pytree; only reset/step/observe/dt are used.
       key: PRNG key; trajectory i uses fold_in(key, i) (reset and inputs split from it).
       num_trajectories, num_steps: N and T of the log (T + 1 observations are simulated per trajectory).
-      A, B: nominal model (n, n), (n, m) used in the residual y = LPF(v_dot) - (A v + B u).
-      u_low, u_high: (m,) bounds of the uniform input distribution.
+      model: the vehicle's law (`magic_jax.interfaces.VehicleLaw`): its nominal model of each interval
+        (``nominal(obs)``, evaluated at the interval's start) forms the residual y = LPF(x_dot) - (A_n x + B_n u),
+        and ``adaptive_input`` picks the logged u out of the world input. Or give a constant ``A``, ``B``
+        (n, n), (n, m) instead, with u the world input.
+      u_low, u_high: bounds of the uniform distribution of the world's input (one bound per input, or scalars).
       hold_s: (min, max) seconds an input is held.
       lpf_tau: time constant of the residual's low-pass filter (0 = none).
       return_poses: also return the (N, T, 3) poses driven (for coverage plots; not part of the log).
     Returns:
-      (DrivingLog, metadata dict describing how it was made) [, poses].
+      (DrivingLog, metadata dict describing how it was made) [, poses]. The log's x is ``obs.x``.
     """
+    from magic_jax.interfaces import ConstantNominal
+
     dt = float(world.dt)
-    A = np.asarray(A, np.float32)
-    B = np.asarray(B, np.float32)
-    n, m = int(world.n), int(world.m)
-    if A.shape != (n, n):
-        raise ValueError(f"A must have shape (n, n) = {(n, n)} for this world, got {A.shape}")
-    if B.shape != (n, m):
-        raise ValueError(f"B must have shape (n, m) = {(n, m)} for this world, got {B.shape}")
-    u_low = np.broadcast_to(np.asarray(u_low, np.float32), (m,))
-    u_high = np.broadcast_to(np.asarray(u_high, np.float32), (m,))
+    if model is None:
+        if A is None or B is None:
+            raise ValueError("collect needs the vehicle's model= (a VehicleLaw) or a constant A= and B=")
+        A = np.asarray(A, np.float32)
+        B = np.asarray(B, np.float32)
+        if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
+            raise ValueError(f"A must have shape (n, n) and B (n, m), got {A.shape} and {B.shape}")
+        model = ConstantNominal(A=jnp.asarray(A), B=jnp.asarray(B))
+    elif A is not None or B is not None:
+        raise ValueError("give either model= or A= and B=, not both")
+    m_world = int(getattr(world, "m"))
+    u_low = np.broadcast_to(np.asarray(u_low, np.float32), (m_world,))
+    u_high = np.broadcast_to(np.asarray(u_high, np.float32), (m_world,))
     if not (u_low < u_high).all():
         raise ValueError(f"u_low must be < u_high componentwise, got {u_low} and {u_high}")
     if int(num_trajectories) < 1 or int(num_steps) < 2:
@@ -155,22 +164,36 @@ def collect(world, params, key, *, num_trajectories: int, num_steps: int, A, B, 
     if lpf_tau < 0:
         raise ValueError(f"lpf_tau must be >= 0, got {lpf_tau}")
     alpha = 1.0 if lpf_tau == 0 else lpf_alpha(dt, lpf_tau)
+    constant = model.constant_nominal()
+    # Shapes of x and of the logged u for this world and model, checked against the nominal model.
+    obs = jax.eval_shape(lambda k: world.observe(params, world.reset(params, k)), key)
+    u_shape = jax.eval_shape(lambda o: model.adaptive_input(o, jnp.zeros(m_world)), obs).shape
+    n, m = int(obs.x.shape[-1]), int(u_shape[-1])
+    (nA, nA2), (nB, mB) = model.nominal_shapes()
+    if (nA, nA2) != (n, n):
+        raise ValueError(f"A must have shape (n, n) = {(n, n)} for this world and model, got {(nA, nA2)}")
+    if (nB, mB) != (n, m):
+        raise ValueError(f"B must have shape (n, m) = {(n, m)} for this world and model, got {(nB, mB)}")
 
     def one(k):
         k_reset, k_u = jax.random.split(k)
-        u = piecewise_constant_inputs(k_u, num_steps + 1, jnp.asarray(u_low), jnp.asarray(u_high),
-                                      hold_min, hold_max)
+        u_world = piecewise_constant_inputs(k_u, num_steps + 1, jnp.asarray(u_low), jnp.asarray(u_high),
+                                            hold_min, hold_max)
         state = world.reset(params, k_reset)
 
         def step(state, u_t):
             obs = world.observe(params, state)
-            return world.step(params, state, u_t), (obs.v, obs.features, obs.pose)
+            A_t, B_t = model.nominal(obs)
+            return world.step(params, state, u_t), (obs.x, model.adaptive_input(obs, u_t), obs.features,
+                                                    obs.pose, A_t, B_t)
 
-        state, (v, E, pose) = jax.lax.scan(step, state, u[:-1])
-        v_last = world.observe(params, state).v
-        v = jnp.concatenate([v, v_last[None]], axis=0)              # (T + 1, n)
-        y = residuals_from_log(v, u, jnp.asarray(A), jnp.asarray(B), dt, alpha)  # (T, n)
-        return v[:-1], u[:-1], E, y, pose
+        state, (x, u, E, pose, A_t, B_t) = jax.lax.scan(step, state, u_world[:-1])
+        last = world.observe(params, state)
+        x = jnp.concatenate([x, last.x[None]], axis=0)                # (T + 1, n)
+        u = jnp.concatenate([u, model.adaptive_input(last, u_world[-1])[None]], axis=0)
+        A_log, B_log = (A_t, B_t) if constant is None else constant
+        y = residuals_from_log(x, u, A_log, B_log, dt, alpha)          # (T, n)
+        return x[:-1], u[:-1], E, y, pose
 
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(num_trajectories))
     x, u, E, y, poses = jax.jit(jax.vmap(one))(keys)
@@ -183,8 +206,11 @@ def collect(world, params, key, *, num_trajectories: int, num_steps: int, A, B, 
         "world": type(world).__name__,
         "num_trajectories": int(num_trajectories), "num_steps": int(num_steps),
         "u_low": u_low.tolist(), "u_high": u_high.tolist(), "hold_s": [float(h) for h in hold_s],
-        "lpf_tau": float(lpf_tau), "A": A.tolist(), "B": B.tolist(),
-        "residual": "finite-difference v_dot minus nominal A v + B u (magic_jax.residual.residuals_from_log)",
+        "lpf_tau": float(lpf_tau), "model": type(model).__name__,
+        **({"A": np.asarray(constant[0]).tolist(), "B": np.asarray(constant[1]).tolist()} if constant is not None
+           else {}),
+        "residual": "finite-difference x_dot minus nominal A_n x + B_n u of each interval "
+                    "(magic_jax.residual.residuals_from_log)",
     }
     return (log, meta, np.asarray(poses)) if return_poses else (log, meta)
 

@@ -1,4 +1,4 @@
-"""Reference velocities v_ref = (v_ref_x, omega_ref) and their derivatives.
+"""References: desired pose and its derivatives, and reference velocities v_ref = (v_ref_x, omega_ref).
 
 Two kinds, both pytrees with ``init(pose) -> ref_state`` and
 ``step(ref_state, k, pose, dt) -> (RefSample, ref_state)``:
@@ -25,9 +25,21 @@ from magic_jax.vehicle import wrap_angle
 
 @struct.dataclass
 class RefSample:
-    v: jnp.ndarray       # (n,) v_ref
-    v_dot: jnp.ndarray   # (n,) v_ref_dot
-    p_d: jnp.ndarray     # (2,) desired position (for metrics)
+    """One step of a reference, passed whole to the control law (each law reads what it needs)."""
+
+    v: jnp.ndarray        # (2,) v_ref = (v_ref_x, omega_ref) of the tracked velocity law
+    v_dot: jnp.ndarray    # (2,) v_ref_dot
+    p_d: jnp.ndarray      # (2,) desired position
+    v_d: jnp.ndarray      # (2,) desired inertial velocity p_d_dot
+    a_d: jnp.ndarray      # (2,) desired inertial acceleration p_d_ddot
+    psi_d: jnp.ndarray    # () desired heading (direction of v_d)
+    omega_d: jnp.ndarray  # () desired yaw rate psi_d_dot
+
+
+def path_yaw_rate(v_d, a_d, eps: float = 1e-9):
+    """psi_d_dot = (v_d x a_d) / |v_d|^2, the yaw rate of the direction of motion (0 where v_d = 0)."""
+    speed2 = jnp.sum(v_d**2)
+    return jnp.where(speed2 > eps, (v_d[0] * a_d[1] - v_d[1] * a_d[0]) / jnp.maximum(speed2, eps), 0.0)
 
 
 @struct.dataclass
@@ -133,7 +145,7 @@ class PositionReference:
 
     def step(self, state: PositionRefState, k, pose, dt):
         t = k * dt
-        p_d, v_d, _ = self.trajectory.desired(t)
+        p_d, v_d, a_d = self.trajectory.desired(t)
         psi_d = jnp.arctan2(v_d[1], v_d[0])
         v_ref_I = inertial_reference_velocity(pose[:2], p_d, v_d, self.gains.k_p)
         psi_ref = reference_heading(v_ref_I, psi_d, self.gains.v_eps)
@@ -147,7 +159,8 @@ class PositionReference:
         v_ref_dot = jnp.where(smooth, (v_ref - state.v_ref_prev) / dt, jnp.zeros(2))
         new_state = PositionRefState(psi_ref_prev=psi_ref, v_ref_prev=v_ref, fast_prev=fast,
                                      started=jnp.asarray(True))
-        return RefSample(v=v_ref, v_dot=v_ref_dot, p_d=p_d), new_state
+        return RefSample(v=v_ref, v_dot=v_ref_dot, p_d=p_d, v_d=v_d, a_d=a_d, psi_d=psi_d,
+                         omega_d=path_yaw_rate(v_d, a_d)), new_state
 
 
 def unicycle_step(pose, v, dt):
@@ -178,8 +191,12 @@ class VelocityReference:
         return VelocityRefState(pose_d=jnp.asarray(pose, jnp.float32))
 
     def step(self, state: VelocityRefState, k, pose, dt):
-        v = self.v[k]
-        sample = RefSample(v=v, v_dot=self.v_dot[k], p_d=state.pose_d[:2])
+        v, v_dot = self.v[k], self.v_dot[k]
+        psi_d = state.pose_d[2]
+        heading = jnp.stack([jnp.cos(psi_d), jnp.sin(psi_d)])
+        normal = jnp.stack([-jnp.sin(psi_d), jnp.cos(psi_d)])
+        sample = RefSample(v=v, v_dot=v_dot, p_d=state.pose_d[:2], v_d=v[0] * heading,
+                           a_d=v_dot[0] * heading + v[0] * v[1] * normal, psi_d=psi_d, omega_d=v[1])
         return sample, VelocityRefState(pose_d=unicycle_step(state.pose_d, v, dt))
 
 

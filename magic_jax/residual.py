@@ -39,15 +39,18 @@ def residuals_from_log(v: jnp.ndarray, u: jnp.ndarray, A, B, dt: float, alpha: f
     """Residuals of a logged trajectory.
 
     Args:
-      v: (T, n) measured velocities at the control instants.
+      v: (T, n) measured states of the adaptive subsystem (velocities) at the control instants.
       u: (T, m) inputs; u[t] is held over [t, t+1].
-      A, B: nominal model (n, n), (n, m).
+      A, B: nominal model, constant (n, n), (n, m), or per interval (T - 1, n, n), (T - 1, n, m): the model of
+        interval t evaluated at its start (a speed-dependent A_n(v_x) for the car).
       dt: control period.
       alpha: low-pass smoothing factor (1 = none).
     Returns:
       (T - 1, n): y[t] is the (filtered) residual of interval t, to be paired with v[t], u[t].
     """
-    raw = jax.vmap(interval_residual, in_axes=(0, 0, 0, None, None, None))(v[:-1], v[1:], u[:-1], A, B, dt)
+    A, B = jnp.asarray(A), jnp.asarray(B)
+    per_step = 0 if A.ndim == 3 else None
+    raw = jax.vmap(interval_residual, in_axes=(0, 0, 0, per_step, per_step, None))(v[:-1], v[1:], u[:-1], A, B, dt)
 
     def step(carry, r):
         out = low_pass(carry, r, alpha)

@@ -49,7 +49,7 @@ def rollout(world, world_params, ctrl_params: ControllerParams, reference, key, 
         ws, cs, rs = carry
         obs = world.observe(world_params, ws)
         ref, rs = reference.step(rs, k, obs.pose, dt)
-        u, cs, info = control(ctrl_params, cs, obs.v, obs.features, ref.v, ref.v_dot)
+        u, cs, info = control(ctrl_params, cs, obs, ref)
         ws = world.step(world_params, ws, u)
         out = Trajectory(pose=obs.pose, v=obs.v, v_ref=ref.v, p_d=ref.p_d, u=u, s=info.s, y=info.y,
                          theta=info.theta, Gamma=info.Gamma, phi=info.phi, phi_theta=info.phi_theta,
@@ -102,20 +102,16 @@ def validate_rollout_inputs(world, world_params, ctrl_params: ControllerParams, 
     """Raise ``ValueError`` naming the field for bad closed-loop inputs, before anything is traced.
 
     Checks the controller (gains, shapes, law), the world's parameters (``world.validate_params`` when the
-    world has one, and the vehicle and terrain when the params carry them), ``n_steps``, that the
+    world has one), ``n_steps``, that the
     controller's dt is the world's control period, that ``keys`` is a batch of PRNG keys, and the reference.
     Returns ``keys`` as an array. Every entry point that runs closed loops (``run_monte_carlo`` and the
     experiments) calls it.
     """
-    from magic_jax.validation import validate_controller, validate_reference, validate_terrain, validate_vehicle
+    from magic_jax.validation import validate_controller, validate_reference
 
     validate_controller(ctrl_params)
     if hasattr(world, "validate_params"):
         world.validate_params(world_params)
-    if hasattr(world_params, "vehicle"):
-        validate_vehicle(world_params.vehicle)
-    if hasattr(world_params, "terrain"):
-        validate_terrain(world_params.terrain)
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     if not np.isclose(float(ctrl_params.dt), float(world.dt), rtol=1e-6, atol=0.0):

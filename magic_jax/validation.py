@@ -7,6 +7,11 @@ from __future__ import annotations
 import numpy as np
 
 
+def array(name, x, allow_inf=False):
+    """x as a float64 array, or ``ValueError`` naming ``name`` if it is not numeric or holds NaN (or inf)."""
+    return _array(name, x, allow_inf)
+
+
 def _array(name, x, allow_inf=False):
     try:
         a = np.asarray(x, dtype=np.float64)
@@ -63,31 +68,28 @@ def check_shape(name, x, shape):
 
 
 def validate_controller(params) -> None:
-    """Check a ControllerParams: gains > 0, Gamma0/Q/R SPD, dt > 0, consistent shapes, no NaN."""
+    """Check a ControllerParams: the law's own gains (``law.validate()``), dt > 0, input limits, filter, theta0
+    and basis shapes against the law's nominal model, Gamma0/Q/R SPD, no NaN."""
     from magic_jax.adaptation import DISCRETISATIONS, LAWS
 
-    A = _array("A", params.A)
-    B = _array("B", params.B)
-    if A.ndim != 2 or A.shape[0] != A.shape[1]:
-        raise ValueError(f"A must be square (n, n), got shape {A.shape}")
-    n = A.shape[0]
-    if B.ndim != 2 or B.shape[0] != n:
-        raise ValueError(f"B must have shape (n={n}, m), got {B.shape}")
-    m = B.shape[1]
+    law = params.law
+    if not all(hasattr(law, a) for a in ("nominal", "control", "nominal_shapes")):
+        raise ValueError(f"law must be a VehicleLaw (magic_jax.interfaces), got {type(law).__name__}")
+    law.validate()
+    (n, n2), (n3, m) = law.nominal_shapes()
+    if n != n2 or n3 != n:
+        raise ValueError(f"the law's nominal model must have A (n, n) and B (n, m), got A {(n, n2)} and B {(n3, m)}")
     check_positive("dt", check_scalar("dt", params.dt))
-    check_shape("tracking.k_d", params.tracking.k_d, (n,))
-    check_positive("tracking.k_d", params.tracking.k_d)
-    check_positive("tracking.sigma_floor", check_scalar("tracking.sigma_floor", params.tracking.sigma_floor))
-    alpha = check_scalar("tracking.lpf_alpha", params.tracking.lpf_alpha)
+    alpha = check_scalar("lpf_alpha", params.lpf_alpha)
     if not (0 < alpha <= 1):
-        raise ValueError(f"tracking.lpf_alpha must be in (0, 1], got {alpha}")
-    lo = _array("tracking.u_min", params.tracking.u_min, allow_inf=True)
-    hi = _array("tracking.u_max", params.tracking.u_max, allow_inf=True)
-    for name, a in (("tracking.u_min", lo), ("tracking.u_max", hi)):
+        raise ValueError(f"lpf_alpha must be in (0, 1], got {alpha}")
+    lo = _array("u_min", params.u_min, allow_inf=True)
+    hi = _array("u_max", params.u_max, allow_inf=True)
+    for name, a in (("u_min", lo), ("u_max", hi)):
         if a.shape not in ((), (m,)):
             raise ValueError(f"{name} must be a scalar or have shape ({m},), got {a.shape}")
     if (np.broadcast_to(lo, (m,)) >= np.broadcast_to(hi, (m,))).any():
-        raise ValueError(f"tracking.u_min must be < tracking.u_max, got {lo} and {hi}")
+        raise ValueError(f"u_min must be < u_max, got {lo} and {hi}")
     theta0 = _array("theta0", params.theta0)
     if theta0.ndim != 1:
         raise ValueError(f"theta0 must be a vector, got shape {theta0.shape}")
@@ -95,7 +97,8 @@ def validate_controller(params) -> None:
     check_shape("theta_prior", params.theta_prior, (k,))
     shape = tuple(getattr(params.basis, "shape", ()) or ())
     if shape and shape != (n, m, k):
-        raise ValueError(f"basis shape {shape} does not match (n, m, n_theta) = {(n, m, k)} from A, B, theta0")
+        raise ValueError(f"basis shape {shape} does not match (n, m, n_theta) = {(n, m, k)} from the law's nominal "
+                         f"model and theta0")
     g = params.adaptation
     gamma0 = check_spd("adaptation.gamma0", g.gamma0, k)
     check_spd("adaptation.Q", g.Q, k)

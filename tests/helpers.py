@@ -26,3 +26,22 @@ def velocity_reference_fn(n_steps, dt, **kw):
     def make(key):
         return random_velocity_reference(key, n_steps, dt, **kw)
     return make
+
+
+def obs_of(v, features=None):
+    """An Obs for the tracked law: x = v, no pose or terrain."""
+    from magic_jax.interfaces import Obs
+
+    v = jnp.asarray(v, jnp.float32)
+    return Obs(pose=jnp.zeros(3), v=v, x=v, features=jnp.zeros(1) if features is None else jnp.asarray(features),
+               terrain=jnp.asarray(-1))
+
+
+def ref_of(v_ref, v_ref_dot=None):
+    """A RefSample carrying only a velocity reference (the rest zero)."""
+    from magic_jax.reference import RefSample
+
+    v_ref = jnp.asarray(v_ref, jnp.float32)
+    z2 = jnp.zeros(2)
+    return RefSample(v=v_ref, v_dot=z2 if v_ref_dot is None else jnp.asarray(v_ref_dot, jnp.float32), p_d=z2,
+                     v_d=z2, a_d=z2, psi_d=jnp.zeros(()), omega_d=jnp.zeros(()))

@@ -7,7 +7,7 @@ import pytest
 from magic_jax.adaptation import (AdaptationConfig, AdaptationGains, adaptation_step, init_adaptation)
 from magic_jax.control import control, init_controller, regularised_solve
 from magic_jax.rollout import rollout
-from tests.helpers import velocity_reference_fn, world_and_controller
+from tests.helpers import obs_of, ref_of, velocity_reference_fn, world_and_controller
 
 
 def _run(T, dt, eta=0.6, key=7, tau_smooth=0.5, **kw):
@@ -31,7 +31,7 @@ def test_lyapunov_function_non_increasing(law, sign, gains):
     """V = s's + theta_tilde' Gamma^-1 theta_tilde (Theorem 1) along a noise-free run with lambda = 0."""
     eta, dt, T = 0.6, 0.002, 10000
     cp, traj = _run(T, dt, eta=eta, law=law, gamma_sign=sign, lam=0.0, **gains)
-    theta_true = (eta - 1.0) * np.asarray(cp.B).reshape(-1)  # constant Phi: theta = vec(B - B_n)
+    theta_true = (eta - 1.0) * np.asarray(cp.law.B).reshape(-1)  # constant Phi: theta = vec(B - B_n)
     s, theta, Gamma = (np.asarray(x, np.float64) for x in (traj.s, traj.theta, traj.Gamma))
     err = theta - theta_true
     V = np.sum(s**2, -1) + np.einsum("ti,ti->t", err, np.linalg.solve(Gamma, err[..., None])[..., 0])
@@ -66,7 +66,7 @@ def test_euler_fails_and_exact_converges_at_20hz_with_paper_gains(law):
     eta, dt, T = 0.6, 0.05, 2400
     cp, exact = _run(T, dt, eta=eta, law=law, discretisation="exact", tau_smooth=0.05)
     _, euler = _run(T, dt, eta=eta, law=law, discretisation="euler", tau_smooth=0.05)
-    target = (eta - 1.0) * np.asarray(cp.B)
+    target = (eta - 1.0) * np.asarray(cp.law.B)
     th_euler = np.asarray(euler.theta)
     blew_up = (~np.isfinite(th_euler)).any() or np.abs(th_euler).max() > 100 * np.abs(target).max()
     assert blew_up, np.abs(th_euler).max()
@@ -146,11 +146,11 @@ def test_near_singular_control_matrix_gives_finite_u_and_flag(nudge):
     dt, T = 0.05, 100
     world, wp, cp = world_and_controller(eta=1.0, dt=dt, adapt=False, u_min=-5.0, u_max=5.0)
     # theta0 = -vec(B_n) makes B_n + Phi theta_hat exactly zero (or 1e-7 away from it).
-    theta0 = -np.asarray(cp.B).reshape(-1)
+    theta0 = -np.asarray(cp.law.B).reshape(-1)
     theta0[0] += nudge
     cp = cp.replace(theta0=jnp.asarray(theta0, jnp.float32))
     state = init_controller(cp)
-    u, _, info = control(cp, state, jnp.array([0.3, -0.2]), jnp.zeros(1), jnp.array([1.0, 0.5]), jnp.zeros(2))
+    u, _, info = control(cp, state, obs_of([0.3, -0.2]), ref_of([1.0, 0.5]))
     assert np.isfinite(np.asarray(u)).all() and bool(info.singular)
     ref = velocity_reference_fn(T, dt)(jax.random.key(0))
     traj = jax.jit(lambda: rollout(world, wp, cp, ref, jax.random.key(1), T))()

@@ -18,7 +18,7 @@ def test_s_decays_like_exp_A_minus_K_on_exact_model():
                                 start_from_rest=False)(jax.random.key(3))
     traj = jax.jit(lambda: rollout(world, wp, cp, ref, jax.random.key(1), T))()
     s = np.asarray(traj.s)
-    decay = np.diag(np.asarray(cp.A)) - np.asarray(cp.tracking.k_d)
+    decay = np.diag(np.asarray(cp.law.A)) - np.asarray(cp.law.k_d)
     t = np.arange(T) * dt
     predicted = s[0] * np.exp(decay[None] * t[:, None])
     assert np.abs(s[0]).min() > 0.2  # the reference starts away from rest, so there is something to decay
@@ -33,10 +33,10 @@ def test_control_matrix_converges_to_eta_Bn(law):
     world, wp, cp = world_and_controller(eta=eta, dt=dt, law=law, gamma_sign=-1, lam=0.0)
     ref = velocity_reference_fn(T, dt, v_range=(-1.0, 1.0), omega_range=(-1.0, 1.0))(jax.random.key(7))
     traj = jax.jit(lambda: rollout(world, wp, cp, ref, jax.random.key(2), T))()
-    B_hat = np.asarray(cp.B + control_matrix_correction(traj.phi[-1], traj.theta[-1]))
-    np.testing.assert_allclose(B_hat, eta * np.asarray(cp.B), atol=0.02 * np.abs(np.asarray(cp.B)).max())
+    B_hat = np.asarray(cp.law.B + control_matrix_correction(traj.phi[-1], traj.theta[-1]))
+    np.testing.assert_allclose(B_hat, eta * np.asarray(cp.law.B), atol=0.02 * np.abs(np.asarray(cp.law.B)).max())
     # and it got there: the error of the last 10 s is much smaller than that of the first 10 s
-    err = np.abs(np.asarray(traj.phi_theta) - (eta - 1) * np.asarray(cp.B)).max(axis=(1, 2))
+    err = np.abs(np.asarray(traj.phi_theta) - (eta - 1) * np.asarray(cp.law.B)).max(axis=(1, 2))
     assert err[-200:].max() < 0.1 * err[:200].max()
 
 
@@ -86,14 +86,15 @@ def test_gain_sweep_equals_individual_runs():
 def test_residual_filter_starts_at_the_first_measured_interval():
     """Exact model (true residual 0), filtered residual, vehicle already moving at t = 0: theta stays ~0."""
     from magic_jax.control import control, init_controller
+    from tests.helpers import obs_of, ref_of
 
     _, _, cp = world_and_controller(eta=1.0, lpf_alpha=0.2)
     state = init_controller(cp)
     v = jnp.array([1.0, 0.3])
     v_ref = jnp.array([1.0, 0.3])
-    A, B, dt = np.asarray(cp.A), np.asarray(cp.B), float(cp.dt)
+    A, B, dt = np.asarray(cp.law.A), np.asarray(cp.law.B), float(cp.dt)
     for _ in range(5):
-        u, state, info = control(cp, state, v, jnp.zeros(1), v_ref, jnp.zeros(2))
+        u, state, info = control(cp, state, obs_of(v), ref_of(v_ref))
         # the exact next velocity of v_dot = A v + B u with u held for dt (A diagonal)
         e = np.exp(np.diag(A) * dt)
         v = jnp.asarray(e * np.asarray(v) + (e - 1) / np.diag(A) * (B @ np.asarray(u)), jnp.float32)

@@ -40,7 +40,7 @@ class LinearWorld:
         return _State(v=e * state.v + (e - 1.0) / a * (self.b_true @ u))
 
     def observe(self, params, state):
-        return Obs(pose=jnp.zeros(3), v=state.v, features=jnp.array([1.0, -1.0]), terrain=jnp.array(-1))
+        return Obs(pose=jnp.zeros(3), v=state.v, x=state.v, features=jnp.array([1.0, -1.0]), terrain=jnp.array(-1))
 
 
 def test_collector_on_analytic_world_gives_hardware_residual():

@@ -28,8 +28,8 @@ def _adapt(cp, **kw):
 
 
 BAD = {
-    "tracking.k_d": lambda: _cp(k_d=[0.05, 0.0]),
-    "tracking.k_d ": lambda: _cp(k_d=[-0.05, 0.1]),
+    "law.k_d": lambda: _cp(k_d=[0.05, 0.0]),
+    "law.k_d ": lambda: _cp(k_d=[-0.05, 0.1]),
     "adaptation.gamma0": lambda: _cp(gamma0=-0.01),
     "adaptation.Q": lambda: _adapt(_cp(), Q=jnp.array([[1.0, 0.5, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])),
     "adaptation.R": lambda: _cp(R=[0.1, 0.0]),
@@ -40,12 +40,12 @@ BAD = {
     "theta_prior": lambda: _cp().replace(theta_prior=jnp.zeros(3)),
     "basis shape": lambda: _cp().replace(theta0=jnp.zeros(3), theta_prior=jnp.zeros(3),
                                          adaptation=_cp().adaptation.replace(gamma0=jnp.eye(3), Q=jnp.eye(3))),
-    "A contains NaN": lambda: _cp().replace(A=jnp.full((2, 2), jnp.nan)),
-    "B contains inf": lambda: _cp().replace(B=jnp.array([[jnp.inf, 0.0], [0.0, 1.0]])),
+    "law.A contains NaN": lambda: _cp().replace(law=_cp().law.replace(A=jnp.full((2, 2), jnp.nan))),
+    "law.B contains inf": lambda: _cp().replace(law=_cp().law.replace(B=jnp.array([[jnp.inf, 0.0], [0.0, 1.0]]))),
     "theta0 contains inf": lambda: _cp().replace(theta0=jnp.full(4, jnp.inf)),
-    "tracking.lpf_alpha must be a scalar": lambda: _cp(lpf_alpha=[0.5, 0.5]),
-    "tracking.u_min must be a scalar or have shape": lambda: _cp(u_min=[-1.0, -1.0, -1.0]),
-    "tracking.u_min": lambda: _cp(u_min=1.0, u_max=-1.0),
+    "lpf_alpha must be a scalar": lambda: _cp(lpf_alpha=[0.5, 0.5]),
+    "u_min must be a scalar or have shape": lambda: _cp(u_min=[-1.0, -1.0, -1.0]),
+    "u_min": lambda: _cp(u_min=1.0, u_max=-1.0),
 }
 
 

@@ -49,7 +49,7 @@ def inputs(world, n=2, **deg):
 
 @pytest.mark.parametrize("case, match", [
     ("dt", "controller dt"),
-    ("k_d", "tracking.k_d"),
+    ("k_d", "law.k_d"),
     ("R", "adaptation.R"),
     ("single_key", "batch of PRNG keys"),
     ("float_keys", "batch of PRNG keys"),
@@ -105,7 +105,7 @@ def test_default_configs_have_no_controller_side_clip_but_report_the_box():
     lo, hi = mjx_slopes.input_limits(cfg["box_u_limits"])
     assert np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))
     cps = mjx_slopes.make_controllers(dict(cfg, u_limits=cfg["box_u_limits"]), A, B, 0.05)
-    np.testing.assert_array_equal(cps["constant_phi"].tracking.u_max, hi)
+    np.testing.assert_array_equal(cps["constant_phi"].u_max, hi)
 
 
 def fake_trajectory(u, phi, phi_theta, S=3, T=5):
