@@ -24,19 +24,17 @@ test-fast: $(STAMP)
 	$(VPY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
 
 eval: $(STAMP)
-	$(VPY) -m experiments.eval --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
+	$(VPY) -m experiments eval --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
 
 # MJX experiments (issue 6): 471 s from a fresh clone on this 2-core CPU (log + training included), on top of make eval's 16 min, so kept apart.
 eval-mjx: $(STAMP)
-	$(VPY) -m experiments.sysid_mjx
-	$(VPY) -m experiments.mjx_slopes --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
-	$(VPY) -m experiments.mjx_degradation --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
+	$(VPY) -m experiments eval_mjx --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
 
 train: $(STAMP)
-	$(VPY) -m experiments.train
+	$(VPY) -m experiments train
 
 bench: $(STAMP)
-	$(VPY) -m experiments.bench
+	$(VPY) -m experiments bench
 
 clean:
 	rm -rf results checkpoints data

@@ -2,10 +2,11 @@
 
 A scene is the compiled MjModel (the vehicle of `assets/gvrbot.xml` plus ground planes and one explicit
 wheel-ground contact pair per wheel and plane), the ground surface as planes, a terrain map (rows along
-inertial y, columns along inertial x, cell (0, 0) at ``origin``: the convention of
-`magic_jax.vision.feature_map`), one image per terrain, and a feature map made from those images by any
-encoder (default: the vision module's weight-free texture encoder), each terrain's feature image tiled over
-its cells as in `sec:simulation`.
+inertial y, columns along inertial x, cell (0, 0) at ``origin``: the convention of `envs.terrain`), one
+image per terrain (drawn by `magic_jax.vision.terrain_images`, the generator of every world, or loaded from
+a .png/.jpg/.jpeg file named in ``images``), and a feature map made from those images by any encoder
+(default: `magic_jax.vision.encoders.default_encoder`, the analytic world's choice too), each terrain's
+feature image tiled over its cells as in `sec:simulation`.
 
 Terrains differ physically in three numbers, all about the wheel-ground contact or what loads it: the
 Coulomb friction coefficient (the traction limit), the softness of the friction constraint (how far the
@@ -22,7 +23,8 @@ import mujoco
 import numpy as np
 
 from envs import mjx_constants as C
-from magic_jax.vision.encoders import DEFAULT_ENCODER, make_encoder
+from magic_jax.vision import terrain_images
+from magic_jax.vision.encoders import default_encoder
 from magic_jax.vision.feature_map import build_feature_map
 
 
@@ -34,7 +36,7 @@ class Terrain:
     friction: float      # Coulomb coefficient of the wheel-ground contact (the traction limit)
     resistance: float    # [N s/m] horizontal motion resistance of the vehicle on this terrain
     shear: float         # [s] time constant of the contact's friction constraint (soil shear softness)
-    rgb: tuple[float, float, float]  # base colour of the procedural image (and of the plane)
+    rgb: tuple[float, float, float]  # colour of the terrain's plane in the MuJoCo scene
 
 
 # Friction: textbook rubber-track values (dry concrete ~0.9, flagstone ~0.85, grass ~0.55, loose gravel ~0.45,
@@ -53,7 +55,6 @@ TERRAINS: dict[str, Terrain] = {t.name: t for t in (
     Terrain("gravel", 0.45, 60.0, 0.30, (0.50, 0.47, 0.44)),     # slipping slope: creeps and slumps
 )}
 
-_VISION_NAMES = ("sand", "grass", "ice")   # drawn by magic_jax.vision.terrain_images
 IMAGE_SHAPE = (128, 128)                   # per-terrain image size [px] used for the scene feature maps
 
 
@@ -93,50 +94,12 @@ class Scene:
 
 # ----------------------------------------------------------------------------------------------- images
 
-def _value_noise(rng: np.random.Generator, shape, cell: float) -> np.ndarray:
-    h, w = shape
-    lat = rng.random((int(h / cell) + 2, int(w / cell) + 2))
-    ys, xs = np.arange(h) / cell, np.arange(w) / cell
-    y0, x0 = np.floor(ys).astype(int), np.floor(xs).astype(int)
-    ty, tx = ys - y0, xs - x0
-    ty, tx = ty * ty * (3 - 2 * ty), tx * tx * (3 - 2 * tx)
-    a = lat[y0][:, x0] * (1 - tx) + lat[y0][:, x0 + 1] * tx
-    b = lat[y0 + 1][:, x0] * (1 - tx) + lat[y0 + 1][:, x0 + 1] * tx
-    return a * (1 - ty)[:, None] + b * ty[:, None]
-
-
-def _own_image(name: str, seed: int, shape) -> np.ndarray:
-    """Procedural concrete / flagstone / gravel (the vision module draws sand, grass, ice)."""
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), sum(map(ord, name))]))
-    h, w = shape
-    base = np.array(TERRAINS[name].rgb)
-    if name == "concrete":       # smooth grey with faint mottling
-        lum = 0.9 + 0.1 * _value_noise(rng, shape, 24) + 0.03 * rng.random(shape)
-    elif name == "flagstone":    # large slabs separated by dark joints (Voronoi cells)
-        seeds = rng.random((12, 2)) * np.array([h, w])
-        yy, xx = np.mgrid[0:h, 0:w]
-        d = np.sqrt((yy[..., None] - seeds[:, 0]) ** 2 + (xx[..., None] - seeds[:, 1]) ** 2)
-        d.sort(axis=-1)
-        slab_tone = 0.85 + 0.3 * rng.random(12)[np.argmin(
-            (yy[..., None] - seeds[:, 0]) ** 2 + (xx[..., None] - seeds[:, 1]) ** 2, axis=-1)]
-        joint = np.clip((d[..., 1] - d[..., 0]) / 3.0, 0.0, 1.0)
-        lum = slab_tone * (0.45 + 0.55 * joint) + 0.05 * _value_noise(rng, shape, 6)
-    elif name == "gravel":       # dense small pebbles: high-frequency blobs
-        lum = 0.55 + 0.5 * _value_noise(rng, shape, 2.5) + 0.15 * rng.random(shape)
-    else:
-        raise ValueError(f"no procedural image for terrain {name!r}")
-    img = np.clip(base[None, None, :] * lum[..., None], 0.0, 1.0)
-    return img.astype(np.float32)
-
-
 def terrain_image(name: str, seed: int = 0, shape: tuple[int, int] = IMAGE_SHAPE) -> np.ndarray:
-    """Float32 RGB image in [0, 1] of one terrain; deterministic in (name, seed, shape)."""
-    if name not in TERRAINS:
-        raise ValueError(f"unknown terrain {name!r}; expected one of {tuple(TERRAINS)}")
-    if name in _VISION_NAMES:
-        from magic_jax.vision.terrain_images import terrain_image as vision_image
-        return np.asarray(vision_image(name, seed, shape), np.float32)
-    return _own_image(name, seed, shape)
+    """Float32 RGB in [0, 1] of a generator name or an image file, at the scenes' image size.
+
+    Every terrain of TERRAINS has a generator in `magic_jax.vision.terrain_images`, the one of every world.
+    """
+    return terrain_images.terrain_image(name, seed, shape)
 
 
 # ------------------------------------------------------------------------------------------ scene build
@@ -153,15 +116,18 @@ def _check_map(terrain_map, n_terrains: int) -> np.ndarray:
 
 
 def _finish(name, model, terrain_names, terrain_map, cell_size, origin, planes, start_pose,
-            encoder: Callable | None, image_seed: int) -> Scene:
+            encoder: Callable | None, image_seed: int, images: Sequence[str] | None) -> Scene:
     for n in terrain_names:
         if n not in TERRAINS:
             raise ValueError(f"unknown terrain {n!r}; expected one of {tuple(TERRAINS)}")
     if not cell_size > 0:
         raise ValueError(f"cell_size must be > 0, got {cell_size}")
+    sources = tuple(terrain_names) if images is None else tuple(images)
+    if isinstance(images, str) or len(sources) != len(terrain_names):
+        raise ValueError(f"images must name one image per terrain {tuple(terrain_names)}, got {images!r}")
     tm = _check_map(terrain_map, len(terrain_names))
-    images = {n: terrain_image(n, image_seed) for n in terrain_names}
-    encoder = make_encoder(DEFAULT_ENCODER) if encoder is None else encoder
+    images = {n: terrain_image(src, image_seed) for n, src in zip(terrain_names, sources)}
+    encoder = default_encoder() if encoder is None else encoder
     fimgs = np.stack([np.asarray(encoder(images[n]), np.float32) for n in terrain_names])
     feats = np.asarray(build_feature_map(fimgs, tm, tm.shape), np.float32)
     return Scene(name=name, model=model, terrain_names=tuple(terrain_names), terrain_map=tm,
@@ -173,15 +139,19 @@ def _finish(name, model, terrain_names, terrain_map, cell_size, origin, planes, 
 def patch_map(shape: tuple[int, int], n_terrains: int, seed: int = 0, blob_cells: float = 12.0) -> np.ndarray:
     """Random blobby patches of n_terrains terrain ids (argmax of smooth noise fields)."""
     rng = np.random.default_rng(seed)
-    fields = np.stack([_value_noise(rng, shape, blob_cells) for _ in range(n_terrains)])
+    fields = np.stack([terrain_images.value_noise(rng, shape, blob_cells) for _ in range(n_terrains)])
     return np.argmax(fields, axis=0).astype(np.int32)
 
 
 def flat_scene(terrain_map: np.ndarray | None = None,
                terrain_names: Sequence[str] = ("concrete", "grass", "sand", "ice"),
                cell_size: float = 0.25, origin: Sequence[float] | None = None,
-               encoder: Callable | None = None, image_seed: int = 0) -> Scene:
-    """Flat ground (the asset's floor plane). Default map: 20 m x 20 m of the first terrain, centred at 0."""
+               encoder: Callable | None = None, image_seed: int = 0, images: Sequence[str] | None = None) -> Scene:
+    """Flat ground (the asset's floor plane). Default map: 20 m x 20 m of the first terrain, centred at 0.
+
+    ``images`` says which image each terrain shows, one per ``terrain_names`` entry: a name of
+    `magic_jax.vision.terrain_images.GENERATOR_NAMES` or a .png/.jpg/.jpeg file (default: each terrain's own).
+    """
     model = mujoco.MjModel.from_xml_path(str(C.ASSET_PATH))
     if terrain_map is None:
         terrain_map = np.zeros((80, 80), np.int32)
@@ -190,7 +160,7 @@ def flat_scene(terrain_map: np.ndarray | None = None,
         origin = (-tm.shape[1] * cell_size / 2, -tm.shape[0] * cell_size / 2) if tm.ndim == 2 else (0.0, 0.0)
     planes = np.array([[0.0, 0.0, 1.0, 0.0]])
     return _finish("flat", model, tuple(terrain_names), terrain_map, cell_size, origin, planes,
-                   (0.0, 0.0, 0.0), encoder, image_seed)
+                   (0.0, 0.0, 0.0), encoder, image_seed, images)
 
 
 def _quat_z_to(n: np.ndarray) -> np.ndarray:
@@ -206,7 +176,7 @@ def _quat_z_to(n: np.ndarray) -> np.ndarray:
 def slopes_scene(cross_slope_deg: float = 12.0, grades_deg: Sequence[float] = (0.0, 5.0),
                  lengths: Sequence[float] = (6.0, 6.0), terrain_names: Sequence[str] = ("flagstone", "gravel"),
                  cell_size: float = 0.25, margin: float = 3.0, encoder: Callable | None = None,
-                 image_seed: int = 0) -> Scene:
+                 image_seed: int = 0, images: Sequence[str] | None = None) -> Scene:
     """Slopes in a row along +x, starting at x = 0: slope k has its own surface (terrain k) and grade.
 
     Every slope is tilted across the path by ``cross_slope_deg`` (ground rises toward +y, so gravity pulls
@@ -214,7 +184,7 @@ def slopes_scene(cross_slope_deg: float = 12.0, grades_deg: Sequence[float] = (0
     rises along x by ``grades_deg[k]``. Grades must not decrease: the ground is then the upper envelope
     of the slope planes (a convex crease), which is what plane-wheel contacts compute without overlap.
     Equal consecutive grades share one plane. Default start pose: x = -1 m (on the first slope's plane,
-    which extends before x = 0), heading +x.
+    which extends before x = 0), heading +x. ``images``: as in `flat_scene`, one per slope.
     """
     grades, lengths = np.asarray(grades_deg, float), np.asarray(lengths, float)
     if not (len(grades) == len(lengths) == len(terrain_names) >= 1):
@@ -261,7 +231,7 @@ def slopes_scene(cross_slope_deg: float = 12.0, grades_deg: Sequence[float] = (0
     col_terrain = np.clip(np.searchsorted(starts, xc, side="right") - 1, 0, len(lengths) - 1)
     terrain_map = np.broadcast_to(col_terrain, (hm, wm)).astype(np.int32)
     return _finish("slopes", model, tuple(terrain_names), terrain_map, cell_size, origin, np.array(planes),
-                   (-1.0, 0.0, 0.0), encoder, image_seed)
+                   (-1.0, 0.0, 0.0), encoder, image_seed, images)
 
 
 def surface_height(planes: np.ndarray, xy) -> np.ndarray:

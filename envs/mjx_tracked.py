@@ -32,7 +32,7 @@ from mujoco import mjx
 from envs import mjx_constants as C
 from envs.base import Obs
 from envs.mjx_scenes import Scene, flat_scene
-from magic_jax.vision.feature_map import cell_index, features_under_robot
+from envs.terrain import cell_index, features_under_robot
 
 
 @struct.dataclass

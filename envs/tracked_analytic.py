@@ -1,11 +1,10 @@
 """The analytic tracked vehicle of `eq:dynamicsAB` driving over a terrain map.
 
 Each terrain scales the control matrix, B = eta(terrain) B_n, with A unchanged (`sec:simulation`).
-The map is a grid of cells (rows along inertial y, columns along inertial x, cell (0, 0) at ``origin``;
-the convention of `magic_jax.vision.feature_map`);
-each cell has a terrain id, and features per cell (any encoder). The features the robot sees are the
-mean of the cells under its left and right tracks (`sec:offline_training_hardware`); eta is read at the
-centre. Positions outside the map read the nearest edge cell, or, with ``wrap_map``, the map repeats
+The map is an `envs.terrain.TerrainMap`: a grid of cells (rows along inertial y, columns along inertial x,
+cell (0, 0) at ``origin``), each with a terrain id and features (any encoder). The features the robot sees
+are the mean of the cells under its left and right tracks (`sec:offline_training_hardware`); eta is read at
+the centre. Positions outside the map read the nearest edge cell, or, with ``wrap_map``, the map repeats
 periodically (used for long data-collection drives that would otherwise leave the map).
 
 Integration over one control period with u held: RK4 (``substeps`` steps) or forward Euler, for comparison.
@@ -17,46 +16,10 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs.base import Obs
+from envs.terrain import TerrainMap, features_under_tracks, terrain_under, uniform_terrain
 from magic_jax.vehicle import VehicleParams, nominal_matrices, tracked_vehicle_dynamics
-from magic_jax.vision.feature_map import cell_index, features_under_robot
 
 INTEGRATORS = ("rk4", "euler")
-
-
-@struct.dataclass
-class TerrainMap:
-    terrain_ids: jnp.ndarray   # (Hm, Wm) int32
-    features: jnp.ndarray      # (Hm, Wm, p) features per cell
-    eta: jnp.ndarray           # (n_terrains,) B scaling per terrain id
-    cell_size: jnp.ndarray = 1.0             # [m]
-    origin: jnp.ndarray = struct.field(default_factory=lambda: jnp.zeros(2))  # [m] corner of cell (0, 0)
-
-
-def uniform_terrain(eta: float = 1.0, feature_dim: int = 1, size_m: float = 1000.0) -> TerrainMap:
-    """One terrain everywhere (a single cell covering a large square centred at 0)."""
-    return TerrainMap(terrain_ids=jnp.zeros((1, 1), jnp.int32), features=jnp.ones((1, 1, feature_dim)),
-                      eta=jnp.array([eta], jnp.float32), cell_size=jnp.asarray(size_m, jnp.float32),
-                      origin=jnp.full(2, -size_m / 2))
-
-
-def map_position(terrain: TerrainMap, xy: jnp.ndarray, wrap: bool) -> jnp.ndarray:
-    """xy itself, or (``wrap``) xy folded onto the map so the terrain repeats periodically."""
-    if not wrap:
-        return xy
-    size = jnp.array(terrain.terrain_ids.shape[::-1], jnp.float32) * terrain.cell_size
-    return terrain.origin + jnp.mod(xy - terrain.origin, size)
-
-
-def terrain_under(terrain: TerrainMap, xy: jnp.ndarray, wrap: bool = False) -> jnp.ndarray:
-    """Terrain id of the cell containing xy (off-map positions read the border cell unless ``wrap``)."""
-    rc = cell_index(terrain.terrain_ids.shape, map_position(terrain, xy, wrap), terrain.cell_size, terrain.origin)
-    return terrain.terrain_ids[rc]
-
-
-def features_under_tracks(terrain: TerrainMap, pose, half_track_width, wrap: bool = False):
-    """Mean of the features of the cells under the left and right tracks (`sec:offline_training_hardware`)."""
-    pose = jnp.concatenate([map_position(terrain, pose[:2], wrap), pose[2:]])
-    return features_under_robot(terrain.features, pose, terrain.cell_size, terrain.origin, half_track_width)
 
 
 @struct.dataclass
@@ -156,23 +119,3 @@ class TrackedAnalyticWorld:
                    features=features_under_tracks(t, state.q, params.half_track_width, self.wrap_map),
                    terrain=terrain_under(t, state.q[:2], self.wrap_map))
 
-
-def block_layout(shape=(120, 240), blocks=(4, 6), n_terrains: int = 3, key=None) -> jnp.ndarray:
-    """Terrain ids on a grid of rectangular blocks: (r + c) mod n_terrains, or random per block given a key.
-
-    The default 4 x 6 blocks of 30 x 40 cells match the 4 x 6 tiling of feature images in `sec:simulation`.
-    """
-    rows, cols = shape
-    br, bc = blocks
-    if rows % br or cols % bc:
-        raise ValueError(f"map shape {shape} must be divisible by blocks {blocks}")
-    if key is None:
-        ids = (jnp.arange(br)[:, None] + jnp.arange(bc)[None, :]) % n_terrains
-    else:
-        ids = jax.random.randint(key, (br, bc), 0, n_terrains)
-    return jnp.repeat(jnp.repeat(ids, rows // br, axis=0), cols // bc, axis=1).astype(jnp.int32)
-
-
-def one_hot_features(terrain_ids: jnp.ndarray, n_terrains: int) -> jnp.ndarray:
-    """Per-cell one-hot terrain features (Hm, Wm, n_terrains): the simplest 'encoder', for tests and baselines."""
-    return jax.nn.one_hot(terrain_ids, n_terrains, dtype=jnp.float32)

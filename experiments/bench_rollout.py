@@ -18,7 +18,8 @@ import numpy as np
 
 from magic_jax.reference import random_velocity_reference
 from magic_jax.rollout import monte_carlo
-from envs.tracked_analytic import TrackedAnalyticWorld, uniform_terrain
+from envs.terrain import uniform_terrain
+from envs.tracked_analytic import TrackedAnalyticWorld
 from magic_jax.basis import constant_phi
 from magic_jax.control import make_controller
 from magic_jax.vehicle import nominal_matrices

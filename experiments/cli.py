@@ -1,13 +1,29 @@
-"""Command-line pieces every experiment shares: ``--seeds N`` / ``--seed-list a,b,c``."""
+"""One command line for every experiment and benchmark: ``python -m experiments NAME [options]``.
+
+    python -m experiments list                                   # what NAME can be
+    python -m experiments sim_study --seeds 40 --set gains.R=1.0 --set duration_s=30
+    python -m experiments mjx_slopes --seed-list 3,5 --out results/try
+    python -m experiments train --set train.steps=500 --set data=data/my_log.npz
+    python -m experiments eval            # sim_study + tracked_baseline (``make eval``)
+    python -m experiments eval_mjx        # sysid_mjx + mjx_slopes + mjx_degradation (``make eval-mjx``)
+    python -m experiments bench [--only bench_rollout,bench_mjx]   # ``make bench``
+    python -m experiments bench_rollout -- --batches 1,40          # a tool's own options after ``--``
+
+``--set a.b=value`` replaces one entry of the experiment's ``default_config()`` (the value is JSON, else a
+string); the key must exist and the value must have the entry's type (numbers may be int or float, ``null``
+is accepted where the entry may be absent), so a typo fails before any work. ``--show-config`` prints the
+resulting config as JSON and stops.
+"""
 from __future__ import annotations
 
 import argparse
-
-
-def add_seed_args(parser: argparse.ArgumentParser, default: int = 40) -> None:
-    parser.add_argument("--seeds", type=int, default=default, help=f"number of seeds: 0..N-1 (default {default})")
-    parser.add_argument("--seed-list", type=str, default=None,
-                        help="comma-separated explicit seeds, e.g. 3,7,11 (overrides --seeds)")
+import copy
+import dataclasses
+import importlib
+import json
+import sys
+import time
+from typing import Callable
 
 
 def parse_seeds(seeds: int, seed_list: str | None = None) -> list[int]:
@@ -31,9 +47,192 @@ def parse_seeds(seeds: int, seed_list: str | None = None) -> list[int]:
     return list(range(seeds))
 
 
-def seeds_from_args(parser: argparse.ArgumentParser, args) -> list[int]:
-    """``parse_seeds`` for parsed args; a bad value ends the program with argparse's usage message."""
+def _same_kind(old, new) -> bool:
+    if old is None or new is None:
+        return True
+    if isinstance(old, bool) or isinstance(new, bool):
+        return isinstance(old, bool) and isinstance(new, bool)
+    if isinstance(old, (int, float)):
+        return isinstance(new, (int, float)) and (isinstance(old, float) or float(new).is_integer())
+    if isinstance(old, (list, tuple)):
+        return isinstance(new, (list, tuple))
+    return isinstance(new, type(old))
+
+
+def apply_overrides(config: dict, items) -> dict:
+    """A copy of ``config`` with each ``a.b=value`` of ``items`` applied (see the module docstring)."""
+    out = copy.deepcopy(config)
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set expects key=value (e.g. gains.R=1.0), got {item!r}")
+        key, raw = item.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        node, parts = out, key.split(".")
+        for i, part in enumerate(parts):
+            if not isinstance(node, dict) or part not in node:
+                where = ".".join(parts[:i]) or "the config"
+                choices = sorted(node) if isinstance(node, dict) else []
+                raise ValueError(f"--set {key}: {where} has no entry {part!r}; entries: {choices}")
+            if i < len(parts) - 1:
+                node = node[part]
+        old = node[parts[-1]]
+        if not _same_kind(old, value):
+            raise ValueError(f"--set {key}: expected a {type(old).__name__} like {json.dumps(old)}, got {raw!r}")
+        node[parts[-1]] = value
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    """A registered experiment: its module, and whether ``run`` takes seeds (``run(seeds, config, out_dir)``) or
+    only a config (``run(config)``, e.g. training)."""
+
+    module: str
+    doc: str
+    seeded: bool = True
+    out: str | None = None            # default results folder
+
+    def load(self):
+        return importlib.import_module(f"experiments.{self.module}")
+
+
+EXPERIMENTS = {
+    "sim_study": Experiment("sim_study", "the simulation study (sec:simulation)", out="results/sim_study"),
+    "tracked_baseline": Experiment("tracked_baseline", "PD vs constant Phi on the analytic tracked model",
+                                   out="results/tracked_baseline"),
+    "sysid_mjx": Experiment("sysid_mjx", "system identification of the MJX tracked vehicle", seeded=False,
+                            out="results/sysid"),
+    "mjx_slopes": Experiment("mjx_slopes", "the slopes experiment in MJX (sec:experiments_mars_slopes_JPL)",
+                             out="results/mjx_slopes"),
+    "mjx_degradation": Experiment("mjx_degradation", "track degradation in MJX (tab:tracking_error_fault)",
+                                  out="results/mjx_degradation"),
+    "train": Experiment("train", "meta-train Phi (Algorithm 1)", seeded=False),
+}
+GROUPS = {"eval": ("sim_study", "tracked_baseline"), "eval_mjx": ("sysid_mjx", "mjx_slopes", "mjx_degradation")}
+BENCHMARKS = ("bench_rollout", "bench_training", "bench_encoder", "bench_mjx")
+TOOLS = BENCHMARKS + ("vfm_analysis", "make_terrains", "convert_dino")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="NAME: " + ", ".join([*EXPERIMENTS, *GROUPS, "bench", *TOOLS, "list"]))
+    p.add_argument("name", metavar="NAME")
+    p.add_argument("--seeds", type=int, default=40, help="number of seeds: 0..N-1 (default 40)")
+    p.add_argument("--seed-list", type=str, default=None,
+                   help="comma-separated explicit seeds, e.g. 3,7,11 (overrides --seeds)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config entry, e.g. --set gains.R=1.0 (repeatable)")
+    p.add_argument("--out", default=None, help="results folder (experiments) or results root (groups)")
+    p.add_argument("--only", default=None, help="bench: comma-separated subset of " + ", ".join(BENCHMARKS))
+    p.add_argument("--show-config", action="store_true", help="print the config after --set and stop")
+    return p
+
+
+def group_overrides(name: str, items, strict: bool = True) -> list:
+    """The ``items`` that apply to experiment ``name``, checked against its config (and its ``validate_config``
+    when it has one); ``strict``: every item must apply."""
+    module = EXPERIMENTS[name].load()
+    config, kept = module.default_config(), []
+    for item in items:
+        try:
+            config = apply_overrides(config, [item])
+            kept.append(item)
+        except ValueError:
+            if strict:
+                raise
+    if hasattr(module, "validate_config"):
+        module.validate_config(config)
+    return kept
+
+
+def run_experiment(name: str, seeds, overrides=(), out_dir: str | None = None, show_config: bool = False,
+                   say: Callable = print):
+    """Run one registered experiment with its default config and ``overrides``; returns what its run returns."""
+    exp = EXPERIMENTS[name]
+    module = exp.load()
+    config = apply_overrides(module.default_config(), overrides)
+    if show_config:
+        say(json.dumps(config, indent=2, default=str))
+        return config
+    if exp.seeded:
+        return module.run(seeds, config, out_dir=out_dir or exp.out)
+    if out_dir is not None:
+        config = dict(config, **({"results": out_dir} if "results" in config else {"out": out_dir}))
+    return module.run(config)
+
+
+def run_benchmarks(only: str | None = None) -> list:
+    """``make bench``: every benchmark module (or ``only`` a comma-separated subset); returns the failed ones."""
+    failed = []
+    names = [m for m in (only or ",".join(BENCHMARKS)).split(",") if m]
+    for name in names:
+        if name not in BENCHMARKS:
+            raise ValueError(f"unknown benchmark {name!r}; expected one of {BENCHMARKS}")
+    for name in names:
+        try:
+            module = importlib.import_module(f"experiments.{name}")
+        except ModuleNotFoundError as e:
+            print(f"# {name}: not available ({e})", flush=True)
+            continue
+        print(f"# {name}", flush=True)
+        try:
+            module.main([])
+        except Exception as e:  # keep going: one broken benchmark should not hide the others
+            print(f"# {name} failed: {type(e).__name__}: {e}", flush=True)
+            failed.append(name)
+    return failed
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    passthrough = []
+    if "--" in argv:
+        i = argv.index("--")
+        argv, passthrough = argv[:i], argv[i + 1:]
+    p = _parser()
+    args = p.parse_args(argv)
+    name = args.name
+    if name == "list":
+        for n, e in EXPERIMENTS.items():
+            print(f"{n:18s} {e.doc}")
+        for n, members in GROUPS.items():
+            print(f"{n:18s} runs {', '.join(members)}")
+        print(f"{'bench':18s} runs {', '.join(BENCHMARKS)}")
+        print(f"{'tools':18s} {', '.join(TOOLS)} (their own options after --)")
+        return 0
+    if name in TOOLS:
+        return int(importlib.import_module(f"experiments.{name}").main(passthrough) or 0)
+    if passthrough:
+        p.error(f"{name} takes no options after --")
+    if name == "bench":
+        try:
+            failed = run_benchmarks(args.only)
+        except ValueError as e:
+            p.error(str(e))
+        if failed:
+            sys.exit(f"benchmarks failed: {failed}")
+        return 0
+    if name not in EXPERIMENTS and name not in GROUPS:
+        p.error(f"unknown NAME {name!r}; run `python -m experiments list`")
+    members = GROUPS.get(name, (name,))
     try:
-        return parse_seeds(args.seeds, args.seed_list)
+        seeds = parse_seeds(args.seeds, args.seed_list)
+        overrides = {m: group_overrides(m, args.set, strict=name not in GROUPS) for m in members}
+        unused = [item for item in args.set if not any(item in o for o in overrides.values())]
+        if unused:
+            raise ValueError(f"--set {unused[0]}: no experiment of {name} has this entry")
     except ValueError as e:
-        parser.error(str(e))
+        sys.exit(f"python -m experiments {name}: {e}")
+    t0 = time.time()
+    for member in members:
+        out = args.out if name not in GROUPS or args.out is None else f"{args.out}/{member}"
+        if name in GROUPS:
+            print(f"== {member} ({len(seeds)} seeds)" if EXPERIMENTS[member].seeded else f"== {member}", flush=True)
+        run_experiment(member, seeds, overrides[member], out, args.show_config)
+    if name in GROUPS:
+        print(f"== done in {time.time() - t0:.1f} s", flush=True)
+    return 0

@@ -15,23 +15,21 @@ runs are repeated with a controller-side box |u_v| <= 1 m/s, |u_omega| <= 3 rad/
 runs constant Phi loses control under the box (its estimate of the switching plant passes close to singular,
 where it asks for u outside the box) and tracks well without it; the report gives both, with the diagnostics.
 
-    python -m experiments.mjx_degradation [--seeds 40 | --seed-list 3,5] [--out results/mjx_degradation]
+    python -m experiments mjx_degradation [--seeds 40 | --seed-list 3,5] [--set a.b=value] [--out DIR]
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import os
+import sys
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from envs.mjx_scenes import flat_scene
 from envs.mjx_tracked import MjxTrackedWorld, no_degradation, paper_degradation
-from experiments import mjx_slopes
-from experiments.cli import add_seed_args, seeds_from_args
+from experiments import harness, mjx_common, mjx_slopes
 from magic_jax.reference import PositionReference, figure8_trajectory
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
 
@@ -59,14 +57,7 @@ def default_config() -> dict:
 
 def load_dnn(config: dict, print_fn=print):
     """The slopes-trained basis (training it on the slopes first if no checkpoint exists)."""
-    sc = config["slopes_config"]
-    from magic_jax.checkpoint import load_basis
-
-    if os.path.exists(os.path.join(sc["checkpoint"], "sidecar.json")):
-        return load_basis(sc["checkpoint"])
-    world, base = mjx_slopes.build_world(sc)
-    A, B, _ = mjx_slopes.nominal_model(sc)
-    return mjx_slopes.ensure_basis(sc, world, base, A, B, print_fn=print_fn)
+    return mjx_common.slopes_basis(config["slopes_config"], print_fn=print_fn)
 
 
 def _shade_fault(ax, duration, deg):
@@ -98,8 +89,7 @@ def figures(trajs: dict, dt: float, deg: dict, out_dir: str, n_runs: int):
     fig.suptitle(f"MJX track degradation: right track -{deg['factor'] * 100:.0f} %, {deg['period_s']} s step period, "
                  f"{n_runs} runs")
     fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "tracking_error.png"), dpi=120)
-    plt.close(fig)
+    harness.save_figure(fig, os.path.join(out_dir, "tracking_error.png"))
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
     ref = trajs["pd"].p_d[0]
     ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.0, label="desired")
@@ -112,8 +102,7 @@ def figures(trajs: dict, dt: float, deg: dict, out_dir: str, n_runs: int):
     ax.legend(fontsize=8, loc="upper right")
     ax.set_title("figure 8, run 0")
     fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "paths.png"), dpi=120)
-    plt.close(fig)
+    harness.save_figure(fig, os.path.join(out_dir, "paths.png"))
 
 
 def fault_plant_fit(world, traj, deg) -> dict:
@@ -177,10 +166,7 @@ def sigma_figure(by_setting: dict, B, dt: float, deg: dict, path: str):
     axes[0, 0].set_ylabel("min singular value of B_n + Phi theta_hat")
     axes[0, 0].legend(fontsize=8)
     fig.tight_layout()
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
+    harness.save_figure(fig, path)
 
 
 def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, verbose=True) -> dict:
@@ -189,12 +175,12 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
         raise ValueError("seeds must hold at least one seed")
     config = copy.deepcopy(default_config() if config is None else config)
     for limits in (config["u_limits"], config.get("box_u_limits")):
-        mjx_slopes.input_limits(limits)         # a bad limit fails here, not after loading or training Phi
+        mjx_common.input_limits(limits)         # a bad limit fails here, not after loading or training Phi
     say = print if verbose else (lambda *a, **k: None)
     t0 = time.time()
     world = MjxTrackedWorld(flat_scene(terrain_names=("concrete",)))
     base = world.default_params()
-    A, B, vp = mjx_slopes.nominal_model(config)
+    A, B, vp = mjx_common.nominal_model(config["sysid_dir"])
     basis, info = load_dnn(config, print_fn=lambda s: say(s, flush=True))
     f8 = config["figure8"]
     duration = f8["laps"] * f8["period_s"]
@@ -202,40 +188,39 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
     traj8 = figure8_trajectory(jnp.asarray(f8["center"], jnp.float32), f8["size"], f8["period_s"])
     _, v_d0, _ = traj8.desired(0.0)
     psi0 = float(jnp.arctan2(v_d0[1], v_d0[0]))
-    reference = PositionReference(trajectory=traj8, gains=mjx_slopes.position_gains(config))
+    reference = PositionReference(trajectory=traj8, gains=mjx_common.position_gains(config["gains"]))
     e = config["eval"]
     d = config["degradation"]
     fault = paper_degradation().replace(factor=jnp.float32(d["factor"]), period=jnp.float32(d["period_s"]),
                                         duty=jnp.float32(d["duty"]))
-    keys = jnp.stack([jax.random.key(int(s)) for s in seeds])
     runs = [("degraded", fault, config["u_limits"])]
     if config["with_nominal"]:
         runs.append(("nominal", no_degradation(), config["u_limits"]))
     if config.get("box_u_limits") is not None and config["box_u_limits"] != config["u_limits"]:
         runs.append(("degraded_box_limits", fault, config["box_u_limits"]))
-    scenarios, fault_trajs, box_trajs = {}, {}, {}
+    make_ref = mjx_common.fixed_reference(reference)
+    randomize = mjx_common.FrictionJitter(tuple(e["friction_jitter"]))
+    params = mjx_common.seed_params(base, [f8["center"][0], f8["center"][1], psi0], e["init_noise"])
+    scenarios, fault_trajs, box_trajs, plant = {}, {}, {}, {}
     for scen, deg, limits in runs:
-        controllers = mjx_slopes.make_controllers(dict(config, u_limits=limits), A, B, world.dt, basis, info)
-        params_b = mjx_slopes.seed_world_params(world, base.replace(degradation=deg), seeds,
-                                                [f8["center"][0], f8["center"][1], psi0], e["init_noise"],
-                                                e["friction_jitter"])
-        stats = {}
-        for name in CONTROLLERS:
-            tc = time.time()
-            traj = mjx_slopes.closed_loop(world, params_b, controllers[name], reference, keys, n_steps)
-            stats[name] = mjx_slopes._stats(traj, world.dt, B=B, world=world, degradation=deg,
+        controllers = mjx_common.controllers(config, A, B, world.dt, CONTROLLERS, basis, info, u_limits=limits)
+
+        def stats_fn(name, traj, scen=scen, deg=deg, controllers=controllers):
+            out = mjx_common.mjx_statistics(traj, world.dt, B=B, world=world, degradation=deg,
                                             box=config.get("box_u_limits"))
             if scen == "degraded" and name == "pd":
-                plant = fault_plant_fit(world, traj, deg)
+                plant.update(fault_plant_fit(world, traj, deg))
             if scen == "degraded" and name != "pd" and "on" in plant:
-                stats[name]["theta_to_faulted_plant"] = theta_needed(traj, plant["on"]["dB"],
-                                                                     controllers[name].theta0)
-            if scen == "degraded":
-                fault_trajs[name] = traj
-            elif scen == "degraded_box_limits":
-                box_trajs[name] = traj
-            say(f"  {scen:19s} {name:14s} {time.time() - tc:6.1f} s  position RMSE mean "
-                f"{stats[name]['position_rmse']['mean']:.4f} m", flush=True)
+                out["theta_to_faulted_plant"] = theta_needed(traj, plant["on"]["dB"], controllers[name].theta0)
+            return out
+
+        stats, trajs = harness.evaluate(world, params.replace(degradation=deg), controllers, make_ref, seeds, n_steps,
+                                        randomize=randomize, stats_fn=stats_fn, label=scen, say=say,
+                                        metric="position_rmse")
+        if scen == "degraded":
+            fault_trajs = trajs
+        elif scen == "degraded_box_limits":
+            box_trajs = trajs
         pd = stats["pd"]["position_rmse"]["mean"]
         scenarios[scen] = {"controllers": stats, "u_limits": limits, "fault": scen != "nominal",
                            "position_rmse_improvement_pct_vs_pd": {
@@ -266,7 +251,7 @@ def _limits_text(limits, short=False) -> str:
     if limits is None:
         return "no controller-side clip" if short else \
             "no controller-side limit (the vehicle's actuators limit the track speeds)"
-    lo, hi = (np.asarray(x) for x in mjx_slopes.input_limits(limits))
+    lo, hi = (np.asarray(x) for x in mjx_common.input_limits(limits))
     if short:
         return f"box |u_v| <= {hi[0]:g}, |u_omega| <= {hi[1]:g}" if np.allclose(lo, -hi) else f"box {limits}"
     return (f"controller-side box u_v in [{lo[0]:g}, {hi[0]:g}] m/s, u_omega in [{lo[1]:g}, {hi[1]:g}] rad/s")
@@ -386,11 +371,10 @@ def report_markdown(summary: dict) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_seed_args(p)
-    p.add_argument("--out", default="results/mjx_degradation")
-    args = p.parse_args(argv)
-    run(seeds_from_args(p, args), out_dir=args.out)
+    """``python -m experiments.mjx_degradation ...`` is ``python -m experiments mjx_degradation ...`` (`experiments.cli`)."""
+    from experiments.cli import main as cli_main
+
+    return cli_main(["mjx_degradation", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

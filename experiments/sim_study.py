@@ -13,28 +13,20 @@ Scenarios (documented in ``SCENARIOS``):
   adversarial:     sand replaced by a look-alike "deep sand" with a much lower eta, ice replaced by an ice
                    with a changed appearance and a slightly changed eta; grass unchanged.
 
-    python -m experiments.sim_study [--seeds 40] [--checkpoint checkpoints/basis] [--out results/sim_study]
+    python -m experiments sim_study [--seeds 40] [--set checkpoint=checkpoints/basis] [--out results/sim_study]
 """
 from __future__ import annotations
 
-import argparse
 import copy
-import os
-import time
+import sys
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from experiments import gains as paper_gains
+from experiments import harness
 from experiments import train as train_exp
-from experiments.cli import add_seed_args, seeds_from_args
-from magic_jax.basis import constant_phi
-from magic_jax.checkpoint import load_basis
-from magic_jax.control import make_controller
-from magic_jax.metrics import cumulative_error_curve, seed_statistics
-from magic_jax.reference import random_velocity_reference
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
-from magic_jax.rollout import run_monte_carlo, trajectory_metrics
 
 PAPER_REDUCTION_PCT = 90.1  # in-distribution cumulative-error reduction of DNN Phi vs constant Phi
 
@@ -56,8 +48,7 @@ def default_config() -> dict:
         "reference": {"v_range": [0.0, 1.0], "omega_range": [-0.5, 0.5], "segment_range_s": [2.0, 6.0],
                       "tau_smooth_s": 0.5},
         "start_box": [0.0, 60.0, 0.0, 30.0],
-        # tab:control_coeffs_sim (same for constant Phi and DNN Phi)
-        "gains": {"k_d": [0.05, 0.1], "gamma0": 0.01, "R": 0.1, "Q": 1.0, "lam": 0.01},
+        "gains": paper_gains.table("sim"),   # tab:control_coeffs_sim (same for constant Phi and DNN Phi)
         # eq:adapt_law's diagonal Gamma with the Kalman sign (the typeset + sign escapes with these gains)
         "adaptation": {"law": "diagonal", "gamma_sign": -1, "discretisation": "exact"},
         "scenarios": copy.deepcopy(SCENARIOS),
@@ -78,30 +69,13 @@ def scenario_world(config: dict, scenario: str):
 
 
 def make_controllers(config: dict, A, B, dt, basis, info) -> dict:
-    g, a = config["gains"], config["adaptation"]
-    common = dict(A=A, B=B, dt=dt, **g, law=a["law"], gamma_sign=a["gamma_sign"], discretisation=a["discretisation"])
-    theta_r = jnp.asarray(info["theta_r"], jnp.float32)
-    theta_0 = jnp.asarray(info["theta_converged"], jnp.float32)
-    return {
-        "constant_phi": make_controller(basis=constant_phi(), **common),
-        # theta_0 from training; damping towards it (README: damping target)
-        "dnn_phi": make_controller(basis=basis, theta0=theta_0, **common),
-        # "no adaptation": theta held at theta_r (`fig:toy_model_sim_adapt_coeffs`)
-        "dnn_phi_no_adapt": make_controller(basis=basis, theta0=theta_r, adapt=False, **common),
-        # not in the paper: theta held at the training set's single best-fit theta (what the DNN alone knows)
-        "dnn_phi_fixed_converged": make_controller(basis=basis, theta0=theta_0, adapt=False, **common),
-        "pd": make_controller(basis=constant_phi(), adapt=False, **common),
-    }
+    """The study's controllers (``CONTROLLERS``, `experiments.gains.tracked_controllers`): theta_0 of DNN Phi from
+    training, damped towards it (docs/choices.md, damping target); ``dnn_phi_no_adapt`` holds theta at theta_r."""
+    return paper_gains.tracked_controllers(config["gains"], A, B, dt, config["adaptation"], CONTROLLERS, basis, info)
 
 
 def reference_fn(config: dict, n_steps: int, dt: float):
-    r = config["reference"]
-
-    def make(key):
-        return random_velocity_reference(key, n_steps, dt, v_range=tuple(r["v_range"]),
-                                         omega_range=tuple(r["omega_range"]),
-                                         segment_range=tuple(r["segment_range_s"]), tau_smooth=r["tau_smooth_s"])
-    return make
+    return harness.velocity_reference_fn(config["reference"], n_steps, dt)
 
 
 def run_scenario(config, scenario, seeds, basis, info, verbose=True):
@@ -111,38 +85,21 @@ def run_scenario(config, scenario, seeds, basis, info, verbose=True):
                          f"{scenario} world (feature_dim {world.feature_dim}, n = {A.shape[0]}, m = {B.shape[1]}); "
                          f"retrain with make train or pass the matching --checkpoint")
     n_steps = int(round(config["duration_s"] / world.dt))
-    keys = jnp.stack([jax.random.key(int(s)) for s in seeds])
     make_ref = reference_fn(config, n_steps, world.dt)
-    stats, trajs = {}, {}
-    for name, cp in make_controllers(config, A, B, world.dt, basis, info).items():
-        t0 = time.time()
-        traj = run_monte_carlo(world, wp, cp, make_ref, keys, n_steps)
-        m = trajectory_metrics(traj, world.dt)
-        stats[name] = {k: seed_statistics(v) for k, v in m.items()}
-        stats[name]["singular_steps"] = int(np.asarray(traj.singular).sum())
-        stats[name]["gamma_bound_steps"] = int(np.asarray(traj.gamma_bounded).sum())
-        trajs[name] = jax.tree.map(np.asarray, traj)
-        if verbose:
-            print(f"  {scenario:16s} {name:18s} {time.time() - t0:6.1f} s  cumulative error median "
-                  f"{stats[name]['cumulative_error']['median']:.3f}", flush=True)
+    controllers = make_controllers(config, A, B, world.dt, basis, info)
+    stats, trajs = harness.evaluate(world, wp, controllers, make_ref, seeds, n_steps, label=scenario,
+                                    say=print if verbose else (lambda *a, **k: None))
     return stats, trajs, (world, wp, winfo)
 
 
 def reduction_pct(stats: dict, metric: str = "cumulative_error", stat: str = "median") -> float:
     """(constant - dnn) / constant in percent, for the median over seeds."""
-    c, d = stats["constant_phi"][metric][stat], stats["dnn_phi"][metric][stat]
-    return 100.0 * (c - d) / c
+    return harness.reduction_pct(stats["constant_phi"][metric][stat], stats["dnn_phi"][metric][stat])
 
 
 def ensure_checkpoint(config: dict, print_fn=print):
     """Train (make train's default run) if no checkpoint exists; return (basis, info)."""
-    ckpt = config["checkpoint"]
-    if not os.path.exists(os.path.join(ckpt, "sidecar.json")):
-        print_fn(f"no checkpoint at {ckpt}: running make train's default job first")
-        cfg = train_exp.default_config()
-        cfg["out"] = ckpt
-        train_exp.run(cfg, print_fn=print_fn)
-    return load_basis(ckpt)
+    return harness.ensure_basis(config["checkpoint"], train_exp.default_config(), print_fn=print_fn)
 
 
 def training_coverage(out_path: str, train_config: dict | None = None) -> float:
@@ -218,17 +175,10 @@ def report_markdown(summary: dict, reductions: dict) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_seed_args(p)
-    p.add_argument("--checkpoint", default=None)
-    p.add_argument("--out", default="results/sim_study")
-    p.add_argument("--no-figures", action="store_true")
-    args = p.parse_args(argv)
-    seeds = seeds_from_args(p, args)
-    config = default_config()
-    if args.checkpoint:
-        config["checkpoint"] = args.checkpoint
-    run(seeds, config, out_dir=args.out, figures=not args.no_figures)
+    """``python -m experiments.sim_study ...`` is ``python -m experiments sim_study ...`` (`experiments.cli`)."""
+    from experiments.cli import main as cli_main
+
+    return cli_main(["sim_study", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -9,13 +9,13 @@ one vmapped rollout), fits k1, tau_v, k2, tau_omega with `magic_jax.sysid`, and 
 
 The Gauss-Newton fit becomes A_n, B_n for the controllers of the MJX experiments (`load_or_identify`).
 
-    python -m experiments.sysid_mjx [--out results/sysid]
+    python -m experiments sysid_mjx [--out results/sysid]
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
+import sys
 import time
 
 import jax
@@ -24,7 +24,10 @@ import numpy as np
 
 from envs.mjx_scenes import flat_scene
 from envs.mjx_tracked import MjxTrackedWorld
+from experiments.harness import save_figure
 from magic_jax import report
+from magic_jax.dataset import OpenLoopInputs, drive
+from magic_jax.interfaces import ConstantNominal
 from magic_jax.sysid import FirstOrderFit, VehicleFit, fit_vehicle
 from magic_jax.vehicle import VehicleParams
 
@@ -46,20 +49,17 @@ def step_inputs() -> np.ndarray:
 
 
 def run_step_responses(world: MjxTrackedWorld | None = None, params=None):
-    """Measured v (E, T+1, 2) for the inputs u (E, T, 2) of `step_inputs`, nominal terrain."""
+    """Measured v (E, T+1, 2) for the inputs u (E, T, 2) of `step_inputs`, nominal terrain.
+
+    The step inputs go through the project's one driver loop (`magic_jax.dataset.drive` with
+    `magic_jax.dataset.OpenLoopInputs`), vmapped over the steps."""
     world = MjxTrackedWorld(flat_scene(terrain_names=("concrete",))) if world is None else world
     params = world.default_params() if params is None else params
     us = jnp.asarray(step_inputs())
+    no_model = ConstantNominal(A=jnp.zeros((2, 2)), B=jnp.zeros((2, 2)))   # the model is what sysid finds
 
     def one(u_seq):
-        s0 = world.reset(params, jax.random.PRNGKey(0))
-
-        def f(s, u):
-            s = world.step(params, s, u)
-            return s, world.observe(params, s).v
-
-        _, vs = jax.lax.scan(f, s0, u_seq)
-        return jnp.concatenate([world.observe(params, s0).v[None], vs])
+        return drive(world, params, OpenLoopInputs(u_seq), jax.random.PRNGKey(0), u_seq.shape[0], no_model).v
 
     v = np.asarray(jax.jit(jax.vmap(one))(us))
     return world, np.asarray(us), v
@@ -87,7 +87,7 @@ def load_or_identify(out_dir: str = DEFAULT_OUT) -> VehicleParams:
         with open(path) as f:
             g = json.load(f)["fit"]["gn"]
         return VehicleFit(forward=_fit_from_dict(g["forward"]), yaw=_fit_from_dict(g["yaw"])).vehicle_params()
-    return main(out_dir=out_dir)["fit_gn"].vehicle_params()
+    return main_identify(out_dir=out_dir)["fit_gn"].vehicle_params()
 
 
 def _figure(details: dict, fit: VehicleFit, path: str) -> None:
@@ -114,11 +114,10 @@ def _figure(details: dict, fit: VehicleFit, path: str) -> None:
     axes[0].plot([], [], color="0.7", label="command")
     axes[0].legend(loc="lower right", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
-def main(out_dir: str = DEFAULT_OUT) -> dict:
+def main_identify(out_dir: str = DEFAULT_OUT) -> dict:
     t0 = time.time()
     fit_gn, details = identify(method="gn")
     nf = len(FORWARD_STEPS)
@@ -180,7 +179,21 @@ def main(out_dir: str = DEFAULT_OUT) -> dict:
     return {"fit_gn": fit_gn, "fit_ls": fit_ls, "summary": out}
 
 
+def default_config() -> dict:
+    return {"out": DEFAULT_OUT}
+
+
+def run(config: dict) -> dict:
+    """`experiments.cli` entry: identify and write the results to ``config["out"]``."""
+    return main_identify(config["out"])
+
+
+def main(argv=None):
+    """``python -m experiments.sysid_mjx ...`` is ``python -m experiments sysid_mjx ...`` (`experiments.cli`)."""
+    from experiments.cli import main as cli_main
+
+    return cli_main(["sysid_mjx", *(sys.argv[1:] if argv is None else argv)])
+
+
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=DEFAULT_OUT)
-    main(ap.parse_args().out)
+    main()

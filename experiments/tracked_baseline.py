@@ -11,22 +11,21 @@ perfectly trained DNN Phi until the meta-learned one exists.
 """
 from __future__ import annotations
 
-import argparse
-import time
+import sys
 
-import jax
 import jax.numpy as jnp
-import numpy as np
 
-from envs.tracked_analytic import TerrainMap, TrackedAnalyticWorld, block_layout, one_hot_features
-from experiments.cli import add_seed_args, seeds_from_args
-from magic_jax.basis import constant_phi, terrain_oracle_basis
-from magic_jax.control import make_controller
-from magic_jax.metrics import cumulative_error_curve, seed_statistics
-from magic_jax.reference import random_velocity_reference
+from envs.terrain import TerrainMap, block_layout, one_hot_features
+from envs.tracked_analytic import TrackedAnalyticWorld
+from experiments import gains as paper_gains
+from experiments import harness
+from magic_jax.basis import terrain_oracle_basis
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
-from magic_jax.rollout import run_monte_carlo, trajectory_metrics
 from magic_jax.vehicle import VehicleParams, nominal_matrices
+
+
+CONTROLLERS = ("pd", "constant_phi_no_adapt", "constant_phi_diag", "constant_phi_full", "oracle_phi_no_adapt",
+               "oracle_phi_full")
 
 
 def default_config() -> dict:
@@ -37,8 +36,7 @@ def default_config() -> dict:
         "start_box": [10.0, 50.0, 5.0, 25.0],
         "reference": {"v_range": [0.0, 1.0], "omega_range": [-0.5, 0.5], "segment_range_s": [2.0, 6.0],
                       "tau_smooth_s": 0.5},
-        # tab:control_coeffs_sim
-        "gains": {"k_d": [0.05, 0.1], "gamma0": 0.01, "R": 0.1, "Q": 1.0, "lam": 0.01},
+        "gains": paper_gains.table("sim"),   # tab:control_coeffs_sim
         "adaptation": {"gamma_sign": -1, "discretisation": "exact"},
     }
 
@@ -52,43 +50,18 @@ def build(config: dict):
     wp = world.default_params(terrain=terrain, vehicle=VehicleParams(**config["vehicle"]))
     wp = wp.replace(start_box=jnp.asarray(config["start_box"], jnp.float32))
     A, B = nominal_matrices(wp.vehicle)
-    g, a = config["gains"], config["adaptation"]
-    common = dict(A=A, B=B, dt=config["dt"], **g, gamma_sign=a["gamma_sign"], discretisation=a["discretisation"])
     oracle = terrain_oracle_basis(B, jnp.asarray(config["eta"]))
-    controllers = {
-        "pd": make_controller(basis=constant_phi(), adapt=False, **common),
-        "constant_phi_no_adapt": make_controller(basis=constant_phi(), adapt=False, **common),
-        "constant_phi_diag": make_controller(basis=constant_phi(), law="diagonal", **common),
-        "constant_phi_full": make_controller(basis=constant_phi(), law="full", **common),
-        "oracle_phi_no_adapt": make_controller(basis=oracle, theta0=jnp.ones(4), adapt=False, **common),
-        "oracle_phi_full": make_controller(basis=oracle, theta0=jnp.ones(4), law="full", **common),
-    }
-    r = config["reference"]
+    controllers = paper_gains.tracked_controllers(config["gains"], A, B, config["dt"], config["adaptation"],
+                                                  CONTROLLERS, oracle_basis=oracle)
     n_steps = int(round(config["duration_s"] / config["dt"]))
-
-    def make_reference(key):
-        return random_velocity_reference(key, n_steps, config["dt"], v_range=tuple(r["v_range"]),
-                                         omega_range=tuple(r["omega_range"]),
-                                         segment_range=tuple(r["segment_range_s"]), tau_smooth=r["tau_smooth_s"])
-
-    return world, wp, controllers, make_reference, n_steps
+    return world, wp, controllers, harness.velocity_reference_fn(config["reference"], n_steps, config["dt"]), n_steps
 
 
 def run(seeds, config=None, out_dir="results/tracked_baseline", verbose=True) -> dict:
     config = default_config() if config is None else config
     world, wp, controllers, make_reference, n_steps = build(config)
-    keys = jnp.stack([jax.random.key(int(s)) for s in seeds])
-    results = {}
-    for name, cp in controllers.items():
-        t0 = time.time()
-        traj = run_monte_carlo(world, wp, cp, make_reference, keys, n_steps)
-        metrics = trajectory_metrics(traj, world.dt)
-        results[name] = {m: seed_statistics(v) for m, v in metrics.items()}
-        results[name]["singular_steps"] = int(np.asarray(traj.singular).sum())
-        if verbose:
-            print(f"  {name:24s} {time.time() - t0:6.2f} s  cumulative error median "
-                  f"{results[name]['cumulative_error']['median']:.3f}", flush=True)
-        del traj
+    results, _ = harness.evaluate(world, wp, controllers, make_reference, seeds, n_steps, label="block_terrain",
+                                  say=print if verbose else (lambda *a, **k: None), keep=False)
     summary = summary_dict("tracked_baseline", seeds, config, {"block_terrain": {"controllers": results}})
     write_summary(out_dir, summary)
     table = metrics_table(results)
@@ -105,12 +78,10 @@ def run(seeds, config=None, out_dir="results/tracked_baseline", verbose=True) ->
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_seed_args(p)
-    p.add_argument("--out", default="results/tracked_baseline")
-    args = p.parse_args(argv)
-    seeds = seeds_from_args(p, args)
-    run(seeds, out_dir=args.out)
+    """``python -m experiments.tracked_baseline ...`` is ``python -m experiments tracked_baseline ...`` (`experiments.cli`)."""
+    from experiments.cli import main as cli_main
+
+    return cli_main(["tracked_baseline", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

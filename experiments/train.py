@@ -1,7 +1,7 @@
 """`make train`: offline meta-learning of the basis Phi (Algorithm `alg:training-v2`) from a driving log.
 
-    python -m experiments.train [--data PATH] [--steps N] [--seed S] [--out DIR] [--results DIR]
-                                [--set field=value ...]
+    python -m experiments train [--set data=PATH] [--set train.steps=N] [--set train.seed=S]
+                                [--set out=DIR] [--set results=DIR] [--set collector.num_steps=N]
 
 If the log at ``--data`` is missing it is first collected (random piecewise-constant inputs) on the
 world of ``default_config()["world"]``: until the simulation-study world exists this is the analytic
@@ -16,9 +16,6 @@ writes ``training_curve.png`` and ``summary.json`` to ``--results``.
 """
 from __future__ import annotations
 
-import argparse
-import copy
-import json
 import os
 import sys
 import time
@@ -59,7 +56,8 @@ def build_world(world_cfg: dict):
     """The analytic tracked world on the block map with encoder features; returns (world, params, A, B, info)."""
     import jax.numpy as jnp
 
-    from envs.tracked_analytic import TerrainMap, TrackedAnalyticWorld, block_layout
+    from envs.terrain import TerrainMap, block_layout
+    from envs.tracked_analytic import TrackedAnalyticWorld
     from magic_jax.vehicle import VehicleParams, nominal_matrices
     from magic_jax.vision.encoders import load_encoder
     from magic_jax.vision.feature_map import build_feature_map
@@ -154,20 +152,14 @@ def format_progress(step: int, total: int, m: dict) -> str:
 # CLI
 
 
-def parse_set(items: list[str], train_cfg: dict) -> dict:
-    """Apply ``field=value`` overrides (value parsed as JSON, else taken as a string) to TrainConfig fields."""
-    out = dict(train_cfg)
-    for item in items:
-        if "=" not in item:
-            raise SystemExit(f"--set expects field=value, got {item!r}")
-        key, raw = item.split("=", 1)
-        if key not in out:
-            raise SystemExit(f"--set: unknown training field {key!r}; fields: {sorted(out)}")
-        try:
-            out[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            out[key] = raw
-    return out
+def validate_config(config: dict) -> None:
+    """ValueError naming the field for a bad training config (checked by `experiments.cli` before any work)."""
+    from magic_jax.meta_learning import TrainConfig, validate_config as validate_train
+
+    try:
+        validate_train(TrainConfig.from_dict(config["train"]))
+    except TypeError as e:
+        raise ValueError(str(e)) from None
 
 
 def run(config: dict, print_fn=print):
@@ -216,34 +208,10 @@ def run(config: dict, print_fn=print):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description="Meta-train the basis network Phi (Algorithm 1).")
-    p.add_argument("--data", default=None, help=f"driving log .npz (made if missing; default {DEFAULT_DATA})")
-    p.add_argument("--steps", type=int, default=None, help="total optimiser steps")
-    p.add_argument("--seed", type=int, default=None, help="training seed (init, windows, validation set)")
-    p.add_argument("--out", default=None, help=f"checkpoint directory (default {DEFAULT_OUT})")
-    p.add_argument("--results", default=None, help=f"results folder (default {DEFAULT_RESULTS})")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a TrainConfig field, value as JSON (e.g. --set formulation=\"direct\")")
-    p.add_argument("--collect-steps", type=int, default=None, help="steps per trajectory if the log is collected")
-    args = p.parse_args(argv)
-    config = copy.deepcopy(default_config())
-    for key in ("data", "out", "results"):
-        if getattr(args, key) is not None:
-            config[key] = getattr(args, key)
-    config["train"] = parse_set(args.set, config["train"])
-    if args.steps is not None:
-        config["train"]["steps"] = args.steps
-    if args.seed is not None:
-        config["train"]["seed"] = args.seed
-    if args.collect_steps is not None:
-        config["collector"]["num_steps"] = args.collect_steps
-    from magic_jax.meta_learning import TrainConfig, validate_config
+    """``python -m experiments.train ...`` is ``python -m experiments train ...`` (`experiments.cli`)."""
+    from experiments.cli import main as cli_main
 
-    try:
-        validate_config(TrainConfig.from_dict(config["train"]))
-    except (ValueError, TypeError) as e:
-        raise SystemExit(f"invalid training config: {e}")
-    run(config, print_fn=lambda s: print(s, flush=True))
+    return cli_main(["train", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -177,17 +177,19 @@ class TrainCheckpointer:
 def _check_expected(directory: str, arch: dict, expected: dict) -> None:
     for key, want in expected.items():
         if want is not None and int(arch[key]) != int(want):
-            raise ValueError(f"checkpoint {directory!r} has {key} = {arch[key]} but the world has {key} = {want}")
+            raise ValueError(f"checkpoint {directory!r} has {key} = {arch[key]} but the world, law or arguments "
+                             f"ask for {key} = {want}")
 
 
-def load_basis(directory: str, *, world=None, n: int | None = None, m: int | None = None,
+def load_basis(directory: str, *, world=None, law=None, n: int | None = None, m: int | None = None,
                feature_dim: int | None = None, n_theta: int | None = None, step: int | None = None):
     """Rebuild the trained MLP basis from a checkpoint directory.
 
     Args:
       directory: a directory written by TrainCheckpointer.
-      world: optional World; its n, m and feature_dim must match the checkpoint.
-      n, m, feature_dim, n_theta: optional expected dimensions (override the world's).
+      world: optional World; its feature_dim must match the checkpoint.
+      law: optional control law (`magic_jax.interfaces.VehicleLaw`); the n, m of its nominal model must match.
+      n, m, feature_dim, n_theta: optional expected dimensions (override the world's and the law's).
       step: which step (default the latest).
     Returns:
       (basis, info) with info = {'theta_r', 'theta_converged', 'step', 'sidecar'}.
@@ -199,10 +201,12 @@ def load_basis(directory: str, *, world=None, n: int | None = None, m: int | Non
     sidecar = read_sidecar(directory)
     arch = sidecar["architecture"]
     expected = {"n": n, "m": m, "feature_dim": feature_dim, "n_theta": n_theta}
-    if world is not None:
-        for key in ("n", "m", "feature_dim"):
-            if expected[key] is None:
-                expected[key] = getattr(world, key)
+    if world is not None and expected["feature_dim"] is None:
+        expected["feature_dim"] = int(world.feature_dim)
+    if law is not None:
+        (n_law, _), (_, m_law) = law.nominal_shapes()
+        expected["n"] = int(n_law) if expected["n"] is None else expected["n"]
+        expected["m"] = int(m_law) if expected["m"] is None else expected["m"]
     missing = [k for k in ("n", "m", "n_theta", "x_dim", "feature_dim", "hidden", "activation") if k not in arch]
     if missing:
         raise ValueError(f"checkpoint sidecar in {directory!r} is corrupt: architecture lacks {missing}")

@@ -27,8 +27,7 @@ from magic_jax.adaptation import (AdaptationConfig, AdaptationGains, AdaptationS
                                   init_adaptation)
 from magic_jax.basis import control_matrix_correction, regressor
 from magic_jax.interfaces import Obs
-from magic_jax.laws import (regularised_solve, tracked_velocity_law, tracking_control,  # noqa: F401 (re-exported)
-                            tracking_error)
+from magic_jax.laws import tracked_velocity_law
 from magic_jax.residual import interval_residual, low_pass
 
 

@@ -117,6 +117,80 @@ def piecewise_constant_inputs(key, num_steps: int, u_low, u_high, hold_min: int,
     return values[seg]
 
 
+@struct.dataclass
+class OpenLoopInputs:
+    """A driver that sends a fixed input sequence: u_world[k] at step k (random, steps, chirps...)."""
+
+    u: jnp.ndarray  # (T, m_world)
+
+    def init(self, obs):
+        return jnp.zeros(())
+
+    def act(self, state, obs, k):
+        return self.u[k], state
+
+
+@struct.dataclass
+class Drive:
+    """One driven trajectory: x and pose at the T + 1 control instants, and per interval the logged input, features
+    and nominal model."""
+
+    x: jnp.ndarray      # (T + 1, n) obs.x
+    v: jnp.ndarray      # (T + 1, n_v) obs.v
+    pose: jnp.ndarray   # (T, 3) at the start of each interval
+    u: jnp.ndarray      # (T, m) adaptive input of each interval (``model.adaptive_input``)
+    u_world: jnp.ndarray  # (T, m_world) what the world received
+    E: jnp.ndarray      # (T, p) features at the start of each interval
+    A: jnp.ndarray      # (T, n, n) nominal model of each interval
+    B: jnp.ndarray      # (T, n, m)
+
+
+def drive(world, params, driver, reset_key, num_steps: int, model) -> Drive:
+    """Drive ``world`` from ``reset(params, reset_key)`` for ``num_steps`` control periods with ``driver``.
+
+    The one driver loop of the project (logs for training, system identification, waypoint drives): ``driver``
+    is a pytree with ``init(obs) -> state`` and ``act(state, obs, k) -> (u_world, state)``; ``model`` is the
+    vehicle's law (`magic_jax.interfaces.VehicleLaw`), which gives the logged input and each interval's
+    nominal model. Pure and jit-able; vmap it over keys or drivers.
+    """
+    state = world.reset(params, reset_key)
+    obs0 = world.observe(params, state)
+
+    def step(carry, k):
+        state, dstate = carry
+        obs = world.observe(params, state)
+        u_world, dstate = driver.act(dstate, obs, k)
+        A_t, B_t = model.nominal(obs)
+        out = (obs.x, obs.v, obs.pose, model.adaptive_input(obs, u_world), u_world, obs.features, A_t, B_t)
+        return (world.step(params, state, u_world), dstate), out
+
+    (state, _), (x, v, pose, u, u_world, E, A_t, B_t) = jax.lax.scan(step, (state, driver.init(obs0)),
+                                                                     jnp.arange(num_steps))
+    last = world.observe(params, state)
+    return Drive(x=jnp.concatenate([x, last.x[None]]), v=jnp.concatenate([v, last.v[None]]), pose=pose, u=u,
+                 u_world=u_world, E=E, A=A_t, B=B_t)
+
+
+def drive_residuals(d: Drive, dt: float, alpha: float = 1.0, constant=None) -> jnp.ndarray:
+    """(T, n) residuals of a drive (`eq:dyn_res_tracked_vehicle`), each interval with its nominal model, or with
+    ``constant`` = (A_n, B_n) when the model does not change."""
+    u = jnp.concatenate([d.u, d.u[-1:]])
+    A, B = (d.A, d.B) if constant is None else constant
+    return residuals_from_log(d.x, u, A, B, dt, alpha)
+
+
+def log_from_drives(d: Drive, dt: float, lpf_tau: float = 0.0, constant=None) -> DrivingLog:
+    """A DrivingLog from a batch of drives (leading axis: trajectories), residuals as on hardware."""
+    alpha = 1.0 if lpf_tau == 0 else lpf_alpha(dt, lpf_tau)
+    y = jax.vmap(lambda di: drive_residuals(di, dt, alpha, constant))(d)
+    N, T = d.u.shape[:2]
+    log = DrivingLog(x=np.asarray(d.x[:, :-1], np.float32), u=np.asarray(d.u, np.float32),
+                     E=np.asarray(d.E, np.float32), y=np.asarray(y, np.float32),
+                     lengths=np.full((N,), T, np.int32), dt=float(dt))
+    validate_log(log)
+    return log
+
+
 def collect(world, params, key, *, num_trajectories: int, num_steps: int, model=None, A=None, B=None, u_low,
             u_high, hold_s=(0.5, 3.0), lpf_tau: float = 0.0, return_poses: bool = False):
     """Drive ``world`` (any object with the World protocol of envs/base.py) with random piecewise-constant
@@ -179,21 +253,9 @@ def collect(world, params, key, *, num_trajectories: int, num_steps: int, model=
         k_reset, k_u = jax.random.split(k)
         u_world = piecewise_constant_inputs(k_u, num_steps + 1, jnp.asarray(u_low), jnp.asarray(u_high),
                                             hold_min, hold_max)
-        state = world.reset(params, k_reset)
-
-        def step(state, u_t):
-            obs = world.observe(params, state)
-            A_t, B_t = model.nominal(obs)
-            return world.step(params, state, u_t), (obs.x, model.adaptive_input(obs, u_t), obs.features,
-                                                    obs.pose, A_t, B_t)
-
-        state, (x, u, E, pose, A_t, B_t) = jax.lax.scan(step, state, u_world[:-1])
-        last = world.observe(params, state)
-        x = jnp.concatenate([x, last.x[None]], axis=0)                # (T + 1, n)
-        u = jnp.concatenate([u, model.adaptive_input(last, u_world[-1])[None]], axis=0)
-        A_log, B_log = (A_t, B_t) if constant is None else constant
-        y = residuals_from_log(x, u, A_log, B_log, dt, alpha)          # (T, n)
-        return x[:-1], u[:-1], E, y, pose
+        d = drive(world, params, OpenLoopInputs(u_world[:-1]), k_reset, num_steps, model)
+        y = drive_residuals(d, dt, alpha, constant)
+        return d.x[:-1], d.u, d.E, y, d.pose
 
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(num_trajectories))
     x, u, E, y, poses = jax.jit(jax.vmap(one))(keys)

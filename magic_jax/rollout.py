@@ -1,8 +1,10 @@
 """Closed loop as one `lax.scan` over time; Monte-Carlo as `vmap` over PRNG keys.
 
 ``rollout`` drives any world (the protocol of `envs.base`) with the controller of `magic_jax.control`
-following a reference of `magic_jax.reference`. ``monte_carlo`` vmaps it over keys (start pose, noise and
-a per-seed reference drawn from the key), and ``check_finite`` says which seeds went non-finite and where.
+following a reference of `magic_jax.reference`. ``monte_carlo`` vmaps it over keys (start pose, noise, a
+per-seed reference and an optional per-seed randomisation of the world, all drawn from the key), and
+``check_finite`` says which seeds went non-finite and where. ``run_monte_carlo`` is the one jitted closed
+loop every experiment uses.
 """
 from __future__ import annotations
 
@@ -61,13 +63,20 @@ def rollout(world, world_params, ctrl_params: ControllerParams, reference, key, 
     return traj
 
 
+RANDOMIZE_STREAM = 0x5EED   # fold_in tag of the per-seed randomisation key (independent of reset and reference)
+
+
 def monte_carlo(world, world_params, ctrl_params: ControllerParams, make_reference: Callable[[jax.Array], Any],
-                keys, n_steps: int) -> Trajectory:
-    """vmap of ``rollout`` over keys; each key gives the start pose, the noise and ``make_reference(key)``."""
+                keys, n_steps: int, randomize: Callable | None = None) -> Trajectory:
+    """vmap of ``rollout`` over keys; each key gives the start pose and noise (reset), ``make_reference(key)``
+    and, with ``randomize``, this seed's world: ``randomize(world_params, key) -> world_params``, a pure function
+    of the key (friction fields, sensor noise, faults: anything that is a leaf of the world's params)."""
 
     def one(key):
         k_world, k_ref = jax.random.split(key)
-        return rollout(world, world_params, ctrl_params, make_reference(k_ref), k_world, n_steps)
+        wp = world_params if randomize is None else randomize(world_params,
+                                                               jax.random.fold_in(key, RANDOMIZE_STREAM))
+        return rollout(world, wp, ctrl_params, make_reference(k_ref), k_world, n_steps)
 
     return jax.vmap(one)(keys)
 
@@ -135,15 +144,17 @@ def check_keys(keys):
 
 
 def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_reference, keys, n_steps: int,
-                    check: bool = True) -> Trajectory:
+                    check: bool = True, randomize: Callable | None = None) -> Trajectory:
     """Validate the inputs, run ``monte_carlo`` under jit, and (if ``check``) fail loudly on NaN/inf.
 
-    This is the entry point for users: bad gains or parameters raise ``ValueError`` naming the field
-    before anything is traced (``validate_rollout_inputs``).
+    This is the entry point for users and for every experiment, analytic or MJX: bad gains or parameters
+    raise ``ValueError`` naming the field before anything is traced (``validate_rollout_inputs``). Compiled
+    closed loops are kept in one cache keyed by (world, make_reference, randomize, n_steps), so calls that
+    differ only in gains, bases or keys reuse them.
     """
     keys = check_keys(keys)
     keys = validate_rollout_inputs(world, world_params, ctrl_params, make_reference(keys[0]), keys, n_steps)
-    traj = _jitted_monte_carlo(world, make_reference, int(n_steps))(world_params, ctrl_params, keys)
+    traj = _jitted_monte_carlo(world, make_reference, randomize, int(n_steps))(world_params, ctrl_params, keys)
     if check:
         check_finite(traj)
     return traj
@@ -152,10 +163,11 @@ def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_ref
 _CACHE: dict = {}
 
 
-def _jitted_monte_carlo(world, make_reference, n_steps):
-    key = (world, make_reference, n_steps)
+def _jitted_monte_carlo(world, make_reference, randomize, n_steps):
+    key = (world, make_reference, randomize, n_steps)
     if key not in _CACHE:
-        _CACHE[key] = jax.jit(lambda wp, cp, keys: monte_carlo(world, wp, cp, make_reference, keys, n_steps))
+        _CACHE[key] = jax.jit(lambda wp, cp, keys: monte_carlo(world, wp, cp, make_reference, keys, n_steps,
+                                                               randomize))
     return _CACHE[key]
 
 

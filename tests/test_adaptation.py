@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from magic_jax.adaptation import (AdaptationConfig, AdaptationGains, adaptation_step, init_adaptation)
-from magic_jax.control import control, init_controller, regularised_solve
+from magic_jax.control import control, init_controller
+from magic_jax.laws import regularised_solve
 from magic_jax.rollout import rollout
 from tests.helpers import obs_of, ref_of, velocity_reference_fn, world_and_controller
 

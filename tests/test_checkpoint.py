@@ -96,7 +96,7 @@ def test_state_round_trip_is_exact(tmp_path):
 
 
 class _World:
-    n, m, feature_dim = 2, 2, 384
+    feature_dim = 384
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # orbax's aborted reads
@@ -105,10 +105,13 @@ def test_load_errors_name_both_values(tmp_path):
                                        hidden=(8, 8))
     c = ck.TrainCheckpointer(tmp_path / "c", {"train_config": {}})
     c.save(1, {"a": jnp.zeros(2)}, [], basis, np.ones(4), np.ones(4))
-    with pytest.raises(ValueError, match="feature_dim = 40 but the world has feature_dim = 384"):
+    with pytest.raises(ValueError, match="feature_dim = 40 but the world, law or arguments ask for feature_dim = 384"):
         ck.load_basis(tmp_path / "c", world=_World())
-    with pytest.raises(ValueError, match="m = 2 but the world has m = 3"):
+    with pytest.raises(ValueError, match="m = 2 but the world, law or arguments ask for m = 3"):
         ck.load_basis(tmp_path / "c", m=3)
+    from magic_jax.laws import tracked_velocity_law
+    with pytest.raises(ValueError, match="n = 2 but the world, law or arguments ask for n = 3"):
+        ck.load_basis(tmp_path / "c", law=tracked_velocity_law(-jnp.eye(3), jnp.eye(3)[:, :2], 1.0))
     with pytest.raises(FileNotFoundError, match="does not exist"):
         ck.load_basis(tmp_path / "missing")
     os.makedirs(tmp_path / "empty")

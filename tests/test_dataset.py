@@ -8,7 +8,8 @@ import pytest
 from flax import struct
 
 from envs.base import Obs
-from envs.tracked_analytic import TrackedAnalyticWorld, uniform_terrain
+from envs.terrain import uniform_terrain
+from envs.tracked_analytic import TrackedAnalyticWorld
 from magic_jax import dataset
 from magic_jax.vehicle import nominal_matrices
 

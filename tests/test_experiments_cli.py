@@ -1,9 +1,8 @@
-"""The experiments' shared --seeds / --seed-list handling (`experiments.cli`)."""
-import argparse
-
+"""The one experiment CLI (`python -m experiments NAME`): seeds, --set overrides, errors before any work."""
 import pytest
 
-from experiments.cli import add_seed_args, parse_seeds, seeds_from_args
+from experiments import cli
+from experiments.cli import apply_overrides, parse_seeds
 
 
 def test_seeds_count_and_list():
@@ -25,11 +24,39 @@ def test_bad_seeds_raise_value_error(seeds, seed_list, match):
         parse_seeds(seeds, seed_list)
 
 
-def test_cli_error_is_a_usage_message_not_a_traceback(capsys):
-    p = argparse.ArgumentParser(prog="exp")
-    add_seed_args(p)
-    with pytest.raises(SystemExit) as e:
-        seeds_from_args(p, p.parse_args(["--seeds", "0"]))
-    assert e.value.code == 2
-    assert "--seeds must be in [1, 2**32], got 0" in capsys.readouterr().err
-    assert seeds_from_args(p, p.parse_args(["--seed-list", "4,2"])) == [4, 2]
+def test_bad_seeds_end_the_program_with_a_message_not_a_traceback():
+    with pytest.raises(SystemExit, match=r"--seeds must be in \[1, 2\*\*32\], got 0"):
+        cli.main(["tracked_baseline", "--seeds", "0"])
+
+
+def test_set_replaces_nested_entries_and_checks_keys_and_types():
+    cfg = {"gains": {"R": 0.1, "k_d": [0.05, 0.1]}, "steps": 10, "chunk_s": 60.0, "name": "a", "flag": False}
+    out = apply_overrides(cfg, ["gains.R=1", "gains.k_d=[0.5, 1.6]", "steps=20", "chunk_s=null", "name=b",
+                                "flag=true"])
+    assert out == {"gains": {"R": 1, "k_d": [0.5, 1.6]}, "steps": 20, "chunk_s": None, "name": "b", "flag": True}
+    assert cfg["gains"]["R"] == 0.1                      # the default is not modified
+    for bad, match in (("gains.Rr=1", "has no entry 'Rr'"), ("gains.R.x=1", "has no entry 'x'"),
+                       ("steps=1.5", "expected a int"), ("gains.k_d=fast", "expected a list"),
+                       ("flag=1", "expected a bool"), ("steps", "key=value")):
+        with pytest.raises(ValueError, match=match):
+            apply_overrides(cfg, [bad])
+
+
+def test_cli_rejects_bad_overrides_before_any_work(capsys):
+    with pytest.raises(SystemExit, match="has no entry 'bogus'"):
+        cli.main(["train", "--set", "train.bogus=1"])
+    with pytest.raises(SystemExit, match="steps must be a positive integer"):
+        cli.main(["train", "--set", "train.steps=0"])
+    with pytest.raises(SystemExit, match="no experiment of eval has this entry"):
+        cli.main(["eval", "--set", "nothing.here=1"])
+    with pytest.raises(SystemExit):
+        cli.main(["no_such_experiment"])
+    assert "unknown NAME" in capsys.readouterr().err
+
+
+def test_show_config_and_list(capsys):
+    assert cli.main(["sim_study", "--set", "gains.R=1.0", "--show-config"]) == 0
+    assert '"R": 1.0' in capsys.readouterr().out
+    assert cli.main(["list"]) == 0
+    listing = capsys.readouterr().out
+    assert all(name in listing for name in (*cli.EXPERIMENTS, *cli.GROUPS, "bench"))

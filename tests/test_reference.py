@@ -4,7 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.tracked_analytic import TrackedAnalyticWorld, uniform_terrain
+from envs.terrain import uniform_terrain
+from envs.tracked_analytic import TrackedAnalyticWorld
 from magic_jax.basis import constant_phi
 from magic_jax.control import make_controller
 from magic_jax.metrics import cumulative_error, position_rmse, seed_statistics

@@ -16,17 +16,20 @@ from magic_jax import checkpoint as ck, dataset
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def test_set_overrides_and_bad_flags(capsys):
-    cfg = train_cli.default_config()["train"]
-    out = train_cli.parse_set(["hidden=[8,8]", "formulation=direct", "chunk_s=null", "learning_rate=0.01"], cfg)
+def test_set_overrides_and_bad_flags():
+    from experiments.cli import apply_overrides, main
+
+    cfg = train_cli.default_config()
+    out = apply_overrides(cfg, ["train.hidden=[8,8]", "train.formulation=direct", "train.chunk_s=null",
+                                "train.learning_rate=0.01"])["train"]
     assert out["hidden"] == [8, 8] and out["formulation"] == "direct" and out["chunk_s"] is None
-    assert out["learning_rate"] == 0.01 and cfg["learning_rate"] == 1e-3  # the default is not modified
-    with pytest.raises(SystemExit, match="unknown training field 'bogus'"):
-        train_cli.main(["--set", "bogus=1"])
+    assert out["learning_rate"] == 0.01 and cfg["train"]["learning_rate"] == 1e-3  # the default is not modified
+    with pytest.raises(SystemExit, match="has no entry 'bogus'"):
+        main(["train", "--set", "train.bogus=1"])
     with pytest.raises(SystemExit, match="steps must be a positive integer"):
-        train_cli.main(["--steps", "0"])
+        main(["train", "--set", "train.steps=0"])
     with pytest.raises(SystemExit, match="formulation must be one of"):
-        train_cli.main(["--set", "formulation=fast"])
+        main(["train", "--set", "train.formulation=fast"])
 
 
 def test_default_config_is_the_papers():
@@ -50,10 +53,10 @@ def _command(data, out, results, steps):
     sets = {"hidden": "[16,16]", "window_max_s": "3.0", "chunk_s": "6.0", "chunks_per_step": "2",
             "batch_windows": "16", "val_windows": "32", "log_every": "10", "eval_every": "100",
             "checkpoint_every": "10"}
-    cmd = [sys.executable, "-m", "experiments.train", "--data", str(data), "--out", str(out), "--results",
-           str(results), "--steps", str(steps), "--seed", "3"]
+    cmd = [sys.executable, "-m", "experiments", "train", "--set", f"data={data}", "--set", f"out={out}",
+           "--set", f"results={results}", "--set", f"train.steps={steps}", "--set", "train.seed=3"]
     for k, v in sets.items():
-        cmd += ["--set", f"{k}={v}"]
+        cmd += ["--set", f"train.{k}={v}"]
     return cmd
 
 

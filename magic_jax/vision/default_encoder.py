@@ -19,7 +19,7 @@ log channel, and each feature above is either a difference of logs or a statisti
 filters of log(L), so it cancels exactly (up to `eps` and 8-bit quantisation of the dark image).
 Colour and texture energy are what distinguish sand (beige, ripples), grass (green, dense thin
 strokes) and ice (blue-white, smooth, sparse cracks). The ablations `log_domain=False` (same
-statistics on linear intensities) and `context=False` are kept for the evidence in the README.
+statistics on linear intensities) and `context=False` are kept for the evidence in docs/vision.md.
 """
 from __future__ import annotations
 

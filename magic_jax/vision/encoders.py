@@ -8,7 +8,9 @@ Names:
 - ``random_vits16``, ``random_vits8``, ``random_vitb16``, ``random_vitb8``: the same ViTs with random
   weights (benchmarks, tests, and the "architecture without training" baseline of the analysis).
 
-``load_encoder("auto")`` returns DINO ViT-S/16 when its weights are found, else the default.
+``default_encoder()`` (also ``load_encoder("auto")``) is the one choice every world makes when not told
+otherwise, the analytic simulation study and the MJX scenes alike: DINO ViT-S/16 when its weights are
+found, else the weight-free default.
 """
 from __future__ import annotations
 
@@ -52,12 +54,17 @@ def make_encoder(name: str, *, weights_path: str | os.PathLike | None = None,
     raise ValueError(f"unknown encoder {name!r}; expected 'auto' or one of {ENCODER_NAMES}")
 
 
-def load_encoder(name: str = "auto", *, weights_dir: str | os.PathLike | None = None, **kwargs):
-    """`make_encoder(name)`, where "auto" means DINO ViT-S/16 if its weights are on disk, else the default."""
-    if name != "auto":
-        return make_encoder(name, weights_dir=weights_dir, **kwargs)
+def default_encoder(*, weights_dir: str | os.PathLike | None = None):
+    """The encoder every world uses unless told otherwise: DINO ViT-S/16 if its weights are on disk, else texture."""
     if find_dino_weights("vit_small_patch16", weights_dir) is not None:
         return make_encoder("dino_vits16", weights_dir=weights_dir)
     _log.info("%s Using the weight-free '%s' encoder.", missing_weights_message("vit_small_patch16", weights_dir),
               DEFAULT_ENCODER)
     return make_encoder(DEFAULT_ENCODER)
+
+
+def load_encoder(name: str = "auto", *, weights_dir: str | os.PathLike | None = None, **kwargs):
+    """`make_encoder(name)`, where "auto" means `default_encoder()`."""
+    if name != "auto":
+        return make_encoder(name, weights_dir=weights_dir, **kwargs)
+    return default_encoder(weights_dir=weights_dir)

@@ -1,15 +1,9 @@
-"""Terrain feature maps for simulation (`sec:simulation`) and the features under the robot.
+"""Terrain feature maps for simulation (`sec:simulation`): per-terrain feature images tiled over a layout.
 
 Each terrain's feature image (e.g. 30 x 40 x 384 from a 480 x 640 image) is tiled over the
 simulated map (120 x 240 cells: 4 x 6 tiles), and a layout array says which terrain each map cell
-shows. The basis network sees the mean of two cells, left and right of the vehicle
-(`sec:offline_training_hardware`).
-
-Map convention: cell (row, col) covers world x in [ox + col * c, ox + (col + 1) * c) and
-y in [oy + row * c, oy + (row + 1) * c), with origin (ox, oy) and cell size c in metres: x runs along
-columns, y along rows (row 0 at the smallest y; ``imshow(..., origin="lower")`` draws it the right
-way up). The heading psi is measured from +x towards +y; the vehicle's left is psi + 90 degrees.
-Positions off the map read the nearest border cell.
+shows. The map's geometry (cells in metres, the features under the robot) belongs to the worlds:
+`envs.terrain`, whose docstring states the map convention.
 """
 from __future__ import annotations
 
@@ -86,39 +80,10 @@ def build_feature_map(feature_images, layout, map_shape: tuple[int, int] = MAP_S
     return stack[ids, rows[:, None], cols[None, :]]
 
 
-def cell_index(map_shape: tuple[int, int], xy: jax.Array, cell_size, origin) -> tuple[jax.Array, jax.Array]:
-    """(row, col) of the cell under world point(s) xy (..., 2), clipped to the map."""
-    xy = jnp.asarray(xy)
-    origin = jnp.asarray(origin, xy.dtype)
-    col = jnp.floor((xy[..., 0] - origin[0]) / cell_size).astype(jnp.int32)
-    row = jnp.floor((xy[..., 1] - origin[1]) / cell_size).astype(jnp.int32)
-    return jnp.clip(row, 0, map_shape[0] - 1), jnp.clip(col, 0, map_shape[1] - 1)
-
-
-def track_points(pose: jax.Array, half_track_width) -> jax.Array:
-    """World points (2, 2) under the left and right tracks: position -/+ half_track_width * (-sin psi, cos psi)."""
-    pose = jnp.asarray(pose)
-    lateral = jnp.stack([-jnp.sin(pose[2]), jnp.cos(pose[2])])
-    return jnp.stack([pose[:2] + half_track_width * lateral, pose[:2] - half_track_width * lateral])
-
-
-def features_under_robot(feature_map: jax.Array, pose: jax.Array, cell_size, origin, half_track_width) -> jax.Array:
-    """The terrain representation E: mean of the cells under the left and right tracks (xi_f,).
-
-    Args:
-      feature_map: (H, W, xi_f) from `build_feature_map` (or `project_feature_map`).
-      pose: (p_x, p_y, psi) in metres and radians (module docstring for the convention).
-      cell_size: metres per cell; origin: world (x, y) of the corner of cell (0, 0).
-      half_track_width: lateral offset of each sampled point from the vehicle centre, metres.
-    """
-    rows, cols = cell_index(feature_map.shape[:2], track_points(pose, half_track_width), cell_size, origin)
-    return 0.5 * (feature_map[rows[0], cols[0]] + feature_map[rows[1], cols[1]])
-
-
 def project_feature_map(feature_map: jax.Array, weight: jax.Array, bias: jax.Array | None = None) -> jax.Array:
     """Apply a first affine layer to every cell once: (H, W, xi_f) @ (xi_f, k) + b -> (H, W, k).
 
-    Because the mean of two cells commutes with an affine map,
+    Because the mean of two cells commutes with an affine map, ``envs.terrain.features_under_robot`` gives
     features_under_robot(project_feature_map(F, W, b)) == features_under_robot(F) @ W + b, so a rollout
     can gather k (e.g. 200) numbers per step instead of xi_f (384). For a layer that also takes the
     velocity, split its kernel and pass only the rows acting on the features.

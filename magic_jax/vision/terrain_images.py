@@ -1,7 +1,11 @@
-"""Seeded procedural terrain images (sand, grass, ice) and the paper's night / adversarial variants.
+"""Seeded procedural terrain images, the paper's night / adversarial variants, and terrain photos from files.
 
 The simulation of `sec:simulation` shows the vision encoder one 480 x 640 RGB image per terrain
-(`fig:toy_environment`a). We cannot ship photographs, so the images are drawn here from a seed.
+(`fig:toy_environment`a). We cannot ship photographs, so the images are drawn here from a seed: the
+paper's sand, grass and ice, and the concrete, flagstone and gravel grounds of the MJX scenes
+(`envs.mjx_scenes`). This is the one image generator of every world. A researcher's own photo can
+stand in for any of them: wherever a terrain image name is accepted, a path ending in .png, .jpg or
+.jpeg is loaded from that file (`load_terrain_image`) instead of drawn.
 
 Bit-for-bit reproducibility: every pixel is computed in float64 from the PCG64 stream of
 ``numpy.random.default_rng`` (platform-independent) with only +, -, *, /, sqrt, floor, abs,
@@ -12,6 +16,8 @@ the uint8 bytes do not depend on the machine. ``generate_terrain`` returns uint8
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 TERRAIN_NAMES = ("sand", "grass", "ice")
@@ -21,7 +27,14 @@ ADVERSARIAL_NAMES = ("sand_lookalike", "ice_changed")
 """Adversarial scenario (`fig:toy_model_adversarial`): a sand that looks like sand (deep-sand pit)
 and an ice whose appearance was changed."""
 
-GENERATOR_NAMES = TERRAIN_NAMES + ADVERSARIAL_NAMES
+GROUND_NAMES = ("concrete", "flagstone", "gravel")
+"""The other grounds of the MJX scenes: the hard floor of system identification, and the grippy and
+slipping slopes of `sec:experiments_mars_slopes_JPL`."""
+
+GENERATOR_NAMES = TERRAIN_NAMES + ADVERSARIAL_NAMES + GROUND_NAMES
+
+IMAGE_FILE_SUFFIXES = (".png", ".jpg", ".jpeg")
+"""A terrain name ending in one of these (any case) is an image file, not a generator name."""
 
 IMAGE_SHAPE = (480, 640)
 """The paper's terrain image size (h, w) (`sec:simulation`)."""
@@ -233,6 +246,36 @@ def _ice(rng: np.random.Generator, shape, changed: bool = False) -> np.ndarray:
     return img * (1.0 + 0.03 * fine)[:, :, None]
 
 
+def _concrete(rng: np.random.Generator, shape) -> np.ndarray:
+    """Smooth grey concrete with faint mottling."""
+    lum = 0.9 + 0.1 * value_noise(rng, shape, 24.0) + 0.03 * rng.random(shape)
+    return np.array([0.62, 0.62, 0.60])[None, None, :] * lum[:, :, None]
+
+
+def _flagstone(rng: np.random.Generator, shape) -> np.ndarray:
+    """Large stone slabs of varying tone separated by dark joints (Voronoi cells of 12 random centres)."""
+    h, w = shape
+    y, x = _coords(shape)
+    centres = rng.random((12, 2)) * np.array([h, w], dtype=np.float64)
+    dy, dx = y[:, :, None] - centres[:, 0], x[:, :, None] - centres[:, 1]
+    d2 = dy * dy + dx * dx
+    tone = 0.85 + 0.3 * rng.random(12)
+    slab = tone[np.argmin(d2, axis=-1)]
+    nearest = np.sqrt(np.sort(d2, axis=-1)[:, :, :2])
+    joint = np.clip((nearest[:, :, 1] - nearest[:, :, 0]) / 3.0, 0.0, 1.0)
+    lum = slab * (0.45 + 0.55 * joint) + 0.05 * value_noise(rng, shape, 6.0)
+    return np.array([0.55, 0.45, 0.38])[None, None, :] * lum[:, :, None]
+
+
+def _gravel(rng: np.random.Generator, shape) -> np.ndarray:
+    """Dense small pebbles: high-frequency blobs of grey-brown."""
+    lum = 0.55 + 0.5 * value_noise(rng, shape, 2.5) + 0.15 * rng.random(shape)
+    return np.array([0.50, 0.47, 0.44])[None, None, :] * lum[:, :, None]
+
+
+_GROUNDS = {"concrete": _concrete, "flagstone": _flagstone, "gravel": _gravel}
+
+
 def _to_uint8(img: np.ndarray) -> np.ndarray:
     return np.floor(np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
@@ -243,21 +286,79 @@ def _check_shape(shape) -> tuple[int, int]:
     return int(shape[0]), int(shape[1])
 
 
+def is_image_file(name) -> bool:
+    """Whether a terrain image name is a path to an image file (ends in .png, .jpg or .jpeg, any case)."""
+    return isinstance(name, (str, os.PathLike)) and os.fspath(name).lower().endswith(IMAGE_FILE_SUFFIXES)
+
+
+def _read_rgb(path: str):
+    """The file's pixels as a Pillow RGB image; 16-bit grey scaled to 8 bits (Pillow's convert would clip it)."""
+    from PIL import Image  # Pillow is a requirement of matplotlib
+
+    with Image.open(path) as im:
+        im.load()
+        if im.mode.startswith("I;16") or im.mode == "I":
+            grey = np.floor(np.clip(np.asarray(im, np.float64) / 257.0, 0.0, 255.0) + 0.5).astype(np.uint8)
+            return Image.fromarray(np.repeat(grey[:, :, None], 3, axis=2), "RGB")
+        return im.convert("RGB")
+
+
+def load_terrain_image(path, shape: tuple[int, int] = IMAGE_SHAPE) -> np.ndarray:
+    """A terrain photo from a PNG or JPEG file of any size, as uint8 RGB (h, w, 3) like `generate_terrain`.
+
+    The photo is centre-cropped to the aspect ratio of ``shape`` (so its texture is not stretched), then
+    resized to ``shape``: area average when shrinking (Pillow's box filter), bilinear when enlarging. Both
+    run in integer fixed point without transcendental functions, so a PNG gives the same bytes on every
+    machine; JPEG decoding may differ between libjpeg builds. Alpha is dropped, grey becomes RGB.
+
+    Raises:
+      ValueError for a name without a .png/.jpg/.jpeg suffix, a missing file, or one that cannot be read.
+    """
+    if not is_image_file(path):
+        raise ValueError(f"terrain image file must end in one of {IMAGE_FILE_SUFFIXES}, got {path!r}")
+    h, w = _check_shape(shape)
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"terrain image file {path!r} not found")
+    from PIL import Image
+
+    try:
+        im = _read_rgb(path)
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
+        raise ValueError(f"cannot read terrain image file {path!r}: {e}") from e
+    src_w, src_h = im.size
+    if src_w * h > src_h * w:           # wider than the tile: crop the sides
+        crop_w, crop_h = max(1, round(src_h * w / h)), src_h
+    else:                               # taller: crop top and bottom
+        crop_w, crop_h = src_w, max(1, round(src_w * h / w))
+    left, top = (src_w - crop_w) // 2, (src_h - crop_h) // 2
+    resample = Image.Resampling.BOX if crop_h > h else Image.Resampling.BILINEAR
+    out = im.resize((w, h), resample=resample, box=(left, top, left + crop_w, top + crop_h))
+    return np.asarray(out, np.uint8).reshape(h, w, 3)
+
+
 def generate_terrain(name: str, seed: int = 0, shape: tuple[int, int] = IMAGE_SHAPE) -> np.ndarray:
-    """One procedural terrain image, uint8 RGB of shape (h, w, 3); same (name, seed, shape), same bytes.
+    """One terrain image, uint8 RGB of shape (h, w, 3); same (name, seed, shape), same bytes.
 
     Args:
-      name: one of GENERATOR_NAMES (sand, grass, ice, sand_lookalike, ice_changed).
+      name: one of GENERATOR_NAMES (sand, grass, ice, sand_lookalike, ice_changed, concrete, flagstone,
+        gravel), or a path to a .png/.jpg/.jpeg file, loaded by `load_terrain_image` (seed unused).
       seed: any non-negative integer; different seeds give different images of the same terrain.
       shape: (h, w) in pixels; default the paper's 480 x 640.
     """
-    if name not in _STREAM_ID:
-        raise ValueError(f"unknown terrain {name!r}; expected one of {GENERATOR_NAMES}")
+    from_file = is_image_file(name)
+    if not from_file and name not in _STREAM_ID:
+        raise ValueError(f"unknown terrain {name!r}; expected one of {GENERATOR_NAMES} "
+                         f"or an image file ending in one of {IMAGE_FILE_SUFFIXES}")
     if int(seed) < 0:
         raise ValueError(f"seed must be non-negative, got {seed}")
     shape = _check_shape(shape)
+    if from_file:
+        return load_terrain_image(name, shape)
     rng = _rng(name, seed)
-    if name == "sand":
+    if name in _GROUNDS:
+        img = _GROUNDS[name](rng, shape)
+    elif name == "sand":
         img = _sand(rng, shape)
     elif name == "sand_lookalike":
         img = _sand(rng, shape, lookalike=True)

@@ -4,8 +4,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs.mjx_scenes import TERRAINS, flat_scene, slopes_scene, surface_height, terrain_image
+from envs import mjx_scenes
+from envs.mjx_scenes import IMAGE_SHAPE, TERRAINS, flat_scene, slopes_scene, surface_height, terrain_image
 from envs.mjx_tracked import MjxTrackedWorld, native_rollout
+from magic_jax.vision import encoders
+from magic_jax.vision import terrain_images as ti
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +65,39 @@ def test_each_terrain_has_its_own_image_and_features():
     assert np.all(dist[~np.eye(len(imgs), dtype=bool)] > 1e-2)          # every pair of terrains looks different
     with pytest.raises(ValueError, match="unknown terrain"):
         terrain_image("lava")
+
+
+def test_images_and_encoder_are_the_shared_ones():
+    """One generator (magic_jax.vision.terrain_images) and one default encoder for every world."""
+    assert not hasattr(mjx_scenes, "_value_noise") and not hasattr(mjx_scenes, "_own_image")
+    assert mjx_scenes.default_encoder is encoders.default_encoder
+    s = flat_scene(np.zeros((4, 4), np.int32), terrain_names=tuple(TERRAINS))
+    enc = encoders.default_encoder()
+    for k, n in enumerate(s.terrain_names):
+        assert n in ti.GENERATOR_NAMES
+        np.testing.assert_array_equal(s.images[n], ti.terrain_image(n, 0, IMAGE_SHAPE))
+        np.testing.assert_array_equal(s.feature_images[k], np.asarray(enc(s.images[n])))
+
+
+def test_a_terrain_can_show_an_image_file(tmp_path):
+    """``images`` replaces a terrain's look by a photo (any size, resized); its physics stays the terrain's."""
+    import matplotlib.image
+
+    path = tmp_path / "my_concrete.png"
+    matplotlib.image.imsave(path, np.broadcast_to(np.array([90, 90, 200], np.uint8), (50, 70, 3)))
+    tm = np.array([[0, 1]], np.int32)
+    own = flat_scene(tm, terrain_names=("concrete", "grass"))
+    s = flat_scene(tm, terrain_names=("concrete", "grass"), images=(str(path), "grass"))
+    assert s.images["concrete"].shape == (*IMAGE_SHAPE, 3)
+    np.testing.assert_allclose(s.images["concrete"], np.broadcast_to(np.array([90, 90, 200]) / 255.0,
+                                                                     (*IMAGE_SHAPE, 3)), atol=1e-7)
+    np.testing.assert_array_equal(s.images["grass"], own.images["grass"])
+    assert not np.allclose(s.feature_images[0], own.feature_images[0])
+    np.testing.assert_array_equal(s.friction, own.friction)
+    with pytest.raises(ValueError, match="one image per terrain"):
+        flat_scene(tm, terrain_names=("concrete", "grass"), images=(str(path),))
+    with pytest.raises(ValueError, match="not found"):
+        slopes_scene(images=(str(tmp_path / "nope.jpg"), "gravel"))
 
 
 def test_gravel_slope_slips_more_than_flagstone_slope(slopes):

@@ -6,7 +6,7 @@ import pytest
 
 from magic_jax.vision import dino_weights as dw
 from magic_jax.vision import vit
-from magic_jax.vision.encoders import load_encoder
+from magic_jax.vision.encoders import default_encoder, load_encoder
 from tests.vision.torch_reference import dino_forward, import_timm, import_torch
 
 SMALL = vit.VIT_CONFIGS["vit_small_patch16"]
@@ -151,11 +151,17 @@ def test_missing_weights_message_says_where(tmp_path):
 def test_auto_picks_dino_when_the_file_is_there(tmp_path, monkeypatch):
     monkeypatch.delenv(dw.WEIGHTS_DIR_ENV, raising=False)
     assert load_encoder("auto", weights_dir=tmp_path).name == "texture"
+    assert default_encoder(weights_dir=tmp_path).name == "texture"
     dw.save_npz(_random_state(SMALL), tmp_path / "dino_deitsmall16_pretrain.npz")
     enc = load_encoder("auto", weights_dir=tmp_path)
     assert enc.name == "dino_vit_small_patch16" and (enc.patch_size, enc.feature_dim) == (16, 384)
     monkeypatch.setenv(dw.WEIGHTS_DIR_ENV, str(tmp_path))
     assert load_encoder("auto").name == "dino_vit_small_patch16"
+    # the one default of every world: the MJX scenes pick DINO too (the analytic world's load_encoder("auto"))
+    from envs.mjx_scenes import flat_scene
+
+    assert default_encoder().name == "dino_vit_small_patch16"
+    assert flat_scene(np.zeros((2, 2), np.int32), terrain_names=("concrete",)).feature_images.shape[-1] == 384
 
 
 def test_converter_command(tmp_path, capsys):

@@ -3,6 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from envs.terrain import features_under_robot
 from magic_jax.vision import feature_map as fm
 
 
@@ -52,48 +53,6 @@ def test_bad_layouts():
         fm.build_feature_map([imgs[0], imgs[1][:10]], np.array([[0, 1]]))
 
 
-def _ramp_map(h=120, w=240):
-    """Cell (r, c) holds the features (r, c): lookups can be read back as indices."""
-    r, c = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
-    return jnp.asarray(np.stack([r, c], -1).astype(np.float32))
-
-
-def test_features_under_robot_convention():
-    m = _ramp_map()
-    cell, origin, half = 0.1, (-1.0, -2.0), 0.3
-    # at x = 1.05, y = 2.05 the vehicle is in cell (row 40, col 20); heading +x: left is +y (3 rows up)
-    pose = jnp.array([1.05, 2.05, 0.0])
-    np.testing.assert_allclose(fm.track_points(pose, half), [[1.05, 2.35], [1.05, 1.75]], atol=1e-6)
-    np.testing.assert_allclose(fm.features_under_robot(m, pose, cell, origin, half), [40.0, 20.0])
-    rows, cols = fm.cell_index(m.shape[:2], fm.track_points(pose, half), cell, origin)
-    np.testing.assert_array_equal(rows, [43, 37])
-    np.testing.assert_array_equal(cols, [20, 20])
-    # heading +y: left is -x, i.e. the two cells are in the same row, columns 20 -/+ 3
-    pose = jnp.array([1.05, 2.05, np.pi / 2])
-    rows, cols = fm.cell_index(m.shape[:2], fm.track_points(pose, half), cell, origin)
-    np.testing.assert_array_equal(rows, [40, 40])
-    np.testing.assert_array_equal(cols, [17, 23])
-
-
-def test_features_under_robot_is_the_mean_of_two_cells_and_clips():
-    m = jnp.asarray(_feature_images(1, h=120, w=240, d=5)[0])
-    pose = jnp.array([2.0, 3.0, 0.7])
-    left, right = fm.track_points(pose, 0.25)
-    expect = 0.5 * (m[int(left[1] // 0.1), int(left[0] // 0.1)] + m[int(right[1] // 0.1), int(right[0] // 0.1)])
-    np.testing.assert_allclose(fm.features_under_robot(m, pose, 0.1, (0.0, 0.0), 0.25), expect, atol=1e-6)
-    far = fm.features_under_robot(m, jnp.array([-50.0, 100.0, 0.0]), 0.1, (0.0, 0.0), 0.25)
-    np.testing.assert_allclose(far, m[119, 0], atol=1e-6)  # off the map: nearest border cell
-
-
-def test_jit_and_vmap_over_poses():
-    m = jnp.asarray(_feature_images(1, h=120, w=240, d=5)[0])
-    poses = jnp.asarray(np.random.default_rng(0).uniform([0, 0, -3], [24, 12, 3], (64, 3)), jnp.float32)
-    f = jax.jit(jax.vmap(lambda p: fm.features_under_robot(m, p, 0.1, jnp.zeros(2), 0.2)))
-    out = f(poses)
-    assert out.shape == (64, 5)
-    np.testing.assert_allclose(out[7], fm.features_under_robot(m, poses[7], 0.1, jnp.zeros(2), 0.2), atol=1e-6)
-
-
 def test_projection_commutes_with_the_lookup():
     """Gathering the precomputed first layer equals applying the layer to the gathered features."""
     rng = np.random.default_rng(0)
@@ -102,7 +61,7 @@ def test_projection_commutes_with_the_lookup():
     b = jnp.asarray(rng.standard_normal(200), jnp.float32)
     projected = fm.project_feature_map(m, w, b)
     assert projected.shape == (120, 240, 200)
-    lookup = jax.jit(jax.vmap(lambda fmap, p: fm.features_under_robot(fmap, p, 0.1, jnp.zeros(2), 0.3),
+    lookup = jax.jit(jax.vmap(lambda fmap, p: features_under_robot(fmap, p, 0.1, jnp.zeros(2), 0.3),
                               in_axes=(None, 0)))
     poses = jnp.asarray(rng.uniform([0, 0, -3], [24, 12, 3], (32, 3)), jnp.float32)
     via_map = lookup(projected, poses)

@@ -88,3 +88,70 @@ def test_committed_assets_match_the_generator(stem):
     if night:
         expected = ti.darken(expected)
     np.testing.assert_array_equal(_read_png(path), expected)
+
+
+@pytest.mark.parametrize("name", ti.GROUND_NAMES)
+def test_mjx_grounds_come_from_this_generator(name):
+    """Concrete, flagstone and gravel (the MJX scenes' grounds) are drawn here too, in their own colours."""
+    img = ti.generate_terrain(name, 0, (96, 128))
+    r, g, b = img.reshape(-1, 3).mean(0)
+    assert r >= g >= b and 80 < r < 180                           # greys and browns
+    assert ti.terrain_image(name, 0, (96, 128)).dtype == np.float32
+
+
+def _write_image(path, rgb, **kwargs):
+    import matplotlib.image
+
+    matplotlib.image.imsave(path, rgb, **kwargs)
+    return path
+
+
+def test_image_file_round_trip_at_another_size(tmp_path):
+    """A PNG of any size loads as uint8 RGB at the requested tile size; a constant colour stays constant."""
+    const = np.broadcast_to(np.array([200, 120, 40], np.uint8), (37, 53, 3))
+    path = _write_image(tmp_path / "mud.png", const)
+    for shape in [(96, 128), (480, 640), (20, 16)]:                 # shrink, enlarge, other aspect ratio
+        img = ti.load_terrain_image(path, shape)
+        assert img.shape == (*shape, 3) and img.dtype == np.uint8
+        np.testing.assert_array_equal(img, np.broadcast_to(const[0, 0], img.shape))
+    # wherever a terrain image name is accepted: generate_terrain, terrain_image (night too), crossings
+    np.testing.assert_array_equal(ti.generate_terrain(str(path), 0, (96, 128)), ti.load_terrain_image(path, (96, 128)))
+    f = ti.terrain_image(str(path), shape=(64, 64), night=True)
+    assert f.dtype == np.float32 and 0.0 <= f.min() <= f.max() <= 1.0
+    np.testing.assert_allclose(f[0, 0], np.floor(const[0, 0] * ti.NIGHT_BRIGHTNESS + 0.5) / 255.0, atol=1e-7)
+    canvas, _ = ti.crossing_canvas("sand", str(path), (64, 96), band=40)
+    np.testing.assert_array_equal(canvas[:, -1], np.broadcast_to(const[0, 0], (64, 3)))
+    from PIL import Image
+
+    Image.fromarray(np.full((24, 24), 257 * 100, np.uint16)).save(tmp_path / "grey16.png")  # 16-bit grey
+    np.testing.assert_array_equal(ti.load_terrain_image(tmp_path / "grey16.png", (16, 16)), 100)
+
+
+def test_image_file_keeps_its_content_cropped_not_stretched(tmp_path):
+    """A wide photo is centre-cropped to the tile's aspect: left/right halves keep their colours, in order."""
+    rgb = np.zeros((40, 160, 3), np.uint8)
+    rgb[:, :80] = (255, 0, 0)
+    rgb[:, 80:] = (0, 0, 255)
+    img = ti.load_terrain_image(_write_image(tmp_path / "two.PNG", rgb), (20, 20)).astype(int)
+    assert img[:, :8, 0].min() == 255 and img[:, -8:, 2].min() == 255   # red left, blue right after the crop
+    grad = np.linspace(0.0, 1.0, 64)[None, :, None] * np.ones((64, 1, 3))  # a ramp keeps its range and order
+    ramp = ti.load_terrain_image(_write_image(tmp_path / "ramp.jpg", grad), (32, 32)).astype(int)
+    assert ramp.min() >= 0 and ramp.max() <= 255 and ramp[:, -1].mean() - ramp[:, 0].mean() > 200
+    assert np.all(np.diff(ramp[16].mean(-1)) >= -3)                       # JPEG: monotone up to its noise
+
+
+def test_bad_image_files_raise(tmp_path):
+    with pytest.raises(ValueError, match="not found"):
+        ti.load_terrain_image(tmp_path / "missing.png")
+    with pytest.raises(ValueError, match="not found"):
+        ti.generate_terrain(str(tmp_path / "missing.jpeg"))
+    (tmp_path / "junk.png").write_bytes(b"this is not a PNG")
+    with pytest.raises(ValueError, match="cannot read"):
+        ti.load_terrain_image(tmp_path / "junk.png")
+    (tmp_path / "photo.bmp").write_bytes(b"BM")
+    with pytest.raises(ValueError, match="must end in"):
+        ti.load_terrain_image(tmp_path / "photo.bmp")
+    with pytest.raises(ValueError, match="unknown terrain"):        # not a generator name, not an image file
+        ti.generate_terrain(str(tmp_path / "photo.bmp"))
+    with pytest.raises(ValueError, match="shape"):
+        ti.load_terrain_image(_write_image(tmp_path / "ok.png", np.zeros((4, 4, 3), np.uint8)), (8, 8))

@@ -1,0 +1,6 @@
+"""``python -m experiments NAME ...``: see `experiments.cli`."""
+import sys
+
+from experiments.cli import main
+
+sys.exit(main())

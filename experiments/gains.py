@@ -1,0 +1,72 @@
+"""The paper's gain tables, one place, and the controllers every experiment builds from them.
+
+Keys are the same in every table: ``k_d`` = (k_dx, k_domega) of K in `eq:main_controller`, ``k_p`` = (k_px, k_py)
+and ``k_psi`` of the position reference (`eq:v_I_error`, `eq:kinematic_angle`), and the adaptation gains
+``gamma0`` (Gamma_0 diag), ``Q``, ``R`` (diag) and ``lam`` (lambda).
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+# tab:control_coeffs_sim (the same for constant Phi and DNN Phi)
+SIM = {"k_d": (0.05, 0.1), "gamma0": 0.01, "R": 0.1, "Q": 1.0, "lam": 0.01}
+# tab:control_coeffs_slopes (both controllers; also used for the track degradation, which gives none of its own)
+SLOPES = {"k_p": (0.8, 0.8), "k_d": (0.5, 1.6), "k_psi": 2.3, "gamma0": 0.2, "Q": 0.1, "R": 5.0, "lam": 0.01}
+# tab:control_coeffs_ackermann (lateral control of the car; PD has no adaptation gains)
+ACKERMANN = {"k_p": 1.0, "k_d": 1.0, "gamma0": 1.5, "Q": 1.0, "R": 0.01, "lam": 0.05}
+
+TABLES = {"sim": SIM, "slopes": SLOPES, "ackermann": ACKERMANN}
+
+ADAPTATION_GAINS = ("gamma0", "Q", "R", "lam")
+
+
+def table(name: str) -> dict:
+    """A copy of one gain table (lists, not tuples, so it serialises as JSON and ``--set`` can replace entries)."""
+    if name not in TABLES:
+        raise ValueError(f"unknown gain table {name!r}; expected one of {sorted(TABLES)}")
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in TABLES[name].items()}
+
+
+def tracked_controllers(gains: dict, A, B, dt, adaptation: dict, which, basis=None, info=None, u_min=-jnp.inf,
+                        u_max=jnp.inf, oracle_basis=None) -> dict:
+    """The tracked vehicle's controllers by name, all with ``gains`` (a table above) and law `eq:main_controller`.
+
+    Names: ``pd`` (constant Phi, theta = 0, no adaptation), ``constant_phi`` (`eq:constant_phi`, theta_0 = 0),
+    ``constant_phi_no_adapt``, and with a trained ``basis`` and its training ``info``: ``dnn_phi`` (theta_0 =
+    the training set's converged theta, damped towards it), ``dnn_phi_no_adapt`` (theta held at theta_r,
+    `fig:toy_model_sim_adapt_coeffs`), ``dnn_phi_fixed_converged`` (theta held at the converged theta; not in
+    the paper); with an ``oracle_basis`` (true control-matrix error per terrain, theta = 1 exact):
+    ``oracle_phi_no_adapt`` and ``oracle_phi_full``. ``adaptation`` holds ``law``, ``gamma_sign`` and
+    ``discretisation``; the suffixes ``_diag``/``_full`` fix the law.
+    """
+    from magic_jax.basis import constant_phi
+    from magic_jax.control import make_controller
+
+    common = dict(A=A, B=B, dt=dt, k_d=list(gains["k_d"]), **{k: gains[k] for k in ADAPTATION_GAINS},
+                  gamma_sign=adaptation["gamma_sign"], discretisation=adaptation["discretisation"],
+                  u_min=u_min, u_max=u_max)
+    law = adaptation.get("law", "full")
+
+    def dnn(theta0, adapt):
+        if basis is None:
+            raise ValueError("DNN controllers need a trained basis")
+        return make_controller(basis=basis, theta0=jnp.asarray(theta0, jnp.float32), adapt=adapt, law=law, **common)
+
+    builders = {
+        "pd": lambda: make_controller(basis=constant_phi(), adapt=False, law=law, **common),
+        "constant_phi": lambda: make_controller(basis=constant_phi(), law=law, **common),
+        "constant_phi_no_adapt": lambda: make_controller(basis=constant_phi(), adapt=False, law=law, **common),
+        "constant_phi_diag": lambda: make_controller(basis=constant_phi(), law="diagonal", **common),
+        "constant_phi_full": lambda: make_controller(basis=constant_phi(), law="full", **common),
+        "dnn_phi": lambda: dnn(info["theta_converged"], True),
+        "dnn_phi_no_adapt": lambda: dnn(info["theta_r"], False),
+        "dnn_phi_fixed_converged": lambda: dnn(info["theta_converged"], False),
+        "oracle_phi_no_adapt": lambda: make_controller(basis=oracle_basis, theta0=jnp.ones(oracle_basis.shape[-1]),
+                                                       adapt=False, law=law, **common),
+        "oracle_phi_full": lambda: make_controller(basis=oracle_basis, theta0=jnp.ones(oracle_basis.shape[-1]),
+                                                   law="full", **common),
+    }
+    unknown = [w for w in which if w not in builders]
+    if unknown:
+        raise ValueError(f"unknown controllers {unknown}; expected some of {sorted(builders)}")
+    return {name: builders[name]() for name in which}

@@ -1,0 +1,136 @@
+"""The evaluation harness every experiment shares: seeds, the Monte-Carlo of each controller, statistics,
+figures, and the trained basis with train-if-missing.
+
+Every closed loop goes through `magic_jax.rollout.run_monte_carlo` (one jit cache, analytic and MJX worlds
+alike); per-seed randomisation of the world is a pure function ``randomize(world_params, key)`` vmapped with
+the closed loop.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from magic_jax.metrics import seed_statistics
+from magic_jax.rollout import run_monte_carlo, trajectory_metrics
+
+
+def seed_keys(seeds) -> jax.Array:
+    """One PRNG key per seed: ``jax.random.key(seed)``; ValueError for no seeds."""
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must hold at least one seed")
+    return jnp.stack([jax.random.key(s) for s in seeds])
+
+
+def controller_statistics(traj, dt: float) -> dict:
+    """Per-controller statistics over seeds: every metric of ``trajectory_metrics`` (median, p25, p75, mean,
+    std) and the steps where the B_hat inversion was regularised, u was clipped, or the Gamma bound acted."""
+    m = trajectory_metrics(traj, dt)
+    out = {k: seed_statistics(np.asarray(v)) for k, v in m.items()}
+    out["singular_steps"] = int(np.asarray(traj.singular).sum())
+    out["saturated_steps"] = int(np.asarray(traj.saturated).sum())
+    out["gamma_bound_steps"] = int(np.asarray(traj.gamma_bounded).sum())
+    return out
+
+
+def evaluate(world, world_params, controllers: dict, make_reference, seeds, n_steps: int, *, randomize=None,
+             stats_fn=None, label: str = "", say=print, metric: str = "cumulative_error", keep: bool = True):
+    """Run every controller over ``seeds`` (one jitted Monte-Carlo per controller) and summarise it.
+
+    ``stats_fn(name, traj) -> dict`` replaces ``controller_statistics``; ``keep`` returns the trajectories
+    (as NumPy) for figures. Returns (stats by controller, trajectories by controller or {}).
+    """
+    keys = seed_keys(seeds)
+    stats, trajs = {}, {}
+    for name, cp in controllers.items():
+        t0 = time.time()
+        traj = jax.tree.map(np.asarray, run_monte_carlo(world, world_params, cp, make_reference, keys, n_steps,
+                                                        randomize=randomize))
+        stats[name] = controller_statistics(traj, world.dt) if stats_fn is None else stats_fn(name, traj)
+        if keep:
+            trajs[name] = traj
+        say(f"  {label:16s} {name:24s} {time.time() - t0:6.1f} s  {metric} median {stats[name][metric]['median']:.4g}",
+            flush=True)
+    return stats, trajs
+
+
+def velocity_reference_fn(r: dict, n_steps: int, dt: float):
+    """key -> random velocity reference (`magic_jax.reference.random_velocity_reference`) from a config's
+    ``reference`` entry: ``v_range``, ``omega_range``, ``segment_range_s``, ``tau_smooth_s``."""
+    from magic_jax.reference import random_velocity_reference
+
+    def make(key):
+        return random_velocity_reference(key, n_steps, dt, v_range=tuple(r["v_range"]),
+                                         omega_range=tuple(r["omega_range"]),
+                                         segment_range=tuple(r["segment_range_s"]), tau_smooth=r["tau_smooth_s"])
+    return make
+
+
+def reduction_pct(baseline: float, ours: float) -> float:
+    """(baseline - ours) / baseline in percent."""
+    return 100.0 * (baseline - ours) / baseline
+
+
+def save_figure(fig, path: str, dpi: int = 120) -> None:
+    """Save a matplotlib figure atomically (temporary file in the same folder, then rename) and close it."""
+    import matplotlib.pyplot as plt
+
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def tracking_error_figure(trajs: dict, dt: float, path: str, title: str, marks: dict | None = None,
+                          colours=None):
+    """Euclidean position error vs time: mean (thick), +-1 std (band), every run (thin), per controller."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = colours or {"pd": "tab:gray", "constant_phi": "tab:blue", "dnn_phi": "tab:red"}
+    fig, ax = plt.subplots(figsize=(7.0, 3.8))
+    for name, traj in trajs.items():
+        err = np.linalg.norm(traj.pose[..., :2] - traj.p_d, axis=-1)
+        t = np.arange(err.shape[1]) * dt
+        c = colours.get(name, None)
+        for e in err:
+            ax.plot(t, e, color=c, lw=0.4, alpha=0.15)
+        mu, sd = err.mean(0), err.std(0)
+        ax.fill_between(t, mu - sd, mu + sd, color=c, alpha=0.2)
+        ax.plot(t, mu, color=c, lw=2.0, label=name.replace("_", " "))
+    for label, tm in (marks or {}).items():
+        ax.axvline(tm, color="k", ls=":", lw=1.0)
+        ax.text(tm, ax.get_ylim()[1] * 0.95, f" {label}", va="top", fontsize=8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("position error ||p - p_d|| [m]")
+    ax.set_title(title)
+    ax.legend(loc="upper left")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def ensure_basis(checkpoint: str, train_config: dict, make_log=None, world=None, law=None, print_fn=print):
+    """The trained basis of ``checkpoint`` as (basis, info), training it first if there is no checkpoint.
+
+    ``train_config`` is an `experiments.train` config (``data``, ``out``, ``results``, ``train`` and, for its
+    own collector, ``world``/``collector``); its ``out`` is set to ``checkpoint``. ``make_log(path)``, if given,
+    writes the driving log at ``train_config["data"]`` when it is missing (otherwise `experiments.train`
+    collects its own). ``world``/``law`` check the checkpoint's dimensions.
+    """
+    from experiments import train as train_exp
+    from magic_jax.checkpoint import load_basis
+
+    if not os.path.exists(os.path.join(checkpoint, "sidecar.json")):
+        print_fn(f"no checkpoint at {checkpoint}: training one first")
+        cfg = dict(train_config, out=checkpoint)
+        if make_log is not None and not os.path.exists(cfg["data"]):
+            make_log(cfg["data"])
+        train_exp.run(cfg, print_fn=print_fn)
+    return load_basis(checkpoint, world=world, law=law)

@@ -1,0 +1,230 @@
+"""What the MJX tracked-vehicle experiments share (`experiments.mjx_slopes`, `experiments.mjx_degradation`):
+the identified nominal model, the random-waypoint driver that logs training data, input limits, the position
+gains, the per-seed randomisation, the trained slopes basis, and the MJX-specific diagnostics."""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs.mjx_scenes import slopes_scene
+from envs.mjx_tracked import MjxTrackedWorld, no_degradation
+from experiments import gains as paper_gains
+from experiments import harness
+from magic_jax import dataset
+from magic_jax.laws import tracked_velocity_law
+from magic_jax.reference import PositionGains
+from magic_jax.vehicle import nominal_matrices, wrap_angle
+
+
+def nominal_model(sysid_dir: str):
+    """(A_n, B_n, VehicleParams) identified on flat concrete (runs sysid if its result is missing)."""
+    from experiments.sysid_mjx import load_or_identify
+
+    vp = load_or_identify(sysid_dir)
+    A, B = nominal_matrices(vp)
+    return A, B, vp
+
+
+def slopes_world(scene_cfg: dict):
+    """The slopes scene's MJX world and its default params."""
+    scene = slopes_scene(cross_slope_deg=scene_cfg["cross_slope_deg"], grades_deg=tuple(scene_cfg["grades_deg"]),
+                         lengths=tuple(scene_cfg["lengths"]), terrain_names=tuple(scene_cfg["terrain_names"]))
+    world = MjxTrackedWorld(scene)
+    return world, world.default_params()
+
+
+def input_limits(u_limits):
+    """(u_min, u_max), shape (2,) each, from ``None`` (no controller-side clip) or ``[u_min, u_max]``, where each
+    bound is a number (both inputs) or ``[u_v, u_omega]``."""
+    if u_limits is None:
+        return jnp.full(2, -jnp.inf, jnp.float32), jnp.full(2, jnp.inf, jnp.float32)
+    msg = (f"u_limits must be None or [u_min, u_max], each a number or [u_v, u_omega], with min < max, "
+           f"got {u_limits!r}")
+    try:
+        lo, hi = (np.broadcast_to(np.asarray(x, np.float64), (2,)) for x in u_limits)
+    except (TypeError, ValueError):
+        raise ValueError(msg) from None
+    if np.isnan(lo).any() or np.isnan(hi).any() or not (lo < hi).all():
+        raise ValueError(msg)
+    return jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)
+
+
+def position_gains(gains: dict) -> PositionGains:
+    """The position reference's gains (`eq:v_I_error`, `eq:kinematic_angle`) of a gain table."""
+    return PositionGains(k_p=jnp.asarray(gains["k_p"], jnp.float32), k_psi=jnp.float32(gains["k_psi"]))
+
+
+def controllers(config: dict, A, B, dt, which, basis=None, info=None, u_limits="config") -> dict:
+    """`experiments.gains.tracked_controllers` with the config's gains, adaptation and input limits."""
+    lo, hi = input_limits(config["u_limits"] if u_limits == "config" else u_limits)
+    return paper_gains.tracked_controllers(config["gains"], A, B, dt, config["adaptation"], which, basis, info,
+                                           u_min=lo, u_max=hi)
+
+
+@dataclasses.dataclass(frozen=True)
+class FrictionJitter:
+    """Per-seed randomisation: every terrain's Coulomb friction x U[1 - j, 1 + j] ("raked between runs").
+
+    A pure function of the key (`magic_jax.rollout.monte_carlo` vmaps it with the closed loop); frozen and
+    hashable, so the compiled closed loop is reused across calls with the same jitter.
+    """
+
+    jitter: tuple   # one j per terrain, or one for all
+
+    def __call__(self, params, key):
+        j = jnp.asarray(self.jitter, jnp.float32)
+        scale = 1.0 + j * jax.random.uniform(key, j.shape, minval=-1.0, maxval=1.0)
+        return params.replace(terrain_friction=params.terrain_friction * scale)
+
+
+def fixed_reference(reference):
+    """``make_reference`` for a reference that is the same for every seed."""
+    return lambda key: reference
+
+
+# ------------------------------------------------------------------------------------------ data log
+
+@struct.dataclass
+class WaypointDriver:
+    """Heads for a random waypoint in ``region`` at a random speed (turning on the spot when it is behind), picks a
+    new one when within 0.5 m, and adds a held random perturbation to both inputs (new value every
+    ``perturb_hold``) so the log excites the dynamics beyond the driver's habits."""
+
+    key: jax.Array
+    lo: jnp.ndarray          # (2,) x_min, y_min
+    hi: jnp.ndarray          # (2,) x_max, y_max
+    speed_range: jnp.ndarray  # (2,)
+    perturb_std: jnp.ndarray  # (2,)
+    u_max: jnp.ndarray       # (2,)
+    first_waypoint: jnp.ndarray  # (2,)
+    hold_min: int = struct.field(pytree_node=False, default=10)
+    hold_max: int = struct.field(pytree_node=False, default=40)
+
+    def init(self, obs):
+        return (self.first_waypoint, jnp.float32(0.3), jnp.zeros(2), jnp.int32(0))
+
+    def act(self, state, obs, k):
+        wp, speed, pert, hold = state
+        kk = jax.random.split(jax.random.fold_in(self.key, k), 4)
+        d = wp - obs.pose[:2]
+        reached = jnp.linalg.norm(d) < 0.5
+        wp = jnp.where(reached, jax.random.uniform(kk[0], (2,), minval=self.lo, maxval=self.hi), wp)
+        speed = jnp.where(reached, jax.random.uniform(kk[1], (), minval=self.speed_range[0],
+                                                      maxval=self.speed_range[1]), speed)
+        new_pert = hold <= 0
+        pert = jnp.where(new_pert, self.perturb_std * jax.random.normal(kk[2], (2,)), pert)
+        hold = jnp.where(new_pert, jax.random.randint(kk[3], (), self.hold_min, self.hold_max + 1), hold - 1)
+        d = wp - obs.pose[:2]
+        err = wrap_angle(jnp.arctan2(d[1], d[0]) - obs.pose[2])
+        u = jnp.stack([speed * jnp.maximum(jnp.cos(err), 0.0), 1.5 * err]) + pert
+        return jnp.clip(u, -self.u_max, self.u_max), (wp, speed, pert, hold)
+
+
+def waypoint_drives(world: MjxTrackedWorld, params, A, B, cfg: dict) -> dataset.DrivingLog:
+    """``num_drives`` drives of ``drive_s`` seconds by a `WaypointDriver` from random start poses; a DrivingLog
+    with residuals of the nominal model (A_n, B_n), through `magic_jax.dataset.drive`."""
+    dt = world.dt
+    n_steps = int(round(cfg["drive_s"] / dt))
+    x0, x1, y0, y1 = cfg["region"]
+    lo, hi = jnp.array([x0, y0]), jnp.array([x1, y1])
+    h_lo, h_hi = (max(1, int(round(h / dt))) for h in cfg["perturb_hold_s"])
+    model = tracked_velocity_law(A, B, 1.0)
+
+    def one(key):
+        k_start, k_psi, k_wp, k_reset, k_run = jax.random.split(key, 5)
+        start = jax.random.uniform(k_start, (2,), minval=lo, maxval=hi)
+        psi0 = jax.random.uniform(k_psi, (), minval=-jnp.pi, maxval=jnp.pi)
+        p = params.replace(init_pose=jnp.concatenate([start, psi0[None]]))
+        driver = WaypointDriver(key=k_run, lo=lo, hi=hi, speed_range=jnp.asarray(cfg["speed_range"], jnp.float32),
+                                perturb_std=jnp.asarray(cfg["perturb_std"], jnp.float32),
+                                u_max=jnp.asarray(cfg["u_max"], jnp.float32),
+                                first_waypoint=jax.random.uniform(k_wp, (2,), minval=lo, maxval=hi),
+                                hold_min=h_lo, hold_max=h_hi)
+        return dataset.drive(world, p, driver, k_reset, n_steps, model)
+
+    keys = jax.random.split(jax.random.key(cfg["seed"]), cfg["num_drives"])
+    drives = jax.jit(jax.vmap(one))(keys)
+    return dataset.log_from_drives(drives, dt, cfg["lpf_tau"], constant=(A, B))
+
+
+def slopes_basis(config: dict, print_fn=print):
+    """The DNN Phi trained on the slopes log (`experiments.mjx_slopes` config), logging and training it first
+    if the checkpoint is missing; returns (basis, info)."""
+    world, params = slopes_world(config["scene"])
+    A, B, _ = nominal_model(config["sysid_dir"])
+
+    def make_log(path):
+        t0 = time.time()
+        log = waypoint_drives(world, params, A, B, config["data"])
+        how = {"kind": "mjx_slopes waypoint drives", "data_config": config["data"], "scene": config["scene"],
+               "A": np.asarray(A).tolist(), "B": np.asarray(B).tolist(),
+               "command": "python -m experiments.mjx_slopes (collector)"}
+        dataset.save_log(path, log, how)
+        print_fn(f"logged {config['data']['num_drives']} x {config['data']['drive_s']:.0f} s on the slopes in "
+                 f"{time.time() - t0:.1f} s -> {path}")
+
+    tcfg = {"data": config["data"]["path"], "results": config["train_results"], "train": config["train"]}
+    return harness.ensure_basis(config["checkpoint"], tcfg, make_log=make_log, world=world,
+                                law=tracked_velocity_law(A, B, 1.0), print_fn=print_fn)
+
+
+# --------------------------------------------------------------------------------------- diagnostics
+
+def applied_track_commands(world, u, degradation=None):
+    """(..., T, 2) left/right track speeds the servos are sent for logged (..., T, 2) inputs u, after the fault.
+
+    The world's own ``track_speeds`` and ``degrade`` on its own clock (``control_times``), as in
+    `MjxTrackedWorld.step`; this is what the actuators' ctrlrange clamps. ``degradation`` is one unbatched
+    `envs.mjx_tracked.Degradation` (None: no fault).
+    """
+    u = jnp.asarray(u, jnp.float32)
+    deg = no_degradation() if degradation is None else degradation
+    per_step = jax.vmap(lambda t, u_t: world.degrade(deg, t, world.track_speeds(u_t)))
+    runs = u.reshape((-1,) + u.shape[-2:])
+    tracks = jax.vmap(per_step, in_axes=(None, 0))(world.control_times(u.shape[-2]), runs)
+    return np.asarray(tracks).reshape(u.shape)
+
+
+def mjx_statistics(traj, dt, B=None, world=None, degradation=None, box=None) -> dict:
+    """`experiments.harness.controller_statistics`, plus what explains a failure.
+
+    ``max_abs_u``: the largest |u_v|, |u_omega| commanded. ``phi_singular_values_median``: singular values of Phi
+    as an (n m, n_theta) matrix, median over runs and steps (how far a unit of theta moves B_hat; all 1 for
+    `eq:constant_phi`). With ``B`` (the nominal B_n): ``min_sigma_B_hat``, the smallest singular value of
+    B_n + Phi theta_hat reached in each run (statistics over runs). With ``world``: ``track_limit_steps``, steps
+    where a track speed sent to the servos (after the ``degradation``, if any) exceeded the actuators'
+    ctrlrange, which MuJoCo clamps. With ``box`` (a ``u_limits`` value): ``steps_outside_box``, steps whose u
+    lies outside that box.
+    """
+    from magic_jax.metrics import seed_statistics
+    from magic_jax.rollout import trajectory_metrics
+
+    out = harness.controller_statistics(traj, dt)
+    out["position_rmse_per_run"] = [float(x) for x in np.asarray(trajectory_metrics(traj, dt)["position_rmse"])]
+    u = np.asarray(traj.u)
+    out["max_abs_u"] = [float(x) for x in np.abs(u).reshape(-1, u.shape[-1]).max(axis=0)]
+    phi = np.asarray(traj.phi)
+    s_phi = np.linalg.svd(phi.reshape(phi.shape[:-3] + (-1, phi.shape[-1])), compute_uv=False)
+    out["phi_singular_values_median"] = [float(x) for x in np.median(s_phi.reshape(-1, s_phi.shape[-1]), axis=0)]
+    if B is not None:
+        sig = np.linalg.svd(np.asarray(B)[None, None] + np.asarray(traj.phi_theta), compute_uv=False)
+        out["min_sigma_B_hat"] = seed_statistics(sig[..., -1].min(axis=1))
+    if world is not None:
+        tracks = applied_track_commands(world, u, degradation)
+        limit = float(np.abs(world.mj_model.actuator_ctrlrange).min())
+        out["track_limit_steps"] = int((np.abs(tracks) > limit + 1e-6).any(axis=-1).sum())
+        out["track_speed_limit"] = limit
+    if box is not None:
+        lo, hi = (np.asarray(x) for x in input_limits(box))
+        out["steps_outside_box"] = int(((u < lo - 1e-6) | (u > hi + 1e-6)).any(axis=-1).sum())
+    return out
+
+
+def seed_params(base, init_pose, init_noise):
+    """The base params with the evaluation's start pose and its per-seed noise (drawn by ``reset`` from the key)."""
+    return base.replace(init_pose=jnp.asarray(init_pose, jnp.float32), init_noise=jnp.asarray(init_noise, jnp.float32))
