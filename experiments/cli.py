@@ -165,6 +165,19 @@ def run_experiment(name: str, seeds, overrides=(), out_dir: str | None = None, s
     return module.run(config)
 
 
+def tool_args(argv, doc: str, out_default, flag: str, flag_help: str):
+    """Parsed ``[--out DIR] [--FLAG]`` of a file-writing tool (`experiments.make_terrains`,
+    `experiments.vfm_analysis`), with ``args.out`` created."""
+    from pathlib import Path
+
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=out_default)
+    parser.add_argument(f"--{flag}", action="store_true", help=flag_help)
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    return args
+
+
 def run_benchmarks(only: str | None = None) -> list:
     """``make bench``: every benchmark module (or ``only`` a comma-separated subset); returns the failed ones."""
     failed = []

@@ -44,9 +44,14 @@ def evaluate(world, world_params, controllers: dict, make_reference, seeds, n_st
     ``stats_fn(name, traj) -> dict`` replaces ``controller_statistics``; ``keep`` returns the trajectories
     (as NumPy) for figures. Returns (stats by controller, trajectories by controller or {}).
     """
+    from tqdm import tqdm
+
     keys = seed_keys(seeds)
     stats, trajs = {}, {}
-    for name, cp in controllers.items():
+    bar = tqdm(controllers.items(), total=len(controllers), desc=label or "evaluate", unit="controller",
+               leave=False, disable=None)   # shown on a terminal only; logs keep the lines below
+    for name, cp in bar:
+        bar.set_postfix_str(name)
         t0 = time.time()
         traj = jax.tree.map(np.asarray, run_monte_carlo(world, world_params, cp, make_reference, keys, n_steps,
                                                         randomize=randomize))

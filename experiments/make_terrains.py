@@ -9,7 +9,6 @@ sand_lookalike.png and ice_changed.png (`fig:toy_model_adversarial`).
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import sys
 from pathlib import Path
@@ -44,11 +43,9 @@ def read_png(path: Path) -> np.ndarray:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=ASSET_DIR)
-    parser.add_argument("--check", action="store_true", help="compare the PNGs on disk with the generator")
-    args = parser.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
+    from experiments.cli import tool_args
+
+    args = tool_args(argv, __doc__, ASSET_DIR, "check", "compare the PNGs on disk with the generator")
     bad = 0
     for stem, image in asset_images().items():
         path = args.out / f"{stem}.png"

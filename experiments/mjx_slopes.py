@@ -31,6 +31,7 @@ from experiments import gains as paper_gains
 from experiments import harness, mjx_common
 from magic_jax.reference import PositionReference, line_trajectory
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
+from magic_jax.vision.encoders import default_encoder
 
 PAPER_RMSE = {"constant_phi": (0.130, 0.038), "dnn_phi": (0.061, 0.022)}   # tab:tracking_error_mars_yard
 PAPER_IMPROVEMENT_PCT = 53.0
@@ -97,7 +98,8 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
     improvement = 100.0 * (c - d) / c
     cfg_out = dict(config, sysid={"k1": vp.k1, "tau_v": vp.tau_v, "k2": vp.k2, "tau_omega": vp.tau_omega},
                    checkpoint_step=int(info["step"]), duration_s=duration, n_steps=n_steps,
-                   theta_converged=np.asarray(info["theta_converged"]).tolist())
+                   theta_converged=np.asarray(info["theta_converged"]).tolist(),
+                   encoder={"encoder": type(default_encoder()).__name__, "feature_dim": int(world.feature_dim)})
     scenarios = {"slopes": {"controllers": stats, "position_rmse_improvement_pct_dnn_vs_constant": improvement,
                             "paper": {"position_rmse_mean_std": PAPER_RMSE, "improvement_pct": PAPER_IMPROVEMENT_PCT}}}
     summary = summary_dict("mjx_slopes", seeds, cfg_out, scenarios)
@@ -150,7 +152,8 @@ def report_markdown(summary: dict, improvement: float) -> str:
         + ", ".join(f"{st[n]['saturated_steps']}" for n in ('constant_phi', 'dnn_phi')) + " steps (constant / DNN), "
         "and a track speed sent to the servos exceeded their ctrlrange in "
         + ", ".join(f"{st[n]['track_limit_steps']}" for n in ('constant_phi', 'dnn_phi')) + " steps.",
-        "- Features come from the project's default encoder on procedural images (no DINO weights here).",
+        f"- Features come from the project's default encoder ({cfg['encoder']['encoder']}, feature_dim "
+        f"{cfg['encoder']['feature_dim']}) on procedural images.",
         "- The training log is a random-waypoint driver, not tele-operation; the training step count is ours.", ""])
 
 

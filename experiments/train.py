@@ -184,7 +184,19 @@ def run(config: dict, print_fn=print):
     ckpt = TrainCheckpointer(config["out"], run_info, resumable=RESUMABLE_FIELDS)
     if ckpt.latest_step is not None:
         print_fn(f"resuming from {config['out']} step {ckpt.latest_step}")
-    result = train(tc, log, progress_fn=lambda s, m: print_fn(format_progress(s, tc.steps, m)), checkpointer=ckpt)
+    from tqdm import tqdm
+
+    start = ckpt.latest_step or 0
+    bar = tqdm(total=tc.steps, initial=start, desc="train", unit="step", leave=False, disable=None)
+
+    def progress(step, m):
+        bar.update(step - bar.n)
+        bar.set_postfix(loss=m.get("loss", m.get("val_loss")))
+        line = format_progress(step, tc.steps, m)
+        bar.write(line) if not bar.disable and print_fn is print else print_fn(line)
+
+    result = train(tc, log, progress_fn=progress, checkpointer=ckpt)
+    bar.close()
     ckpt.close()
     results = config["results"]
     plot_training_curve(result.history, os.path.join(results, "training_curve.png"),

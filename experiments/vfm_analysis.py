@@ -19,7 +19,6 @@ same architecture with random weights, labelled as such: not DINO.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -282,11 +281,9 @@ def report(summary: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=OUT_DIR)
-    parser.add_argument("--quick", action="store_true", help="12 sequence frames, no candidate ablations")
-    args = parser.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
+    from experiments.cli import tool_args
+
+    args = tool_args(argv, __doc__, OUT_DIR, "quick", "12 sequence frames, no candidate ablations")
     t_start = time.time()
 
     day_img = {n: np.stack([ti.terrain_image(n, s) for s in range(N_IMAGES)]) for n in ti.TERRAIN_NAMES}

@@ -16,7 +16,6 @@ import json
 import os
 import tempfile
 import zipfile
-from typing import Any
 
 import jax
 import jax.numpy as jnp

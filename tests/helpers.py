@@ -1,5 +1,4 @@
 """Shared set-ups for the controller tests: the paper's simulation gains on the analytic tracked world."""
-import jax
 import jax.numpy as jnp
 
 from envs.tracked_analytic import TrackedAnalyticWorld, uniform_terrain

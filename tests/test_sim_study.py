@@ -1,5 +1,4 @@
 """End-to-end simulation study at small scale: train a small Phi, run the three scenarios, check the outputs."""
-import copy
 import json
 import os
 
