@@ -26,7 +26,7 @@ test-fast: $(STAMP)
 eval: $(STAMP)
 	$(VPY) -m experiments eval --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
 
-# MJX experiments (issue 6): 471 s from a fresh clone on this 2-core CPU (log + training included), on top of make eval's 16 min, so kept apart.
+# MJX experiments (sysid, slopes, track degradation): kept apart from make eval for their run time (docs/mjx.md gives measured times).
 eval-mjx: $(STAMP)
 	$(VPY) -m experiments eval_mjx --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
 
