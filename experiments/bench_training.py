@@ -291,7 +291,7 @@ def main(argv=None):
     if not args.skip_train:
         from experiments.train import default_config
 
-        train_cfg = config if args.quick else ml.TrainConfig.from_dict(default_config()["train"])
+        train_cfg = config if args.quick else default_config().train
         if args.train_steps is not None:
             train_cfg = train_cfg.replace(steps=args.train_steps, log_every=min(train_cfg.log_every, args.train_steps))
         emit({**bench_train_run(log, train_cfg), **base})

@@ -9,9 +9,10 @@
     python -m experiments bench [--only bench_rollout,bench_mjx]   # ``make bench``
     python -m experiments bench_rollout -- --batches 1,40          # a tool's own options after ``--``
 
-``--set a.b=value`` replaces one entry of the experiment's ``default_config()`` (the value is JSON, else a
-string); the key must exist and the value must have the entry's type (numbers may be int or float, ``null``
-is accepted where the entry may be absent), so a typo fails before any work. ``--show-config`` prints the
+Each experiment's ``default_config()`` is a typed, frozen config (`experiments.config`). ``--set a.b=value``
+replaces one of its entries (the value is JSON, else a string); the key must exist and the value must have
+the entry's type (numbers may be int or float where the entry is a float, ``null`` only where the entry may
+be absent), so a typo fails before any work. ``--show-config`` prints the
 resulting config as JSON and stops.
 """
 from __future__ import annotations
@@ -132,6 +133,12 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def configure(default, items):
+    """The typed config ``default`` (an `experiments.config.Config`) with the ``--set`` ``items`` applied and
+    every entry's type checked (``ValueError`` naming the entry)."""
+    return type(default).from_dict(apply_overrides(default.to_dict(), items))
+
+
 def group_overrides(name: str, items, strict: bool = True) -> list:
     """The ``items`` that apply to experiment ``name``, checked against its config (and its ``validate_config``
     when it has one); ``strict``: every item must apply."""
@@ -139,7 +146,7 @@ def group_overrides(name: str, items, strict: bool = True) -> list:
     config, kept = module.default_config(), []
     for item in items:
         try:
-            config = apply_overrides(config, [item])
+            config = configure(config, [item])
             kept.append(item)
         except ValueError:
             if strict:
@@ -154,14 +161,14 @@ def run_experiment(name: str, seeds, overrides=(), out_dir: str | None = None, s
     """Run one registered experiment with its default config and ``overrides``; returns what its run returns."""
     exp = EXPERIMENTS[name]
     module = exp.load()
-    config = apply_overrides(module.default_config(), overrides)
+    config = configure(module.default_config(), overrides)
     if show_config:
-        say(json.dumps(config, indent=2, default=str))
+        say(json.dumps(config.to_dict(), indent=2, default=str))
         return config
     if exp.seeded:
         return module.run(seeds, config, out_dir=out_dir or exp.out)
     if out_dir is not None:
-        config = dict(config, **({"results": out_dir} if "results" in config else {"out": out_dir}))
+        config = config.replace(**({"results": out_dir} if "results" in config else {"out": out_dir}))
     return module.run(config)
 
 

@@ -20,14 +20,16 @@ TABLES = {"sim": SIM, "slopes": SLOPES, "ackermann": ACKERMANN}
 ADAPTATION_GAINS = ("gamma0", "Q", "R", "lam")
 
 
-def table(name: str) -> dict:
-    """A copy of one gain table (lists, not tuples, so it serialises as JSON and ``--set`` can replace entries)."""
+def table(name: str):
+    """One gain table as a typed `experiments.config.Gains` (frozen; ``.replace(R=...)`` for a changed copy)."""
+    from experiments.config import Gains
+
     if name not in TABLES:
         raise ValueError(f"unknown gain table {name!r}; expected one of {sorted(TABLES)}")
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in TABLES[name].items()}
+    return Gains(**TABLES[name])
 
 
-def tracked_controllers(gains: dict, A, B, dt, adaptation: dict, which, basis=None, info=None, u_min=-jnp.inf,
+def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, info=None, u_min=-jnp.inf,
                         u_max=jnp.inf, oracle_basis=None) -> dict:
     """The tracked vehicle's controllers by name, all with ``gains`` (a table above) and law `eq:main_controller`.
 
@@ -37,7 +39,8 @@ def tracked_controllers(gains: dict, A, B, dt, adaptation: dict, which, basis=No
     `fig:toy_model_sim_adapt_coeffs`), ``dnn_phi_fixed_converged`` (theta held at the converged theta; not in
     the paper); with an ``oracle_basis`` (true control-matrix error per terrain, theta = 1 exact):
     ``oracle_phi_no_adapt`` and ``oracle_phi_full``. ``adaptation`` holds ``law``, ``gamma_sign`` and
-    ``discretisation``; the suffixes ``_diag``/``_full`` fix the law.
+    ``discretisation``; the suffixes ``_diag``/``_full`` fix the law. ``gains`` and ``adaptation`` are typed
+    configs (`experiments.config.Gains`, `AdaptationChoice`) or mappings with the same keys.
     """
     from magic_jax.basis import constant_phi
     from magic_jax.control import make_controller

@@ -121,11 +121,11 @@ def tracking_error_figure(trajs: dict, dt: float, path: str, title: str, marks: 
     save_figure(fig, path)
 
 
-def ensure_basis(checkpoint: str, train_config: dict, make_log=None, world=None, law=None, print_fn=print):
+def ensure_basis(checkpoint: str, train_config, make_log=None, world=None, law=None, print_fn=print):
     """The trained basis of ``checkpoint`` as (basis, info), training it first if there is no checkpoint.
 
-    ``train_config`` is an `experiments.train` config (``data``, ``out``, ``results``, ``train`` and, for its
-    own collector, ``world``/``collector``); its ``out`` is set to ``checkpoint``. ``make_log(path)``, if given,
+    ``train_config`` is an `experiments.train.TrainRunConfig` (``data``, ``out``, ``results``, ``train`` and, for
+    its own collector, ``world``/``collector``); its ``out`` is set to ``checkpoint``. ``make_log(path)``, if given,
     writes the driving log at ``train_config["data"]`` when it is missing (otherwise `experiments.train`
     collects its own). ``world``/``law`` check the checkpoint's dimensions.
     """
@@ -134,7 +134,7 @@ def ensure_basis(checkpoint: str, train_config: dict, make_log=None, world=None,
 
     if not os.path.exists(os.path.join(checkpoint, "sidecar.json")):
         print_fn(f"no checkpoint at {checkpoint}: training one first")
-        cfg = dict(train_config, out=checkpoint)
+        cfg = train_exp.TrainRunConfig.coerce(train_config).replace(out=checkpoint)
         if make_log is not None and not os.path.exists(cfg["data"]):
             make_log(cfg["data"])
         train_exp.run(cfg, print_fn=print_fn)

@@ -33,7 +33,8 @@ def nominal_model(sysid_dir: str):
 def slopes_world(scene_cfg: dict):
     """The slopes scene's MJX world and its default params."""
     scene = slopes_scene(cross_slope_deg=scene_cfg["cross_slope_deg"], grades_deg=tuple(scene_cfg["grades_deg"]),
-                         lengths=tuple(scene_cfg["lengths"]), terrain_names=tuple(scene_cfg["terrain_names"]))
+                         lengths=tuple(scene_cfg["lengths"]), terrain_names=tuple(scene_cfg["terrain_names"]),
+                         images=scene_cfg["images"])
     world = MjxTrackedWorld(scene)
     return world, world.default_params()
 
@@ -161,14 +162,17 @@ def slopes_basis(config: dict, print_fn=print):
     def make_log(path):
         t0 = time.time()
         log = waypoint_drives(world, params, A, B, config["data"])
-        how = {"kind": "mjx_slopes waypoint drives", "data_config": config["data"], "scene": config["scene"],
+        how = {"kind": "mjx_slopes waypoint drives", "data_config": config["data"].to_dict(),
+               "scene": config["scene"].to_dict(),
                "A": np.asarray(A).tolist(), "B": np.asarray(B).tolist(),
                "command": "python -m experiments.mjx_slopes (collector)"}
         dataset.save_log(path, log, how)
         print_fn(f"logged {config['data']['num_drives']} x {config['data']['drive_s']:.0f} s on the slopes in "
                  f"{time.time() - t0:.1f} s -> {path}")
 
-    tcfg = {"data": config["data"]["path"], "results": config["train_results"], "train": config["train"]}
+    from experiments.train import TrainRunConfig
+
+    tcfg = TrainRunConfig(data=config["data"]["path"], results=config["train_results"], train=config["train"])
     return harness.ensure_basis(config["checkpoint"], tcfg, make_log=make_log, world=world,
                                 law=tracked_velocity_law(A, B, 1.0), print_fn=print_fn)
 

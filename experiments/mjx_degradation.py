@@ -19,7 +19,7 @@ where it asks for u outside the box) and tracks well without it; the report give
 """
 from __future__ import annotations
 
-import copy
+import dataclasses
 import os
 import sys
 import time
@@ -29,7 +29,9 @@ import numpy as np
 
 from envs.mjx_scenes import flat_scene
 from envs.mjx_tracked import MjxTrackedWorld, no_degradation, paper_degradation
+from experiments import gains as paper_gains
 from experiments import harness, mjx_common, mjx_slopes
+from experiments.config import AdaptationChoice, Config, Gains
 from magic_jax.reference import PositionReference, figure8_trajectory
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
 
@@ -38,21 +40,46 @@ PAPER_IMPROVEMENT_PCT = {"constant_phi": 23.0, "dnn_phi": 31.0}
 CONTROLLERS = ("pd", "constant_phi", "dnn_phi")
 
 
-def default_config() -> dict:
-    slopes = mjx_slopes.default_config()
-    return {
-        "slopes_config": slopes,          # where the DNN comes from (trained there if missing)
-        "figure8": {"center": [0.0, 0.0], "size": 2.0, "period_s": 30.0, "laps": 2},
-        "degradation": {"factor": 0.7, "period_s": 3.0, "duty": 0.5},
-        "eval": {"init_noise": [0.05, 0.05, 0.03], "friction_jitter": [0.05]},
-        "gains": dict(slopes["gains"]),
-        "u_limits": slopes["u_limits"],   # None: no controller-side clip; the vehicle's actuators limit it
-        # Sensitivity: the same faulted runs with a controller-side box on (u_v, u_omega) (None to skip).
-        "box_u_limits": [[-1.0, -3.0], [1.0, 3.0]],
-        "adaptation": dict(slopes["adaptation"]),
-        "sysid_dir": slopes["sysid_dir"],
-        "with_nominal": True,             # also run every controller without the fault
-    }
+@dataclasses.dataclass(frozen=True)
+class Figure8Config(Config):
+    center: tuple = (0.0, 0.0)
+    size: float = 2.0
+    period_s: float = 30.0
+    laps: int = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultConfig(Config):
+    """The right track's fault (`tab:tracking_error_fault`): speed x (1 - factor) on a square wave."""
+
+    factor: float = 0.7
+    period_s: float = 3.0
+    duty: float = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class DegradationEvalConfig(Config):
+    init_noise: tuple = (0.05, 0.05, 0.03)
+    friction_jitter: tuple = (0.05,)
+
+
+@dataclasses.dataclass(frozen=True)
+class DegradationConfig(Config):
+    slopes_config: mjx_slopes.SlopesConfig = dataclasses.field(default_factory=mjx_slopes.SlopesConfig)  # the DNN
+    figure8: Figure8Config = dataclasses.field(default_factory=Figure8Config)
+    degradation: FaultConfig = dataclasses.field(default_factory=FaultConfig)
+    eval: DegradationEvalConfig = dataclasses.field(default_factory=DegradationEvalConfig)
+    gains: Gains = dataclasses.field(default_factory=lambda: paper_gains.table("slopes"))
+    u_limits: tuple | None = None     # None: no controller-side clip; the vehicle's actuators limit it
+    # Sensitivity: the same faulted runs with a controller-side box on (u_v, u_omega) (None to skip).
+    box_u_limits: tuple | None = ((-1.0, -3.0), (1.0, 3.0))
+    adaptation: AdaptationChoice = AdaptationChoice(law="diagonal")
+    sysid_dir: str = "results/sysid"
+    with_nominal: bool = True         # also run every controller without the fault
+
+
+def default_config() -> DegradationConfig:
+    return DegradationConfig()
 
 
 def load_dnn(config: dict, print_fn=print):
@@ -173,7 +200,7 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds must hold at least one seed")
-    config = copy.deepcopy(default_config() if config is None else config)
+    config = DegradationConfig.coerce(config)
     for limits in (config["u_limits"], config.get("box_u_limits")):
         mjx_common.input_limits(limits)         # a bad limit fails here, not after loading or training Phi
     say = print if verbose else (lambda *a, **k: None)
@@ -230,7 +257,7 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
         fit["B_singular_values"] = np.linalg.svd(np.asarray(B) + np.asarray(fit["dB"]), compute_uv=False).tolist()
     scenarios["degraded"]["plant_fit_from_pd"] = plant
     scenarios["degraded"]["paper"] = {"position_rmse": PAPER_RMSE, "improvement_pct_vs_pd": PAPER_IMPROVEMENT_PCT}
-    cfg_out = dict(config, sysid={"k1": vp.k1, "tau_v": vp.tau_v, "k2": vp.k2, "tau_omega": vp.tau_omega},
+    cfg_out = dict(config.to_dict(), sysid={"k1": vp.k1, "tau_v": vp.tau_v, "k2": vp.k2, "tau_omega": vp.tau_omega},
                    checkpoint_step=int(info["step"]), duration_s=duration, n_steps=n_steps,
                    B_n=np.asarray(B).tolist())
     summary = summary_dict("mjx_degradation", seeds, cfg_out, scenarios)

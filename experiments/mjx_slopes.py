@@ -18,7 +18,7 @@ gravel, each 6 m long along x, both tilted 12 deg across the path, the gravel on
 """
 from __future__ import annotations
 
-import copy
+import dataclasses
 import os
 import sys
 import time
@@ -29,6 +29,8 @@ import numpy as np
 from envs.mjx_scenes import TERRAINS
 from experiments import gains as paper_gains
 from experiments import harness, mjx_common
+from experiments.config import AdaptationChoice, Config, Gains
+from magic_jax.meta_learning import TrainConfig
 from magic_jax.reference import PositionReference, line_trajectory
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
 from magic_jax.vision.encoders import default_encoder
@@ -38,35 +40,71 @@ PAPER_IMPROVEMENT_PCT = 53.0
 CONTROLLERS = ("constant_phi", "dnn_phi")
 
 
-def default_config() -> dict:
-    from magic_jax.meta_learning import TrainConfig
+@dataclasses.dataclass(frozen=True)
+class SceneConfig(Config):
+    """The slopes scene (`envs.mjx_scenes.slopes_scene`); ``images``: one image per terrain (a generator name or
+    a .png/.jpg file) in place of the terrains' own looks."""
 
-    return {
-        "scene": {"cross_slope_deg": 12.0, "grades_deg": [0.0, 5.0], "lengths": [6.0, 6.0],
-                  "terrain_names": ["flagstone", "gravel"]},
-        "sysid_dir": "results/sysid",
-        "data": {"path": "data/mjx_slopes/slopes_drive.npz", "num_drives": 4, "drive_s": 300.0, "seed": 0,
-                 "region": [0.5, 11.5, -2.5, 2.5], "speed_range": [0.1, 0.6], "perturb_std": [0.1, 0.3],
-                 "perturb_hold_s": [0.5, 2.0], "u_max": [1.0, 2.0], "lpf_tau": 0.0},
-        "checkpoint": "checkpoints/mjx_slopes",
-        "train_results": "results/mjx_slopes/train",
-        "train": TrainConfig(steps=2000).to_dict(),   # tab:hyperparameters; steps: ours (CPU budget)
-        "eval": {"start": [-1.0, 0.0], "end_x": 12.5, "speed": 0.4, "init_noise": [0.05, 0.05, 0.03],
-                 "friction_jitter": [0.05, 0.10]},
-        "gains": paper_gains.table("slopes"),   # tab:control_coeffs_slopes (both controllers)
-        # No controller-side clip of (u_v, u_omega): the paper gives none, and the vehicle limits itself (the
-        # MJCF's track-speed ctrlrange and torque forcerange, like the GVR-Bot's internal speed controller).
-        # A box here, e.g. [[-1, -3], [1, 3]], is a user choice; `experiments.mjx_degradation` reports it too.
-        "u_limits": None,
-        "adaptation": {"law": "diagonal", "gamma_sign": -1, "discretisation": "exact"},
-    }
+    cross_slope_deg: float = 12.0
+    grades_deg: tuple = (0.0, 5.0)
+    lengths: tuple = (6.0, 6.0)
+    terrain_names: tuple = ("flagstone", "gravel")
+    images: tuple | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class SlopesDataConfig(Config):
+    """The training log: random-waypoint drives on the slopes (`experiments.mjx_common.waypoint_drives`)."""
+
+    path: str = "data/mjx_slopes/slopes_drive.npz"
+    num_drives: int = 4
+    drive_s: float = 300.0
+    seed: int = 0
+    region: tuple = (0.5, 11.5, -2.5, 2.5)
+    speed_range: tuple = (0.1, 0.6)
+    perturb_std: tuple = (0.1, 0.3)
+    perturb_hold_s: tuple = (0.5, 2.0)
+    u_max: tuple = (1.0, 2.0)
+    lpf_tau: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SlopesEvalConfig(Config):
+    """The evaluation: a straight line across both slopes, start pose noise, friction jitter per terrain."""
+
+    start: tuple = (-1.0, 0.0)
+    end_x: float = 12.5
+    speed: float = 0.4
+    init_noise: tuple = (0.05, 0.05, 0.03)
+    friction_jitter: tuple = (0.05, 0.10)
+
+
+@dataclasses.dataclass(frozen=True)
+class SlopesConfig(Config):
+    scene: SceneConfig = dataclasses.field(default_factory=SceneConfig)
+    sysid_dir: str = "results/sysid"
+    data: SlopesDataConfig = dataclasses.field(default_factory=SlopesDataConfig)
+    checkpoint: str = "checkpoints/mjx_slopes"
+    train_results: str = "results/mjx_slopes/train"
+    train: TrainConfig = TrainConfig(steps=2000)   # tab:hyperparameters; steps: ours (CPU budget)
+    eval: SlopesEvalConfig = dataclasses.field(default_factory=SlopesEvalConfig)
+    gains: Gains = dataclasses.field(default_factory=lambda: paper_gains.table("slopes"))  # tab:control_coeffs_slopes
+    # No controller-side clip of (u_v, u_omega): the paper gives none, and the vehicle limits itself (the
+    # MJCF's track-speed ctrlrange and torque forcerange, like the GVR-Bot's internal speed controller).
+    # A box here, e.g. [[-1, -3], [1, 3]], is a user choice; `experiments.mjx_degradation` reports it too.
+    u_limits: tuple | None = None
+    adaptation: AdaptationChoice = AdaptationChoice(law="diagonal")
+
+
+def default_config() -> SlopesConfig:
+    return SlopesConfig()
 
 
 def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=True) -> dict:
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds must hold at least one seed")
-    config = copy.deepcopy(default_config() if config is None else config)
+    config = SlopesConfig.coerce(config)
     mjx_common.input_limits(config["u_limits"])   # a bad u_limits fails here, not after the training
     say = print if verbose else (lambda *a, **k: None)
     t0 = time.time()
@@ -96,7 +134,7 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
                                     stats_fn=stats_fn, label="slopes", say=say, metric="position_rmse")
     c, d = (stats[k]["position_rmse"]["mean"] for k in ("constant_phi", "dnn_phi"))
     improvement = 100.0 * (c - d) / c
-    cfg_out = dict(config, sysid={"k1": vp.k1, "tau_v": vp.tau_v, "k2": vp.k2, "tau_omega": vp.tau_omega},
+    cfg_out = dict(config.to_dict(), sysid={"k1": vp.k1, "tau_v": vp.tau_v, "k2": vp.k2, "tau_omega": vp.tau_omega},
                    checkpoint_step=int(info["step"]), duration_s=duration, n_steps=n_steps,
                    theta_converged=np.asarray(info["theta_converged"]).tolist(),
                    encoder={"encoder": type(default_encoder()).__name__, "feature_dim": int(world.feature_dim)})

@@ -18,6 +18,7 @@ Scenarios (documented in ``SCENARIOS``):
 from __future__ import annotations
 
 import copy
+import dataclasses
 import sys
 
 import jax
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 from experiments import gains as paper_gains
 from experiments import harness
 from experiments import train as train_exp
+from experiments.config import AdaptationChoice, Config, Gains, VelocityReferenceConfig
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
 
 PAPER_REDUCTION_PCT = 90.1  # in-distribution cumulative-error reduction of DNN Phi vs constant Phi
@@ -39,30 +41,31 @@ SCENARIOS = {
 CONTROLLERS = ("constant_phi", "dnn_phi", "dnn_phi_no_adapt", "dnn_phi_fixed_converged", "pd")
 
 
-def default_config() -> dict:
-    base = train_exp.default_config()
-    return {
-        "world": base["world"],
-        "checkpoint": base["out"],
-        "duration_s": 60.0,
-        "reference": {"v_range": [0.0, 1.0], "omega_range": [-0.5, 0.5], "segment_range_s": [2.0, 6.0],
-                      "tau_smooth_s": 0.5},
-        "start_box": [0.0, 60.0, 0.0, 30.0],
-        "gains": paper_gains.table("sim"),   # tab:control_coeffs_sim (same for constant Phi and DNN Phi)
-        # eq:adapt_law's diagonal Gamma with the Kalman sign (the typeset + sign escapes with these gains)
-        "adaptation": {"law": "diagonal", "gamma_sign": -1, "discretisation": "exact"},
-        "scenarios": copy.deepcopy(SCENARIOS),
-    }
+@dataclasses.dataclass(frozen=True)
+class SimStudyConfig(Config):
+    """The simulation study: the training world, the checkpoint, runs, references, gains and scenarios."""
+
+    world: train_exp.WorldConfig = dataclasses.field(default_factory=train_exp.WorldConfig)
+    checkpoint: str = train_exp.DEFAULT_OUT
+    duration_s: float = 60.0
+    reference: VelocityReferenceConfig = dataclasses.field(default_factory=VelocityReferenceConfig)
+    start_box: tuple = (0.0, 60.0, 0.0, 30.0)
+    gains: Gains = dataclasses.field(default_factory=lambda: paper_gains.table("sim"))  # tab:control_coeffs_sim
+    # eq:adapt_law's diagonal Gamma with the Kalman sign (the typeset + sign escapes with these gains)
+    adaptation: AdaptationChoice = AdaptationChoice(law="diagonal")
+    scenarios: dict = dataclasses.field(default_factory=lambda: copy.deepcopy(SCENARIOS))
+
+
+def default_config() -> SimStudyConfig:
+    return SimStudyConfig()
 
 
 def scenario_world(config: dict, scenario: str):
     """(world, params, A, B, info) of one scenario: the training world with the scenario's images and eta."""
     s = config["scenarios"][scenario]
-    wcfg = copy.deepcopy(config["world"])
-    wcfg["images"] = s["images"]
-    wcfg["night"] = s["night"]
+    wcfg = config["world"].replace(images=tuple(s["images"]), night=bool(s["night"]))
     if s["eta"] is not None:
-        wcfg["eta"] = s["eta"]
+        wcfg = wcfg.replace(eta=tuple(s["eta"]))
     world, params, A, B, info = train_exp.build_world(wcfg)
     params = params.replace(start_box=jnp.asarray(config["start_box"], jnp.float32))
     return world, params, A, B, info
@@ -117,7 +120,7 @@ def training_coverage(out_path: str, train_config: dict | None = None) -> float:
 
 
 def run(seeds, config=None, out_dir="results/sim_study", figures=True, verbose=True) -> dict:
-    config = default_config() if config is None else config
+    config = SimStudyConfig.coerce(config)
     basis, info = ensure_checkpoint(config, print_fn=print if verbose else (lambda *a: None))
     scenarios, reductions, all_trajs, worlds = {}, {}, {}, {}
     for scenario in config["scenarios"]:
@@ -126,7 +129,7 @@ def run(seeds, config=None, out_dir="results/sim_study", figures=True, verbose=T
                                "cumulative_error_reduction_pct_dnn_vs_constant": reduction_pct(stats)}
         reductions[scenario] = reduction_pct(stats)
         all_trajs[scenario], worlds[scenario] = trajs, w
-    cfg_out = copy.deepcopy(config)
+    cfg_out = config.to_dict()
     cfg_out["checkpoint_step"] = int(info["step"])
     cfg_out["encoder"] = worlds["in_distribution"][2]
     summary = summary_dict("sim_study", seeds, cfg_out, scenarios)

@@ -13,6 +13,7 @@ The Gauss-Newton fit becomes A_n, B_n for the controllers of the MJX experiments
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -24,6 +25,7 @@ import numpy as np
 
 from envs.mjx_scenes import flat_scene
 from envs.mjx_tracked import MjxTrackedWorld
+from experiments.config import Config
 from experiments.harness import save_figure
 from magic_jax import report
 from magic_jax.dataset import OpenLoopInputs, drive
@@ -179,11 +181,16 @@ def main_identify(out_dir: str = DEFAULT_OUT) -> dict:
     return {"fit_gn": fit_gn, "fit_ls": fit_ls, "summary": out}
 
 
-def default_config() -> dict:
-    return {"out": DEFAULT_OUT}
+@dataclasses.dataclass(frozen=True)
+class SysidConfig(Config):
+    out: str = DEFAULT_OUT   # results folder
 
 
-def run(config: dict) -> dict:
+def default_config() -> SysidConfig:
+    return SysidConfig()
+
+
+def run(config: SysidConfig) -> dict:
     """`experiments.cli` entry: identify and write the results to ``config["out"]``."""
     return main_identify(config["out"])
 

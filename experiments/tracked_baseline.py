@@ -11,6 +11,7 @@ perfectly trained DNN Phi until the meta-learned one exists.
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 import jax.numpy as jnp
@@ -19,6 +20,7 @@ from envs.terrain import TerrainMap, block_layout, one_hot_features
 from envs.tracked_analytic import TrackedAnalyticWorld
 from experiments import gains as paper_gains
 from experiments import harness
+from experiments.config import AdaptationChoice, Config, Gains, VehicleConfig, VelocityReferenceConfig
 from magic_jax.basis import terrain_oracle_basis
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
 from magic_jax.vehicle import VehicleParams, nominal_matrices
@@ -28,26 +30,35 @@ CONTROLLERS = ("pd", "constant_phi_no_adapt", "constant_phi_diag", "constant_phi
                "oracle_phi_full")
 
 
-def default_config() -> dict:
-    return {
-        "dt": 0.05, "duration_s": 60.0, "map_shape": [120, 240], "blocks": [4, 6], "cell_size_m": 0.25,
-        "terrains": ["sand", "grass", "ice"], "eta": [0.7, 1.0, 0.4],
-        "vehicle": {"tau_v": 0.5, "tau_omega": 0.3, "k1": 1.0, "k2": 1.0, "x_icr": 0.0},
-        "start_box": [10.0, 50.0, 5.0, 25.0],
-        "reference": {"v_range": [0.0, 1.0], "omega_range": [-0.5, 0.5], "segment_range_s": [2.0, 6.0],
-                      "tau_smooth_s": 0.5},
-        "gains": paper_gains.table("sim"),   # tab:control_coeffs_sim
-        "adaptation": {"gamma_sign": -1, "discretisation": "exact"},
-    }
+@dataclasses.dataclass(frozen=True)
+class BaselineConfig(Config):
+    """The analytic tracked vehicle on the block map with one-hot features, and its runs."""
+
+    dt: float = 0.05
+    duration_s: float = 60.0
+    map_shape: tuple = (120, 240)
+    blocks: tuple = (4, 6)
+    cell_size_m: float = 0.25
+    terrains: tuple = ("sand", "grass", "ice")
+    eta: tuple = (0.7, 1.0, 0.4)
+    vehicle: VehicleConfig = dataclasses.field(default_factory=VehicleConfig)
+    start_box: tuple = (10.0, 50.0, 5.0, 25.0)
+    reference: VelocityReferenceConfig = dataclasses.field(default_factory=VelocityReferenceConfig)
+    gains: Gains = dataclasses.field(default_factory=lambda: paper_gains.table("sim"))   # tab:control_coeffs_sim
+    adaptation: AdaptationChoice = AdaptationChoice()
 
 
-def build(config: dict):
+def default_config() -> BaselineConfig:
+    return BaselineConfig()
+
+
+def build(config: BaselineConfig):
     world = TrackedAnalyticWorld(dt=config["dt"])
     ids = block_layout(tuple(config["map_shape"]), tuple(config["blocks"]), len(config["terrains"]))
     terrain = TerrainMap(terrain_ids=ids, features=one_hot_features(ids, len(config["terrains"])),
                          eta=jnp.asarray(config["eta"], jnp.float32), cell_size=jnp.asarray(config["cell_size_m"]),
                          origin=jnp.zeros(2))
-    wp = world.default_params(terrain=terrain, vehicle=VehicleParams(**config["vehicle"]))
+    wp = world.default_params(terrain=terrain, vehicle=VehicleParams(**config["vehicle"].to_dict()))
     wp = wp.replace(start_box=jnp.asarray(config["start_box"], jnp.float32))
     A, B = nominal_matrices(wp.vehicle)
     oracle = terrain_oracle_basis(B, jnp.asarray(config["eta"]))
@@ -58,16 +69,17 @@ def build(config: dict):
 
 
 def run(seeds, config=None, out_dir="results/tracked_baseline", verbose=True) -> dict:
-    config = default_config() if config is None else config
+    config = BaselineConfig.coerce(config)
     world, wp, controllers, make_reference, n_steps = build(config)
     results, _ = harness.evaluate(world, wp, controllers, make_reference, seeds, n_steps, label="block_terrain",
                                   say=print if verbose else (lambda *a, **k: None), keep=False)
-    summary = summary_dict("tracked_baseline", seeds, config, {"block_terrain": {"controllers": results}})
+    plain = config.to_dict()
+    summary = summary_dict("tracked_baseline", seeds, plain, {"block_terrain": {"controllers": results}})
     write_summary(out_dir, summary)
     table = metrics_table(results)
     report = ["# Analytic tracked vehicle: PD vs constant Phi (40-seed baseline)", "",
-              f"Seeds: {len(seeds)}; {config['duration_s']} s per run; terrains {config['terrains']} with eta "
-              f"{config['eta']}; gains of tab:control_coeffs_sim; adaptation sign {config['adaptation']['gamma_sign']}"
+              f"Seeds: {len(seeds)}; {config['duration_s']} s per run; terrains {plain['terrains']} with eta "
+              f"{plain['eta']}; gains of tab:control_coeffs_sim; adaptation sign {config['adaptation']['gamma_sign']}"
               f" ({config['adaptation']['discretisation']} discretisation).", "",
               "`pd` and `constant_phi_no_adapt` are the same controller by construction (theta = 0).", "",
               table, ""]

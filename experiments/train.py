@@ -16,43 +16,76 @@ writes ``training_curve.png`` and ``summary.json`` to ``--results``.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
 
 import numpy as np
 
+from experiments.config import Config, VehicleConfig
+from magic_jax.meta_learning import TrainConfig
+
 DEFAULT_DATA = "data/train/tracked_sim.npz"
 DEFAULT_OUT = "checkpoints/basis"
 DEFAULT_RESULTS = "results/train"
 
 
-def default_config() -> dict:
-    """The experiment config: world and collector (to make the log if missing) and TrainConfig fields."""
-    from magic_jax.meta_learning import TrainConfig
+@dataclasses.dataclass(frozen=True)
+class WorldConfig(Config):
+    """The analytic tracked world on the block map (`experiments.train.build_world`)."""
 
-    return {
-        "data": DEFAULT_DATA,
-        "out": DEFAULT_OUT,
-        "results": DEFAULT_RESULTS,
-        "world": {
-            "dt": 0.05, "map_shape": [120, 240], "blocks": [4, 6], "cell_size_m": 0.25,
-            "terrains": ["sand", "grass", "ice"], "eta": [0.7, 1.0, 0.4],
-            "vehicle": {"tau_v": 0.5, "tau_omega": 0.3, "k1": 1.0, "k2": 1.0, "x_icr": 0.0},
-            "start_box": [10.0, 50.0, 5.0, 25.0], "obs_noise_std": [0.0, 0.0], "encoder": "auto",
-            "image_seed": 0,
-        },
-        "collector": {"num_trajectories": 1, "num_steps": 150_000, "u_low": [0.0, -1.0], "u_high": [1.0, 1.0],
-                      "hold_s": [0.5, 3.0], "lpf_tau": 0.0, "seed": 0},
-        "train": TrainConfig().to_dict(),
-    }
+    dt: float = 0.05
+    map_shape: tuple = (120, 240)
+    blocks: tuple = (4, 6)
+    cell_size_m: float = 0.25
+    terrains: tuple = ("sand", "grass", "ice")
+    eta: tuple = (0.7, 1.0, 0.4)
+    vehicle: VehicleConfig = dataclasses.field(default_factory=VehicleConfig)
+    start_box: tuple = (10.0, 50.0, 5.0, 25.0)
+    obs_noise_std: tuple = (0.0, 0.0)
+    encoder: str = "auto"
+    image_seed: int = 0
+    images: tuple | None = None   # the image each terrain slot shows (a generator name or a .png/.jpg file); None:
+    night: bool = False           # the terrains' own; night darkens every image (the sim study's scenarios)
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectorConfig(Config):
+    """Random piecewise-constant driving (`magic_jax.dataset.collect`) that makes the log if it is missing."""
+
+    num_trajectories: int = 1
+    num_steps: int = 150_000
+    u_low: tuple = (0.0, -1.0)
+    u_high: tuple = (1.0, 1.0)
+    hold_s: tuple = (0.5, 3.0)
+    lpf_tau: float = 0.0
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainRunConfig(Config):
+    """``make train``: the log (``data``, collected on ``world`` by ``collector`` if missing), Algorithm 1's
+    hyperparameters (``train``, `magic_jax.meta_learning.TrainConfig`), checkpoints (``out``) and results."""
+
+    data: str = DEFAULT_DATA
+    out: str = DEFAULT_OUT
+    results: str = DEFAULT_RESULTS
+    world: WorldConfig = dataclasses.field(default_factory=WorldConfig)
+    collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+
+def default_config() -> TrainRunConfig:
+    """The experiment config: world and collector (to make the log if missing) and TrainConfig fields."""
+    return TrainRunConfig()
 
 
 # ----------------------------------------------------------------------------------------------------
 # Data
 
 
-def build_world(world_cfg: dict):
+def build_world(world_cfg: WorldConfig):
     """The analytic tracked world on the block map with encoder features; returns (world, params, A, B, info)."""
     import jax.numpy as jnp
 
@@ -65,9 +98,9 @@ def build_world(world_cfg: dict):
 
     encoder = load_encoder(world_cfg["encoder"])
     # Scenario overrides (experiments.sim_study): which image each terrain slot shows, and night darkening.
-    names = world_cfg.get("images", world_cfg["terrains"])
+    names = world_cfg["images"] or world_cfg["terrains"]
     raw = [generate_terrain(name, world_cfg["image_seed"]) for name in names]
-    if world_cfg.get("night", False):
+    if world_cfg["night"]:
         raw = [darken(img) for img in raw]
     images = jnp.stack([jnp.asarray(to_float(img)) for img in raw])
     feature_images = encoder(images)
@@ -76,14 +109,14 @@ def build_world(world_cfg: dict):
     terrain = TerrainMap(terrain_ids=ids, features=features, eta=jnp.asarray(world_cfg["eta"], jnp.float32),
                          cell_size=jnp.asarray(world_cfg["cell_size_m"], jnp.float32), origin=jnp.zeros(2))
     world = TrackedAnalyticWorld(dt=world_cfg["dt"], feature_dim=int(features.shape[-1]), wrap_map=True)
-    params = world.default_params(terrain=terrain, vehicle=VehicleParams(**world_cfg["vehicle"]))
+    params = world.default_params(terrain=terrain, vehicle=VehicleParams(**world_cfg["vehicle"].to_dict()))
     params = params.replace(start_box=jnp.asarray(world_cfg["start_box"], jnp.float32),
                             obs_noise_std=jnp.asarray(world_cfg["obs_noise_std"], jnp.float32))
     A, B = nominal_matrices(params.vehicle)
     return world, params, A, B, {"encoder": type(encoder).__name__, "feature_dim": int(features.shape[-1])}
 
 
-def make_log(config: dict, path: str, print_fn=print) -> dict:
+def make_log(config: TrainRunConfig, path: str, print_fn=print) -> dict:
     """Collect the driving log on the configured world and save it (with how it was made) to ``path``."""
     import jax
 
@@ -95,7 +128,7 @@ def make_log(config: dict, path: str, print_fn=print) -> dict:
     log, how = dataset.collect(world, params, jax.random.key(c["seed"]), num_trajectories=c["num_trajectories"],
                                num_steps=c["num_steps"], A=A, B=B, u_low=c["u_low"], u_high=c["u_high"],
                                hold_s=tuple(c["hold_s"]), lpf_tau=c["lpf_tau"])
-    how.update({"world_config": config["world"], "collector_config": c, **info,
+    how.update({"world_config": config["world"].to_dict(), "collector_config": c.to_dict(), **info,
                 "command": "python -m experiments.train (collector)"})
     meta = dataset.save_log(path, log, how)
     print_fn(f"collected {c['num_trajectories']} x {c['num_steps']} steps ({info['encoder']}, feature_dim "
@@ -152,23 +185,21 @@ def format_progress(step: int, total: int, m: dict) -> str:
 # CLI
 
 
-def validate_config(config: dict) -> None:
+def validate_config(config: TrainRunConfig) -> None:
     """ValueError naming the field for a bad training config (checked by `experiments.cli` before any work)."""
-    from magic_jax.meta_learning import TrainConfig, validate_config as validate_train
+    from magic_jax.meta_learning import validate_config as validate_train
 
-    try:
-        validate_train(TrainConfig.from_dict(config["train"]))
-    except TypeError as e:
-        raise ValueError(str(e)) from None
+    validate_train(TrainRunConfig.coerce(config).train)
 
 
-def run(config: dict, print_fn=print):
+def run(config: TrainRunConfig, print_fn=print):
     """Make the log if missing, train (resuming), write the curve and summary. Returns the TrainResult."""
     from magic_jax import dataset, report
     from magic_jax.checkpoint import TrainCheckpointer
-    from magic_jax.meta_learning import RESUMABLE_FIELDS, TrainConfig, train
+    from magic_jax.meta_learning import RESUMABLE_FIELDS, train
 
-    tc = TrainConfig.from_dict(config["train"])
+    config = TrainRunConfig.coerce(config)
+    tc = config.train
     path = config["data"]
     if not os.path.exists(path):
         print_fn(f"no driving log at {path}; collecting one")

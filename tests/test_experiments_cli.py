@@ -60,3 +60,22 @@ def test_show_config_and_list(capsys):
     assert cli.main(["list"]) == 0
     listing = capsys.readouterr().out
     assert all(name in listing for name in (*cli.EXPERIMENTS, *cli.GROUPS, "bench"))
+
+
+def test_configs_are_typed_frozen_and_round_trip():
+    import dataclasses
+
+    from experiments import mjx_degradation, sim_study, train
+    for module in (sim_study, train, mjx_degradation):
+        cfg = module.default_config()
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            cfg.gains = None                              # a run cannot change its config
+        assert type(cfg).from_dict(cfg.to_dict()) == cfg
+    cfg = sim_study.default_config()
+    assert cfg["gains"]["R"] == cfg.gains.R == 0.1 and cfg.gains.k_d == (0.05, 0.1)   # tab:control_coeffs_sim
+    with pytest.raises(ValueError, match="config entry gains.R must be float"):
+        type(cfg).from_dict(dict(cfg.to_dict(), gains=dict(cfg.gains.to_dict(), R="big")))
+    with pytest.raises(ValueError, match=r"unknown config entries \['world.bogus'\]"):
+        type(cfg).from_dict(dict(cfg.to_dict(), world={"bogus": 1}))
+    with pytest.raises(SystemExit, match="mjx_slopes.*u_limits must be tuple or null, got 3"):
+        cli.main(["mjx_slopes", "--set", "u_limits=3"])

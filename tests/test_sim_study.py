@@ -14,14 +14,13 @@ pytestmark = pytest.mark.slow
 def small_study(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sim")
     tcfg = train_exp.default_config()
-    tcfg.update(data=str(tmp / "log.npz"), out=str(tmp / "ckpt"), results=str(tmp / "train"))
-    tcfg["collector"]["num_steps"] = 12000
-    tcfg["train"].update(steps=150, hidden=[64, 64], window_max_s=10.0, chunk_s=20.0, chunks_per_step=4,
-                         log_every=50, eval_every=150, checkpoint_every=150, val_windows=64)
+    tcfg = tcfg.replace(data=str(tmp / "log.npz"), out=str(tmp / "ckpt"), results=str(tmp / "train"),
+                        collector=tcfg.collector.replace(num_steps=12000),
+                        train=tcfg.train.replace(steps=150, hidden=(64, 64), window_max_s=10.0, chunk_s=20.0,
+                                                 chunks_per_step=4, log_every=50, eval_every=150,
+                                                 checkpoint_every=150, val_windows=64))
     train_exp.run(tcfg, print_fn=lambda *a: None)
-    cfg = sim_study.default_config()
-    cfg["checkpoint"] = tcfg["out"]
-    cfg["duration_s"] = 30.0
+    cfg = sim_study.default_config().replace(checkpoint=tcfg.out, duration_s=30.0)
     out = str(tmp / "results")
     summary = sim_study.run(list(range(6)), cfg, out_dir=out, figures=True, verbose=False)
     return summary, out

@@ -19,7 +19,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def test_set_overrides_and_bad_flags():
     from experiments.cli import apply_overrides, main
 
-    cfg = train_cli.default_config()
+    cfg = train_cli.default_config().to_dict()
     out = apply_overrides(cfg, ["train.hidden=[8,8]", "train.formulation=direct", "train.chunk_s=null",
                                 "train.learning_rate=0.01"])["train"]
     assert out["hidden"] == [8, 8] and out["formulation"] == "direct" and out["chunk_s"] is None
@@ -33,7 +33,7 @@ def test_set_overrides_and_bad_flags():
 
 
 def test_default_config_is_the_papers():
-    cfg = train_cli.default_config()
+    cfg = train_cli.default_config().to_dict()
     t = cfg["train"]
     assert (t["learning_rate"], t["theta_r"], t["window_min_s"], t["window_max_s"], t["lambda_r"],
             t["batch_windows"], t["n_theta"], t["hidden"]) == (1e-3, 1.0, 1.2, 30.0, 0.1, 70, 4, [200, 200])

@@ -159,12 +159,10 @@ def test_experiments_reject_bad_seeds_and_limits_before_any_work(tmp_path):
     for run in (mjx_slopes.run, mjx_degradation.run):
         with pytest.raises(ValueError, match="at least one seed"):
             run([], out_dir=str(tmp_path))
-    bad = mjx_degradation.default_config()
-    bad["box_u_limits"] = [[1.0, 3.0], [-1.0, -3.0]]
+    bad = mjx_degradation.default_config().replace(box_u_limits=((1.0, 3.0), (-1.0, -3.0)))
     with pytest.raises(ValueError, match="u_limits"):
         mjx_degradation.run([0], bad, out_dir=str(tmp_path))
-    bad = mjx_slopes.default_config()
-    bad["u_limits"] = [[-1.0, -3.0]]
+    bad = mjx_slopes.default_config().replace(u_limits=((-1.0, -3.0),))
     with pytest.raises(ValueError, match="u_limits"):
         mjx_slopes.run([0], bad, out_dir=str(tmp_path))
     assert not any(tmp_path.iterdir())          # nothing was written

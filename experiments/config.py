@@ -1,0 +1,161 @@
+"""Typed experiment configs: frozen dataclasses that read like mappings and round-trip through JSON dicts.
+
+Every experiment's ``default_config()`` returns one (``SimStudyConfig``, ``SlopesConfig``...). They are
+frozen, so a run cannot change its own config; ``cfg.replace(...)`` makes a changed copy; ``cfg["key"]`` and
+``cfg.key`` both read an entry; ``to_dict()`` is what summary.json records and what ``--set`` edits, and
+``from_dict()`` rebuilds the config, checking every entry's type and rejecting unknown keys with a
+``ValueError`` that names the entry.
+"""
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+
+
+def _is_config(tp) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _to_plain(x):
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return x.to_dict() if hasattr(x, "to_dict") else dataclasses.asdict(x)
+    if isinstance(x, dict):
+        return {k: _to_plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_to_plain(v) for v in x]
+    return x
+
+
+def _to_tuple(x):
+    return tuple(_to_tuple(v) for v in x) if isinstance(x, (list, tuple)) else x
+
+
+def _options(tp) -> tuple:
+    if isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union:
+        return typing.get_args(tp)
+    return (tp,)
+
+
+def _convert(name: str, tp, value):
+    """``value`` as the annotated type ``tp`` (a Config, TrainConfig, tuple, number, str, bool, dict or a union)."""
+    errors = []
+    for option in _options(tp):
+        if option is type(None):
+            if value is None:
+                return None
+            errors.append("null")
+            continue
+        origin = typing.get_origin(option) or option
+        if _is_config(origin) and isinstance(value, dict):
+            if issubclass(origin, Config):
+                return origin.from_dict(value, prefix=f"{name}.")
+            try:                                 # another frozen dataclass with from_dict (TrainConfig)
+                return origin.from_dict(value)
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"config entry {name}: {e}") from None
+        if _is_config(origin) and isinstance(value, origin):
+            return value
+        if origin is tuple and isinstance(value, (list, tuple)):
+            return _to_tuple(value)
+        if origin is bool and isinstance(value, bool):
+            return value
+        if origin is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if origin is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if origin in (str, dict) and isinstance(value, origin):
+            return value
+        if origin is typing.Any:
+            return value
+        errors.append(getattr(origin, "__name__", str(origin)))
+    raise ValueError(f"config entry {name} must be {' or '.join(errors)}, got {value!r}")
+
+
+class Config:
+    """Mixin for ``@dataclasses.dataclass(frozen=True)`` experiment configs (see the module docstring)."""
+
+    def __getitem__(self, key: str):
+        if key not in self.keys():
+            raise KeyError(f"{type(self).__name__} has no entry {key!r}; entries: {list(self.keys())}")
+        return getattr(self, key)
+
+    def __contains__(self, key) -> bool:
+        return key in self.keys()
+
+    def keys(self):
+        return [f.name for f in dataclasses.fields(self)]
+
+    def get(self, key: str, default=None):
+        return getattr(self, key) if key in self.keys() else default
+
+    def replace(self, **changes):
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict (nested configs as dicts, tuples as lists)."""
+        return {f.name: _to_plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict, prefix: str = ""):
+        """The config of a dict like ``to_dict()``'s; missing entries take their defaults."""
+        if not isinstance(d, dict):
+            raise ValueError(f"config {prefix.rstrip('.') or cls.__name__} must be a mapping, got {d!r}")
+        hints = typing.get_type_hints(cls)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown config entries {[prefix + u for u in unknown]} for {cls.__name__}; "
+                             f"entries: {sorted(names)}")
+        return cls(**{k: _convert(prefix + k, hints[k], v) for k, v in d.items()})
+
+    @classmethod
+    def coerce(cls, config):
+        """``config`` itself if it is a ``cls``, else ``cls.from_dict(config)``; the default config for None."""
+        if config is None:
+            return cls()
+        return config if isinstance(config, cls) else cls.from_dict(_to_plain(config))
+
+
+@dataclasses.dataclass(frozen=True)
+class Gains(Config):
+    """One of the paper's gain tables (`experiments.gains`): K of the law, the position reference's gains where
+    the experiment tracks positions, and the adaptation gains."""
+
+    k_d: tuple | float
+    gamma0: float
+    Q: float
+    R: float
+    lam: float
+    k_p: tuple | float | None = None
+    k_psi: float | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptationChoice(Config):
+    """Which adaptation law (`eq:adapt_law` diagonal / `eq:adapt_law_new` full), sign and discretisation."""
+
+    law: str = "full"
+    gamma_sign: int = -1
+    discretisation: str = "exact"
+
+
+@dataclasses.dataclass(frozen=True)
+class VelocityReferenceConfig(Config):
+    """Random piecewise-constant velocity references (`magic_jax.reference.random_velocity_reference`)."""
+
+    v_range: tuple = (0.0, 1.0)
+    omega_range: tuple = (-0.5, 0.5)
+    segment_range_s: tuple = (2.0, 6.0)
+    tau_smooth_s: float = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class VehicleConfig(Config):
+    """Constants of `eq:dynamicsAB` (`magic_jax.vehicle.VehicleParams`)."""
+
+    tau_v: float = 0.5
+    tau_omega: float = 0.3
+    k1: float = 1.0
+    k2: float = 1.0
+    x_icr: float = 0.0
