@@ -1,0 +1,180 @@
+"""The Ackermann car: the bicycle model against the paper's linearisation and textbook limits, and the lateral
+law's closed loop (`magic_jax.ackermann`, `envs.ackermann_analytic`)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from envs.ackermann_analytic import AckermannAnalyticWorld
+from envs.terrain import uniform_terrain
+from magic_jax.ackermann import (GRAVITY, CarParams, LateralLaw, axle_loads, bicycle_dynamics, cornering_stiffness,
+                                 lateral_force, lateral_law, lateral_model, understeer_gradient, wheelbase)
+from magic_jax.basis import constant_phi, regressor
+from magic_jax.control import make_composite_controller
+from magic_jax.reference import PositionGains, PositionReference, circle_trajectory
+from magic_jax.rollout import run_monte_carlo
+
+SYM = CarParams(l_f=0.265, l_r=0.265)
+
+
+@struct.dataclass
+class FlippedLateralLaw(LateralLaw):
+    """The lateral law with the tracking term's sign of eq:s_traxxas as printed (H_track = -phi_1 u)."""
+
+    def tracking_regressor(self, phi, u):
+        return -regressor(phi, u)[:1]
+
+
+@pytest.mark.parametrize("v_x", [0.8, 1.5, 3.0])
+def test_jacobian_at_straight_driving_is_the_papers_linear_model(v_x):
+    """d(v_y_dot, omega_dot)/d(v_y, omega, delta) at delta = v_y = omega = 0 equals A(v_x), B_n of
+    eq:simplified_dynamics_traxxas for symmetric axles with C_y = C_f = C_r (rtol 1e-5)."""
+    mu = 0.9
+
+    def f(x, delta):
+        return bicycle_dynamics(SYM, jnp.stack([v_x, x[0], x[1]]), delta, v_x, mu, mu)[1:]
+
+    A_num = jax.jacfwd(f, 0)(jnp.zeros(2), 0.0)
+    B_num = jax.jacfwd(f, 1)(jnp.zeros(2), 0.0)
+    C_y = cornering_stiffness(SYM, mu, mu)[0]
+    A, B = lateral_model(v_x, C_y, SYM.m, SYM.I_z, wheelbase(SYM))
+    np.testing.assert_allclose(A_num, A, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(B_num, B[:, 0], rtol=1e-5)
+
+
+def test_tyre_force_is_linear_for_small_slip_and_saturates_at_the_friction_limit():
+    C, mu, F_z = 400.0, 0.55, 70.0
+    small = 1e-3
+    np.testing.assert_allclose(lateral_force(C, small, mu, F_z), C * small, rtol=1e-4)
+    alpha = mu * F_z / C                                   # where the linear model reaches the limit
+    assert lateral_force(C, alpha, mu, F_z) < 0.8 * C * alpha   # the linearisation is >20 % off there
+    assert abs(lateral_force(C, 1.0, mu, F_z)) <= mu * F_z
+
+
+def test_static_load_splits_as_l_r_over_L():
+    car = CarParams()
+    F_zf, F_zr = axle_loads(car)
+    np.testing.assert_allclose(F_zf / (car.m * GRAVITY), car.l_r / wheelbase(car), rtol=1e-6)
+    np.testing.assert_allclose(F_zf + F_zr, car.m * GRAVITY, rtol=1e-6)
+
+
+def _steady(car, v_x, delta, mu_f, mu_r, T=4000, h=1e-3):
+    """Steady (v_y, omega) of the bicycle at constant v_x and delta (explicit integration, v_x held)."""
+    def step(x, _):
+        d = bicycle_dynamics(car, jnp.stack([v_x, x[0], x[1]]), delta, v_x, mu_f, mu_r)[1:]
+        return x + h * d, None
+    x, _ = jax.lax.scan(step, jnp.zeros(2), None, length=T)
+    return x
+
+
+def test_steady_cornering_follows_the_understeer_gradient():
+    """delta = L omega / v_x + K_us a_y with K_us = (m / L)(l_r / C_f - l_f / C_r), here with a grippier front."""
+    car, mu_f, mu_r, delta = CarParams(), 0.9, 0.6, 0.01
+    K = float(understeer_gradient(car, mu_f, mu_r))
+    L = float(wheelbase(car))
+    for v_x in (1.0, 2.5):
+        _, omega = (float(x) for x in _steady(car, v_x, delta, mu_f, mu_r))
+        predicted = delta / (L / v_x + K * v_x)           # omega from delta = L omega / v + K v omega
+        np.testing.assert_allclose(omega, predicted, rtol=0.03)
+    assert K < 0                                            # a grippier front oversteers
+    np.testing.assert_allclose(understeer_gradient(SYM, 0.8, 0.8), 0.0, atol=1e-9)   # load-proportional C: neutral
+
+
+def test_lateral_acceleration_saturates_at_mu_g():
+    car, mu = CarParams(), 0.55
+    v_y, omega = (float(x) for x in _steady(car, 3.0, 0.35, mu, mu))
+    a_y = 3.0 * omega                                        # steady: v_y_dot = 0, so a_y = v_x omega
+    assert a_y <= mu * GRAVITY * 1.001 and a_y > 0.8 * mu * GRAVITY
+
+
+def _world(mu=0.9, dt=0.05, **kw):
+    world = AckermannAnalyticWorld(dt=dt, **kw)
+    p = world.default_params(uniform_terrain(), [mu])
+    return world, p
+
+
+def test_kinematic_limit_at_low_speed():
+    world, p = _world()
+    p = p.replace(init_speed=jnp.float32(0.1))
+    s = world.reset(p, jax.random.key(0))
+    for _ in range(40):
+        s = world.step(p, s, jnp.array([0.1, 0.3]))
+    np.testing.assert_allclose(s.v[2], s.v[0] * np.tan(0.3) / float(wheelbase(p.car)), rtol=0.02)
+
+
+def _circle_controller(law, adapt=True, theta0=None, dt=0.05):
+    basis = constant_phi(2, 1)
+    return make_composite_controller(law, dt, basis, gamma0=1.5, Q=1.0, R=0.01, lam=0.05, theta0=theta0,
+                                     adapt=adapt, u_min=-law.delta_max, u_max=law.delta_max)
+
+
+def _circle(world, p, cp, n_steps=400, seeds=2, radius=2.0, speed=1.5):
+    traj = circle_trajectory(jnp.zeros(2), radius, speed)
+    ref = PositionReference(trajectory=traj, gains=PositionGains())
+    p = p.replace(init_pose=jnp.array([radius, 0.0, jnp.pi / 2]), init_speed=jnp.float32(speed),
+                  init_noise=jnp.array([0.05, 0.05, 0.02]))
+    keys = jax.random.split(jax.random.key(3), seeds)
+    return run_monte_carlo(world, p, cp, lambda k: ref, keys, n_steps)
+
+
+@pytest.mark.parametrize("dt, tau_delta, rates", [(0.005, 0.002, (0.95, 1.1)), (0.05, 0.02, (0.85, 1.6))])
+def test_with_the_true_b_s_perp_decays_as_the_law_says(dt, tau_delta, rates):
+    """Straight line, start 0.3 m off it, exact nominal model (symmetric car, the terrain's own C_y), no
+    adaptation: s_perp_dot = -k_v s_perp, so |s_perp| decays as exp(-k_v t) with k_v = 1. With a 200 Hz loop and a
+    2 ms steering servo the fitted rate is k_v within 10 % (1.025 measured); at the paper's 20 Hz with the default
+    20 ms servo the input held over 50 ms (longer than the fast lateral time constants, 15-26 ms at 1.5 m/s)
+    makes the decay faster (1.48 measured)."""
+    from magic_jax.reference import line_trajectory
+
+    world, p = _world(mu=0.9, dt=dt)
+    car = SYM.replace(tau_delta=tau_delta, delta_rate=100.0)
+    p = p.replace(car=car, init_pose=jnp.array([0.0, 0.3, 0.0]), init_speed=jnp.float32(1.5))
+    ref = PositionReference(trajectory=line_trajectory(jnp.zeros(2), 0.0, 1.5), gains=PositionGains())
+    cp = _circle_controller(lateral_law(car, 0.9), adapt=False, dt=dt)
+    n = int(round(3.0 / dt))
+    traj = run_monte_carlo(world, p, cp, lambda k: ref, jax.random.split(jax.random.key(0), 1), n)
+    s = np.abs(np.asarray(traj.s)[0, :, 0])
+    t = np.arange(n) * dt
+    window = (t >= 0.25) & (t <= 2.0)
+    assert (np.diff(s[window]) < 0).all()                     # monotone decay
+    rate = -np.polyfit(t[window], np.log(s[window]), 1)[0]
+    assert rates[0] < rate < rates[1]
+    assert abs(np.asarray(traj.pose)[0, -1, 1]) < 0.1        # e_perp follows: the car is back on the line
+
+
+def test_flipping_the_tracking_term_sign_destabilises_the_adaptation():
+    """The nominal model believes concrete (mu 0.9) while the car is on mu 0.7, prediction term off (R huge): with
+    the derived sign theta_hat lowers b_hat and s_perp settles near 0; with eq:s_traxxas's printed sign theta_hat
+    runs the wrong way and the circle is lost."""
+    world, p = _world(mu=0.7)
+    world_p = p.replace(car=SYM)
+    law = lateral_law(SYM, 0.9)
+    out = {}
+    for name, l in (("derived", law), ("printed", FlippedLateralLaw(**{f: getattr(law, f) for f in law.__dataclass_fields__}))):
+        cp = make_composite_controller(l, 0.05, constant_phi(2, 1), gamma0=1.5, Q=1e-4, R=1e6, lam=0.0,
+                                       u_min=-law.delta_max, u_max=law.delta_max)
+        traj = _circle(world, world_p, cp, n_steps=600)
+        out[name] = (np.abs(np.asarray(traj.s)[:, -200:, 0]).mean(), np.asarray(traj.theta)[:, -1, 0])
+    assert out["printed"][0] > 20 * out["derived"][0] and out["derived"][0] < 0.05
+    assert (out["derived"][1] < 0).all() and (out["printed"][1] > 0).all()
+
+
+def test_adaptive_controllers_beat_pd_on_grass():
+    world, p = _world(mu=0.45)
+    law = lateral_law(CarParams(), 0.9)
+    rms = {}
+    for name, cp in (("pd", _circle_controller(law, adapt=False)), ("constant_phi", _circle_controller(law))):
+        traj = _circle(world, p, cp, n_steps=800, seeds=3)
+        e = np.asarray(traj.s)[..., 0]
+        rms[name] = float(np.sqrt((e[:, 200:] ** 2).mean()))
+    assert rms["constant_phi"] < rms["pd"]
+
+
+def test_law_validation_names_the_field():
+    from magic_jax.validation import validate_controller
+
+    cp = _circle_controller(lateral_law(CarParams(), 0.9))
+    with pytest.raises(ValueError, match="law.k_v"):
+        validate_controller(cp.replace(law=cp.law.replace(k_v=jnp.float32(-1.0))))
+    assert isinstance(cp.law, LateralLaw)
