@@ -57,6 +57,17 @@ class TrackedAnalyticWorld:
         self.dt, self.integrator, self.substeps, self.feature_dim = float(dt), integrator, int(substeps), feature_dim
         self.wrap_map = bool(wrap_map)
 
+    def _static(self):
+        return (self.dt, self.integrator, self.substeps, int(self.feature_dim), self.wrap_map)
+
+    # Two worlds with the same static settings are the same world (all numbers live in the params), so the one
+    # closed-loop jit cache (`magic_jax.rollout`) compiles once for every scenario that differs only in params.
+    def __eq__(self, other):
+        return type(other) is type(self) and other._static() == self._static()
+
+    def __hash__(self):
+        return hash((type(self).__name__, self._static()))
+
     def default_params(self, terrain: TerrainMap | None = None, vehicle: VehicleParams | None = None,
                        ) -> TrackedWorldParams:
         terrain = uniform_terrain(feature_dim=self.feature_dim) if terrain is None else terrain

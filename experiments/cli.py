@@ -4,7 +4,7 @@
     python -m experiments sim_study --seeds 40 --set gains.R=1.0 --set duration_s=30
     python -m experiments mjx_slopes --seed-list 3,5 --out results/try
     python -m experiments train --set train.steps=500 --set data=data/my_log.npz
-    python -m experiments eval            # sim_study + tracked_baseline (``make eval``)
+    python -m experiments eval            # sim_study + tracked_baseline + ackermann (``make eval``)
     python -m experiments eval_mjx        # sysid_mjx + mjx_slopes + mjx_degradation (``make eval-mjx``)
     python -m experiments bench [--only bench_rollout,bench_mjx]   # ``make bench``
     python -m experiments bench_rollout -- --batches 1,40          # a tool's own options after ``--``
@@ -110,9 +110,11 @@ EXPERIMENTS = {
                              out="results/mjx_slopes"),
     "mjx_degradation": Experiment("mjx_degradation", "track degradation in MJX (tab:tracking_error_fault)",
                                   out="results/mjx_degradation"),
+    "ackermann": Experiment("ackermann", "the Ackermann car on the analytic bicycle (sec:experiments_traxxas)",
+                            out="results/ackermann"),
     "train": Experiment("train", "meta-train Phi (Algorithm 1)", seeded=False),
 }
-GROUPS = {"eval": ("sim_study", "tracked_baseline"), "eval_mjx": ("sysid_mjx", "mjx_slopes", "mjx_degradation")}
+GROUPS = {"eval": ("sim_study", "tracked_baseline", "ackermann"), "eval_mjx": ("sysid_mjx", "mjx_slopes", "mjx_degradation")}
 BENCHMARKS = ("bench_rollout", "bench_training", "bench_encoder", "bench_mjx")
 TOOLS = BENCHMARKS + ("vfm_analysis", "make_terrains", "convert_dino")
 

@@ -7,6 +7,7 @@ the closed loop.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 
@@ -63,16 +64,31 @@ def evaluate(world, world_params, controllers: dict, make_reference, seeds, n_st
     return stats, trajs
 
 
-def velocity_reference_fn(r: dict, n_steps: int, dt: float):
-    """key -> random velocity reference (`magic_jax.reference.random_velocity_reference`) from a config's
-    ``reference`` entry: ``v_range``, ``omega_range``, ``segment_range_s``, ``tau_smooth_s``."""
-    from magic_jax.reference import random_velocity_reference
+@dataclasses.dataclass(frozen=True)
+class VelocityReferenceFn:
+    """key -> random velocity reference (`magic_jax.reference.random_velocity_reference`); frozen and hashable, so
+    runs with equal settings share one compiled closed loop."""
 
-    def make(key):
-        return random_velocity_reference(key, n_steps, dt, v_range=tuple(r["v_range"]),
-                                         omega_range=tuple(r["omega_range"]),
-                                         segment_range=tuple(r["segment_range_s"]), tau_smooth=r["tau_smooth_s"])
-    return make
+    v_range: tuple
+    omega_range: tuple
+    segment_range: tuple
+    tau_smooth: float
+    n_steps: int
+    dt: float
+
+    def __call__(self, key):
+        from magic_jax.reference import random_velocity_reference
+
+        return random_velocity_reference(key, self.n_steps, self.dt, v_range=self.v_range,
+                                         omega_range=self.omega_range, segment_range=self.segment_range,
+                                         tau_smooth=self.tau_smooth)
+
+
+def velocity_reference_fn(r, n_steps: int, dt: float) -> VelocityReferenceFn:
+    """The ``VelocityReferenceFn`` of a config's ``reference`` entry: ``v_range``, ``omega_range``,
+    ``segment_range_s``, ``tau_smooth_s``."""
+    return VelocityReferenceFn(tuple(r["v_range"]), tuple(r["omega_range"]), tuple(r["segment_range_s"]),
+                               float(r["tau_smooth_s"]), int(n_steps), float(dt))
 
 
 def reduction_pct(baseline: float, ours: float) -> float:

@@ -1,0 +1,312 @@
+"""The Ackermann car (`sec:experiments_traxxas`) on the analytic dynamic bicycle: nonlinear PD vs constant Phi vs
+DNN Phi on a circle that crosses concrete and grass.
+
+Scenario (``AckermannConfig``): the analytic car of `envs.ackermann_analytic` (the F1TENTH gym's 1/5-scale
+constants, `magic_jax.ackermann.CarParams`) on a 16 m x 16 m map, concrete (mu 0.9) for x < 0 and grass
+(mu 0.55) for x >= 0, features from the default encoder on the procedural concrete and grass images. A circle of
+radius 2 m about the boundary's midpoint at 1.5 m/s (`fig:trajectories_traxxas`) crosses the boundary twice per
+lap (8.4 s); 60 s per run, 40 runs per controller differing by the start pose noise and the velocity sensor
+noise. The nominal model is concrete's C_y (the car "identified" on concrete). Gains of
+`tab:control_coeffs_ackermann`; the steering is limited to +-0.42 rad in the controller as in the car. Phi
+(n_theta = 4) is meta-trained with Algorithm 1 on 30 min of random speed / steering driving over the periodic map.
+A speed sweep (1.0 to 3.5 m/s) repeats the circle with 10 runs per point.
+
+Metrics: RMS lateral error e_perp (`eq:e`), RMS v_y, max |e_perp|, RMS e_perp on each terrain.
+
+    python -m experiments ackermann [--seeds 40] [--set speed_sweep=[1.5]] [--out results/ackermann]
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.ackermann_analytic import AckermannAnalyticWorld
+from envs.terrain import TerrainMap
+from experiments import gains as paper_gains
+from experiments import harness
+from experiments.config import Config, Gains
+from magic_jax.ackermann import CarParams, lateral_law, path_errors
+from magic_jax.basis import constant_phi
+from magic_jax.control import make_composite_controller
+from magic_jax.meta_learning import TrainConfig
+from magic_jax.reference import PositionGains, PositionReference, circle_trajectory
+from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
+
+CONTROLLERS = ("pd", "constant_phi", "dnn_phi")
+PAPER_CLAIM = ("the adaptive controllers converge in e_perp and v_y where nonlinear PD keeps an error when the car "
+               "crosses concrete and grass (fig:trajectories_traxxas; no numbers given)")
+
+
+@dataclasses.dataclass(frozen=True)
+class AckermannConfig(Config):
+    terrains: tuple = ("concrete", "grass")
+    mu: tuple = (0.9, 0.55)            # concrete, grass (grass the more slippery, as in the paper)
+    map_size_m: float = 16.0
+    cell_size_m: float = 0.25
+    radius_m: float = 3.0              # a_y = v^2 / R stays below grass's mu g up to 3.5 m/s (4.1 of 5.4 m/s^2)
+    speed: float = 1.5                 # fig:trajectories_traxxas
+    duration_s: float = 60.0
+    dt: float = 0.05                   # 20 Hz
+    init_noise: tuple = (0.05, 0.05, 0.03)
+    obs_noise_std: tuple = (0.02, 0.02, 0.01)
+    mu_nominal: float = 0.9            # the nominal model's C_y is concrete's
+    gains: Gains = dataclasses.field(default_factory=lambda: paper_gains.table("ackermann"))
+    speed_sweep: tuple = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5)
+    sweep_seeds: int = 10
+    image_seed: int = 0
+    checkpoint: str = "checkpoints/ackermann"
+    data: str = "data/ackermann/car_drive.npz"
+    train_results: str = "results/ackermann/train"
+    collect_steps: int = 36_000        # 30 min at 20 Hz
+    collect_u_low: tuple = (1.0, -0.25)
+    collect_u_high: tuple = (3.0, 0.25)
+    train: TrainConfig = TrainConfig(steps=1000)   # tab:hyperparameters except steps (CPU budget)
+
+
+def default_config() -> AckermannConfig:
+    return AckermannConfig()
+
+
+def build_world(config: AckermannConfig, wrap_map: bool = False):
+    """(world, params): the car on the concrete | grass map with encoder features (mean of the cells under the
+    axles)."""
+    from magic_jax.vision.encoders import default_encoder
+    from magic_jax.vision.feature_map import build_feature_map
+    from magic_jax.vision.terrain_images import generate_terrain, to_float
+
+    n = int(round(config.map_size_m / config.cell_size_m))
+    encoder = default_encoder()
+    images = jnp.stack([jnp.asarray(to_float(generate_terrain(t, config.image_seed))) for t in config.terrains])
+    feature_images = encoder(images)
+    half = config.map_size_m / 2
+    x = -half + (np.arange(n) + 0.5) * config.cell_size_m
+    ids = jnp.asarray(np.broadcast_to((x >= 0).astype(np.int32)[None, :], (n, n)))
+    features = build_feature_map(feature_images, ids, (n, n))
+    terrain = TerrainMap(terrain_ids=ids, features=features, eta=jnp.ones(len(config.terrains)),
+                         cell_size=jnp.float32(config.cell_size_m), origin=jnp.full(2, -half, jnp.float32))
+    world = AckermannAnalyticWorld(dt=config.dt, feature_dim=int(features.shape[-1]), wrap_map=wrap_map)
+    params = world.default_params(terrain, config.mu).replace(obs_noise_std=jnp.asarray(config.obs_noise_std))
+    return world, params
+
+
+def nominal_law(config: AckermannConfig, car: CarParams):
+    g = config.gains
+    return lateral_law(car, config.mu_nominal, k_p=g.k_p, k_v=g.k_d)
+
+
+def make_controllers(config: AckermannConfig, law, basis=None, info=None) -> dict:
+    """PD (no adaptation), constant Phi (`eq:constant_phi` for n = 2, m = 1) and DNN Phi, tab:control_coeffs_ackermann."""
+    g = config.gains
+    common = dict(gamma0=g.gamma0, Q=g.Q, R=g.R, lam=g.lam, law_name="diagonal", u_min=-law.delta_max,
+                  u_max=law.delta_max)
+    out = {"pd": make_composite_controller(law, config.dt, constant_phi(2, 1), adapt=False, **common),
+           "constant_phi": make_composite_controller(law, config.dt, constant_phi(2, 1), **common)}
+    if basis is not None:
+        out["dnn_phi"] = make_composite_controller(law, config.dt, basis,
+                                                   theta0=jnp.asarray(info["theta_converged"], jnp.float32),
+                                                   **common)
+    return out
+
+
+def ensure_basis(config: AckermannConfig, print_fn=print):
+    """Phi trained on random driving over the periodic map (logged and trained first if missing)."""
+    from experiments.train import TrainRunConfig
+    from magic_jax import dataset
+
+    world, params = build_world(config, wrap_map=True)
+    law = nominal_law(config, params.car)
+
+    def make_log(path):
+        t0 = time.time()
+        p = params.replace(init_speed=jnp.float32(1.5))
+        log, how = dataset.collect(world, p, jax.random.key(config.image_seed + 1), num_trajectories=1,
+                                   num_steps=config.collect_steps, model=law, u_low=config.collect_u_low,
+                                   u_high=config.collect_u_high, hold_s=(0.5, 3.0))
+        how.update({"experiment": "ackermann", "config": config.to_dict(),
+                    "command": "python -m experiments ackermann (collector)"})
+        dataset.save_log(path, log, how)
+        print_fn(f"logged {config.collect_steps} steps of random car driving in {time.time() - t0:.1f} s -> {path}")
+
+    tcfg = TrainRunConfig(data=config.data, results=config.train_results, train=config.train)
+    return harness.ensure_basis(config.checkpoint, tcfg, make_log=make_log, world=world, law=law, print_fn=print_fn)
+
+
+def lateral_metrics(traj, trajectory, dt: float) -> dict:
+    """Per run: RMS e_perp, RMS v_y, max |e_perp|, and RMS e_perp on each terrain (NaN where never visited)."""
+    t = np.arange(np.shape(traj.pose)[1]) * dt
+    _, v_d, _ = jax.vmap(trajectory.desired)(jnp.asarray(t))
+    psi_d = np.arctan2(np.asarray(v_d)[:, 1], np.asarray(v_d)[:, 0])
+    e_perp = np.asarray(jax.vmap(jax.vmap(path_errors), in_axes=(0, 0, None))(
+        jnp.asarray(traj.pose), jnp.asarray(traj.p_d), jnp.asarray(psi_d))[1])
+    v_y = np.asarray(traj.v)[..., 1]
+    out = {"e_perp_rms": np.sqrt((e_perp**2).mean(1)), "v_y_rms": np.sqrt((v_y**2).mean(1)),
+           "e_perp_max": np.abs(e_perp).max(1)}
+    terrain = np.asarray(traj.terrain)
+    for k, name in enumerate(("concrete", "grass")):
+        on = terrain == k
+        out[f"e_perp_rms_{name}"] = np.sqrt(np.where(on, e_perp**2, 0).sum(1) / np.maximum(on.sum(1), 1))
+    return out, e_perp
+
+
+def _circle(config: AckermannConfig, speed: float):
+    traj = circle_trajectory(jnp.zeros(2), config.radius_m, speed)
+    ref = PositionReference(trajectory=traj, gains=PositionGains())
+    return traj, ref
+
+
+def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=True) -> dict:
+    config = AckermannConfig.coerce(config)
+    seeds = [int(s) for s in seeds]
+    harness.seed_keys(seeds)
+    say = print if verbose else (lambda *a, **k: None)
+    t0 = time.time()
+    basis, info = ensure_basis(config, print_fn=lambda s: say(s, flush=True))
+    world, params = build_world(config)
+    law = nominal_law(config, params.car)
+    controllers = make_controllers(config, law, basis, info)
+    n_steps = int(round(config.duration_s / config.dt))
+
+    def evaluate(speed, run_seeds, keep):
+        trajectory, ref = _circle(config, speed)
+        p = params.replace(init_pose=jnp.array([config.radius_m, 0.0, jnp.pi / 2], jnp.float32),
+                           init_speed=jnp.float32(speed), init_noise=jnp.asarray(config.init_noise, jnp.float32))
+        per_run = {}
+
+        def stats_fn(name, traj):
+            m, e = lateral_metrics(traj, trajectory, config.dt)
+            per_run[name] = (m, e)
+            from magic_jax.metrics import seed_statistics
+            out = {k: seed_statistics(v) for k, v in m.items()}
+            out.update(singular_steps=int(np.asarray(traj.singular).sum()),
+                       saturated_steps=int(np.asarray(traj.saturated).sum()))
+            return out
+
+        stats, trajs = harness.evaluate(world, p, controllers, lambda k, ref=ref: ref, run_seeds, n_steps,
+                                        stats_fn=stats_fn, label=f"circle {speed} m/s", say=say,
+                                        metric="e_perp_rms", keep=keep)
+        return stats, trajs, per_run
+
+    stats, trajs, per_run = evaluate(config.speed, seeds, keep=figures)
+    sweep = {}
+    for speed in config.speed_sweep:
+        st, _, _ = evaluate(float(speed), seeds[:config.sweep_seeds], keep=False)
+        sweep[f"{float(speed):g}"] = {k: v["e_perp_rms"] for k, v in st.items()}
+    pd = stats["pd"]["e_perp_rms"]["median"]
+    reductions = {k: harness.reduction_pct(pd, stats[k]["e_perp_rms"]["median"]) for k in controllers if k != "pd"}
+    scenarios = {"circle": {"controllers": stats, "e_perp_rms_reduction_pct_vs_pd": reductions,
+                            "paper": PAPER_CLAIM},
+                 "speed_sweep": {"seeds": seeds[:config.sweep_seeds], "e_perp_rms_by_speed": sweep}}
+    cfg_out = dict(config.to_dict(), checkpoint_step=int(info["step"]), n_steps=n_steps,
+                   C_y_nominal=float(law.C_y), car=jax.tree.map(float, dataclasses.asdict(params.car)))
+    summary = summary_dict("ackermann", seeds, cfg_out, scenarios)
+    summary["wall_s"] = time.time() - t0
+    write_summary(out_dir, summary)
+    if figures:
+        figure(trajs, per_run, config, os.path.join(out_dir, "trajectories.png"))
+        adaptation_figure(trajs, config, os.path.join(out_dir, "adaptation.png"))
+    atomic_write_text(os.path.join(out_dir, "report.md"), report_markdown(summary))
+    say(metrics_table(stats, metrics=("e_perp_rms", "v_y_rms", "e_perp_max")))
+    return summary
+
+
+def figure(trajs, per_run, config, path):
+    """e_perp and v_y over time, run 0 and the mean over runs, like `fig:trajectories_traxxas`."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = {"pd": "tab:gray", "constant_phi": "tab:blue", "dnn_phi": "tab:red"}
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    for name, traj in trajs.items():
+        e = per_run[name][1]
+        t = np.arange(e.shape[1]) * config.dt
+        axes[0].plot(t, e.mean(0), color=colours.get(name), label=name.replace("_", " "))
+        axes[1].plot(t, np.asarray(traj.v)[..., 1].mean(0), color=colours.get(name))
+    grass = np.asarray(next(iter(trajs.values())).terrain)[0] == 1
+    for ax in axes:
+        ax.fill_between(t, 0, 1, where=grass, transform=ax.get_xaxis_transform(), color="tab:green", alpha=0.1, lw=0)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("e_perp [m] (mean over runs)")
+    axes[1].set_ylabel("v_y^B [m/s]")
+    axes[1].set_xlabel("t [s] (shaded: grass under the car)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    harness.save_figure(fig, path)
+
+
+def adaptation_figure(trajs, config, path):
+    """theta_hat and Phi theta_hat (lateral entry) of run 0 as the car crosses terrains, like
+    `fig:adaptation_traxxas_NN`."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(10, 5), sharex=True)
+    for col, name in enumerate(("constant_phi", "dnn_phi")):
+        if name not in trajs:
+            continue
+        traj = trajs[name]
+        t = np.arange(np.shape(traj.theta)[1]) * config.dt
+        axes[0, col].plot(t, np.asarray(traj.theta)[0])
+        axes[1, col].plot(t, np.asarray(traj.phi_theta)[0, :, 0, 0], label="(Phi theta)_v_y")
+        axes[1, col].plot(t, np.asarray(traj.phi_theta)[0, :, 1, 0], label="(Phi theta)_omega")
+        grass = np.asarray(traj.terrain)[0] == 1
+        for ax in axes[:, col]:
+            ax.fill_between(t, 0, 1, where=grass, transform=ax.get_xaxis_transform(), color="tab:green",
+                            alpha=0.1, lw=0)
+            ax.grid(alpha=0.3)
+        axes[0, col].set_title(name.replace("_", " "))
+        axes[1, col].set_xlabel("t [s] (shaded: grass)")
+    axes[0, 0].set_ylabel("theta_hat")
+    axes[1, 0].set_ylabel("Phi theta_hat")
+    axes[1, 0].legend(fontsize=8)
+    fig.tight_layout()
+    harness.save_figure(fig, path)
+
+
+def report_markdown(summary: dict) -> str:
+    cfg, body = summary["config"], summary["scenarios"]
+    st = body["circle"]["controllers"]
+    metrics = ("e_perp_rms", "v_y_rms", "e_perp_max", "e_perp_rms_concrete", "e_perp_rms_grass")
+    red = body["circle"]["e_perp_rms_reduction_pct_vs_pd"]
+    sweep = body["speed_sweep"]["e_perp_rms_by_speed"]
+    names = list(next(iter(sweep.values())))
+    sweep_rows = ["| speed [m/s] | " + " | ".join(f"{n} RMS e_perp median [m]" for n in names) + " |",
+                  "|---|" + "---|" * len(names)]
+    for speed, row in sweep.items():
+        sweep_rows.append(f"| {speed} | " + " | ".join(f"{row[n]['median']:.4f}" for n in names) + " |")
+    return "\n".join([
+        "# Ackermann car (sec:experiments_traxxas) on the analytic dynamic bicycle, ours beside the paper", "",
+        f"{summary['n_seeds']} runs per controller: a {cfg['radius_m']} m circle at {cfg['speed']} m/s for "
+        f"{cfg['duration_s']} s crossing {cfg['terrains'][0]} (mu {cfg['mu'][0]}) and {cfg['terrains'][1]} "
+        f"(mu {cfg['mu'][1]}); nominal C_y {cfg['C_y_nominal']:.0f} N/rad (mu {cfg['mu_nominal']}); gains of "
+        f"tab:control_coeffs_ackermann; DNN Phi checkpoint step {cfg['checkpoint_step']}; device "
+        f"{summary['device']}, wall {summary['wall_s']:.0f} s.", "",
+        metrics_table(st, metrics=metrics), "",
+        "Median RMS e_perp reduction vs nonlinear PD: " + ", ".join(f"{k} {v:.0f} %" for k, v in red.items()) + ".",
+        "", f"Paper: {body['circle']['paper']}.", "",
+        f"## Speed sweep ({len(body['speed_sweep']['seeds'])} runs per point)", "", *sweep_rows, "",
+        "![e_perp and v_y](trajectories.png) ![adaptation](adaptation.png)", "",
+        "## What differs from the paper", "",
+        "- The car is the analytic dynamic bicycle with the F1TENTH gym's 1/5-scale constants (the paper gives no "
+        "m, I_z, L, C_y); tyre forces saturate at mu F_z; the circle radius, terrain friction and run count are ours.",
+        "- Runs differ by start pose noise and velocity sensor noise only; the terrain layout is fixed.",
+        "- The speed law (u_v = |v_d| - k_s e_par, correction clipped to +-0.5 m/s) is ours: the paper's speed "
+        "controller is not given.", ""])
+
+
+def main(argv=None):
+    """``python -m experiments.ackermann ...`` is ``python -m experiments ackermann ...`` (`experiments.cli`)."""
+    from experiments.cli import main as cli_main
+
+    return cli_main(["ackermann", *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == "__main__":
+    main()
