@@ -64,6 +64,16 @@ class AckermannAnalyticWorld:
         self.substeps = max(1, math.ceil(self.dt / MAX_SUBSTEP_S - 1e-9))
         self.v_blend, self.tau_kin = (float(v_blend[0]), float(v_blend[1])), float(tau_kin)
 
+    def _static(self):
+        return (self.dt, self.feature_dim, self.wrap_map, self.substeps, self.v_blend, self.tau_kin)
+
+    # Equal settings, equal world (all numbers live in the params): runs share one compiled closed loop.
+    def __eq__(self, other):
+        return type(other) is type(self) and other._static() == self._static()
+
+    def __hash__(self):
+        return hash((type(self).__name__, self._static()))
+
     def default_params(self, terrain: TerrainMap, mu, car: CarParams | None = None) -> CarWorldParams:
         return CarWorldParams(car=CarParams() if car is None else car, terrain=terrain,
                               mu=jnp.asarray(mu, jnp.float32), init_pose=jnp.zeros(3), init_noise=jnp.zeros(3),

@@ -297,7 +297,7 @@ def report_markdown(summary: dict) -> str:
         "- The car is the analytic dynamic bicycle with the F1TENTH gym's 1/5-scale constants (the paper gives no "
         "m, I_z, L, C_y); tyre forces saturate at mu F_z; the circle radius, terrain friction and run count are ours.",
         "- Runs differ by start pose noise and velocity sensor noise only; the terrain layout is fixed.",
-        "- The speed law (u_v = |v_d| - k_s e_par, correction clipped to +-0.5 m/s) is ours: the paper's speed "
+        "- The speed law (u_v = |v_d| - k_s e_par, correction clipped to +-1.5 m/s) is ours: the paper's speed "
         "controller is not given.", ""])
 
 

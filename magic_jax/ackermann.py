@@ -143,7 +143,7 @@ class LateralLaw(VehicleLaw):
     k_p: jnp.ndarray = 1.0     # tab:control_coeffs_ackermann
     k_v: jnp.ndarray = 1.0     # tab:control_coeffs_ackermann (its k_d)
     k_s: jnp.ndarray = 1.0     # speed law gain (ours)
-    dv_max: jnp.ndarray = 0.5  # [m/s] the speed law stays within |v_d| +- dv_max
+    dv_max: jnp.ndarray = 1.5  # [m/s] the speed law stays within |v_d| +- dv_max
     v_min: jnp.ndarray = 0.5   # [m/s] floor on v_x in the nominal model and the law
     b_floor: jnp.ndarray = 1.0  # floor on |b_hat| [m/s^2 per rad]
     delta_max: jnp.ndarray = 0.42

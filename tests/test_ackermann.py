@@ -109,13 +109,17 @@ def _circle_controller(law, adapt=True, theta0=None, dt=0.05):
                                      adapt=adapt, u_min=-law.delta_max, u_max=law.delta_max)
 
 
+_REFERENCES = {}   # one make_reference per circle, so runs of the same circle share one compiled loop
+
+
 def _circle(world, p, cp, n_steps=400, seeds=2, radius=2.0, speed=1.5):
-    traj = circle_trajectory(jnp.zeros(2), radius, speed)
-    ref = PositionReference(trajectory=traj, gains=PositionGains())
+    if (radius, speed) not in _REFERENCES:
+        ref = PositionReference(trajectory=circle_trajectory(jnp.zeros(2), radius, speed), gains=PositionGains())
+        _REFERENCES[radius, speed] = lambda k: ref
     p = p.replace(init_pose=jnp.array([radius, 0.0, jnp.pi / 2]), init_speed=jnp.float32(speed),
                   init_noise=jnp.array([0.05, 0.05, 0.02]))
     keys = jax.random.split(jax.random.key(3), seeds)
-    return run_monte_carlo(world, p, cp, lambda k: ref, keys, n_steps)
+    return run_monte_carlo(world, p, cp, _REFERENCES[radius, speed], keys, n_steps)
 
 
 @pytest.mark.parametrize("dt, tau_delta, rates", [(0.005, 0.002, (0.95, 1.1)), (0.05, 0.02, (0.85, 1.6))])
