@@ -18,10 +18,10 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 test: $(STAMP)
-	$(VPY) -m pytest -q $(PYTEST_ARGS)
+	$(VPY) -m pytest -q -n 2 $(PYTEST_ARGS)
 
 test-fast: $(STAMP)
-	$(VPY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
+	$(VPY) -m pytest -q -n 2 -m "not slow" $(PYTEST_ARGS)
 
 eval: $(STAMP)
 	$(VPY) -m experiments eval --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
