@@ -12,6 +12,8 @@ import dataclasses
 import types
 import typing
 
+from magic_jax.vehicle import VehicleParams
+
 
 def _is_config(tp) -> bool:
     return isinstance(tp, type) and dataclasses.is_dataclass(tp)
@@ -50,8 +52,8 @@ def _convert(name: str, tp, value):
         if _is_config(origin) and isinstance(value, dict):
             if issubclass(origin, Config):
                 return origin.from_dict(value, prefix=f"{name}.")
-            try:                                 # another frozen dataclass with from_dict (TrainConfig)
-                return origin.from_dict(value)
+            try:                                 # another dataclass: TrainConfig (from_dict), VehicleParams
+                return origin.from_dict(value) if hasattr(origin, "from_dict") else origin(**value)
             except (TypeError, ValueError) as e:
                 raise ValueError(f"config entry {name}: {e}") from None
         if _is_config(origin) and isinstance(value, origin):
@@ -151,11 +153,16 @@ class VelocityReferenceConfig(Config):
 
 
 @dataclasses.dataclass(frozen=True)
-class VehicleConfig(Config):
-    """Constants of `eq:dynamicsAB` (`magic_jax.vehicle.VehicleParams`)."""
+class BlockMapConfig(Config):
+    """The analytic tracked vehicle's world of `sec:simulation`: the 4 x 6-block sand / grass / ice map (B = eta B_n),
+    the vehicle constants and the box of random start positions. Shared by `experiments.train`'s world and
+    `experiments.tracked_baseline`."""
 
-    tau_v: float = 0.5
-    tau_omega: float = 0.3
-    k1: float = 1.0
-    k2: float = 1.0
-    x_icr: float = 0.0
+    dt: float = 0.05
+    map_shape: tuple = (120, 240)
+    blocks: tuple = (4, 6)
+    cell_size_m: float = 0.25
+    terrains: tuple = ("sand", "grass", "ice")
+    eta: tuple = (0.7, 1.0, 0.4)
+    vehicle: VehicleParams = dataclasses.field(default_factory=VehicleParams)   # eq:dynamicsAB constants
+    start_box: tuple = (10.0, 50.0, 5.0, 25.0)

@@ -20,10 +20,10 @@ from envs.terrain import TerrainMap, block_layout, one_hot_features
 from envs.tracked_analytic import TrackedAnalyticWorld
 from experiments import gains as paper_gains
 from experiments import harness
-from experiments.config import AdaptationChoice, Config, Gains, VehicleConfig, VelocityReferenceConfig
+from experiments.config import AdaptationChoice, BlockMapConfig, Gains, VelocityReferenceConfig
 from magic_jax.basis import terrain_oracle_basis
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
-from magic_jax.vehicle import VehicleParams, nominal_matrices
+from magic_jax.vehicle import nominal_matrices
 
 
 CONTROLLERS = ("pd", "constant_phi_no_adapt", "constant_phi_diag", "constant_phi_full", "oracle_phi_no_adapt",
@@ -31,18 +31,11 @@ CONTROLLERS = ("pd", "constant_phi_no_adapt", "constant_phi_diag", "constant_phi
 
 
 @dataclasses.dataclass(frozen=True)
-class BaselineConfig(Config):
-    """The analytic tracked vehicle on the block map with one-hot features, and its runs."""
+class BaselineConfig(BlockMapConfig):
+    """The analytic tracked vehicle on the block map (`experiments.config.BlockMapConfig`) with one-hot
+    features, and its runs."""
 
-    dt: float = 0.05
     duration_s: float = 60.0
-    map_shape: tuple = (120, 240)
-    blocks: tuple = (4, 6)
-    cell_size_m: float = 0.25
-    terrains: tuple = ("sand", "grass", "ice")
-    eta: tuple = (0.7, 1.0, 0.4)
-    vehicle: VehicleConfig = dataclasses.field(default_factory=VehicleConfig)
-    start_box: tuple = (10.0, 50.0, 5.0, 25.0)
     reference: VelocityReferenceConfig = dataclasses.field(default_factory=VelocityReferenceConfig)
     gains: Gains = dataclasses.field(default_factory=lambda: paper_gains.table("sim"))   # tab:control_coeffs_sim
     adaptation: AdaptationChoice = AdaptationChoice()
@@ -58,7 +51,7 @@ def build(config: BaselineConfig):
     terrain = TerrainMap(terrain_ids=ids, features=one_hot_features(ids, len(config["terrains"])),
                          eta=jnp.asarray(config["eta"], jnp.float32), cell_size=jnp.asarray(config["cell_size_m"]),
                          origin=jnp.zeros(2))
-    wp = world.default_params(terrain=terrain, vehicle=VehicleParams(**config["vehicle"].to_dict()))
+    wp = world.default_params(terrain=terrain, vehicle=config["vehicle"])
     wp = wp.replace(start_box=jnp.asarray(config["start_box"], jnp.float32))
     A, B = nominal_matrices(wp.vehicle)
     oracle = terrain_oracle_basis(B, jnp.asarray(config["eta"]))

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from experiments.config import Config, VehicleConfig
+from experiments.config import BlockMapConfig, Config
 from magic_jax.meta_learning import TrainConfig
 
 DEFAULT_DATA = "data/train/tracked_sim.npz"
@@ -32,17 +32,9 @@ DEFAULT_RESULTS = "results/train"
 
 
 @dataclasses.dataclass(frozen=True)
-class WorldConfig(Config):
-    """The analytic tracked world on the block map (`experiments.train.build_world`)."""
+class WorldConfig(BlockMapConfig):
+    """The analytic tracked world on the block map with encoder features (`experiments.train.build_world`)."""
 
-    dt: float = 0.05
-    map_shape: tuple = (120, 240)
-    blocks: tuple = (4, 6)
-    cell_size_m: float = 0.25
-    terrains: tuple = ("sand", "grass", "ice")
-    eta: tuple = (0.7, 1.0, 0.4)
-    vehicle: VehicleConfig = dataclasses.field(default_factory=VehicleConfig)
-    start_box: tuple = (10.0, 50.0, 5.0, 25.0)
     obs_noise_std: tuple = (0.0, 0.0)
     encoder: str = "auto"
     image_seed: int = 0
@@ -91,7 +83,7 @@ def build_world(world_cfg: WorldConfig):
 
     from envs.terrain import TerrainMap, block_layout
     from envs.tracked_analytic import TrackedAnalyticWorld
-    from magic_jax.vehicle import VehicleParams, nominal_matrices
+    from magic_jax.vehicle import nominal_matrices
     from magic_jax.vision.encoders import load_encoder
     from magic_jax.vision.feature_map import build_feature_map
     from magic_jax.vision.terrain_images import darken, generate_terrain, to_float
@@ -109,7 +101,7 @@ def build_world(world_cfg: WorldConfig):
     terrain = TerrainMap(terrain_ids=ids, features=features, eta=jnp.asarray(world_cfg["eta"], jnp.float32),
                          cell_size=jnp.asarray(world_cfg["cell_size_m"], jnp.float32), origin=jnp.zeros(2))
     world = TrackedAnalyticWorld(dt=world_cfg["dt"], feature_dim=int(features.shape[-1]), wrap_map=True)
-    params = world.default_params(terrain=terrain, vehicle=VehicleParams(**world_cfg["vehicle"].to_dict()))
+    params = world.default_params(terrain=terrain, vehicle=world_cfg["vehicle"])
     params = params.replace(start_box=jnp.asarray(world_cfg["start_box"], jnp.float32),
                             obs_noise_std=jnp.asarray(world_cfg["obs_noise_std"], jnp.float32))
     A, B = nominal_matrices(params.vehicle)
