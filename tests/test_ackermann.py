@@ -182,3 +182,38 @@ def test_law_validation_names_the_field():
     with pytest.raises(ValueError, match="law.k_v"):
         validate_controller(cp.replace(law=cp.law.replace(k_v=jnp.float32(-1.0))))
     assert isinstance(cp.law, LateralLaw)
+
+
+def test_slippery_front_widens_the_turn_and_slippery_rear_tightens_it():
+    """Steady cornering at 2 m/s, delta = 0.15: ice (mu 0.1) under the front axle understeers (lower yaw rate, a
+    wider circle), ice under the rear oversteers (higher yaw rate), against both axles on concrete."""
+    car = CarParams()
+    omega = {name: float(_steady(car, 2.0, 0.15, mu_f, mu_r)[1])
+             for name, (mu_f, mu_r) in {"concrete": (0.9, 0.9), "ice_front": (0.1, 0.9),
+                                        "ice_rear": (0.9, 0.1)}.items()}
+    assert omega["ice_front"] < 0.8 * omega["concrete"]
+    assert omega["ice_rear"] > 1.2 * omega["concrete"]
+
+
+def test_constant_phi_theta_settles_and_e_perp_stays_inside_the_bound_of_collorary2():
+    """Nominal C_y of concrete, car on mu 0.6 (a step change of C_y at t = 0): with constant Phi, theta_hat moves
+    (b_hat falls) and settles, and at every step |e_perp(t)| <= exp(-k_p t)|e_perp(0)| + max_{tau <= t}|s(tau)| / k_p,
+    the bound that s_perp = e_perp_dot + k_p e_perp gives (Theorem collorary2's first step)."""
+    from magic_jax.ackermann import path_errors
+
+    world, p = _world(mu=0.6)
+    law = lateral_law(CarParams(), 0.9)
+    traj = _circle(world, p, _circle_controller(law), n_steps=800, seeds=2, radius=3.0)
+    theta = np.asarray(traj.theta)[..., 0]
+    assert (theta[:, -1] < -1.0).all()                                   # b_hat lowered towards mu 0.6
+    late = theta[:, -200:]
+    assert (late.max(1) - late.min(1) < 0.1 * np.abs(theta[:, -1])).all()   # settled
+    t = np.arange(800) * 0.05
+    ref = circle_trajectory(jnp.zeros(2), 3.0, 1.5)
+    _, v_d, _ = jax.vmap(ref.desired)(jnp.asarray(t))
+    psi_d = jnp.arctan2(v_d[:, 1], v_d[:, 0])
+    e = np.asarray(jax.vmap(jax.vmap(path_errors), in_axes=(0, 0, None))(jnp.asarray(traj.pose),
+                                                                       jnp.asarray(traj.p_d), psi_d)[1])
+    s = np.abs(np.asarray(traj.s)[..., 0])
+    bound = np.exp(-t) * np.abs(e[:, :1]) + np.maximum.accumulate(s, axis=1) / 1.0 + 0.01   # k_p = 1
+    assert (np.abs(e) <= bound).all()
