@@ -114,27 +114,33 @@ def make_controllers(config: AckermannConfig, law, basis=None, info=None) -> dic
     return out
 
 
+def collect_log(config: AckermannConfig, path: str, print_fn=print) -> dict:
+    """Random speed / steering driving over the periodic map, logged with the lateral subsystem's residual (each
+    interval with its nominal A(v_x), B_n), saved to ``path``; returns the log's metadata."""
+    from magic_jax import dataset
+
+    t0 = time.time()
+    world, params = build_world(config, wrap_map=True)
+    law = nominal_law(config, params.car)
+    p = params.replace(init_speed=jnp.float32(1.5))
+    log, how = dataset.collect(world, p, jax.random.key(config.image_seed + 1), num_trajectories=1,
+                               num_steps=config.collect_steps, model=law, u_low=config.collect_u_low,
+                               u_high=config.collect_u_high, hold_s=(0.5, 3.0))
+    how.update({"experiment": "ackermann", "config": config.to_dict(),
+                "command": "python -m experiments ackermann (collector)"})
+    meta = dataset.save_log(path, log, how)
+    print_fn(f"logged {config.collect_steps} steps of random car driving in {time.time() - t0:.1f} s -> {path}")
+    return meta
+
+
 def ensure_basis(config: AckermannConfig, print_fn=print):
     """Phi trained on random driving over the periodic map (logged and trained first if missing)."""
     from experiments.train import TrainRunConfig
-    from magic_jax import dataset
 
     world, params = build_world(config, wrap_map=True)
-    law = nominal_law(config, params.car)
-
-    def make_log(path):
-        t0 = time.time()
-        p = params.replace(init_speed=jnp.float32(1.5))
-        log, how = dataset.collect(world, p, jax.random.key(config.image_seed + 1), num_trajectories=1,
-                                   num_steps=config.collect_steps, model=law, u_low=config.collect_u_low,
-                                   u_high=config.collect_u_high, hold_s=(0.5, 3.0))
-        how.update({"experiment": "ackermann", "config": config.to_dict(),
-                    "command": "python -m experiments ackermann (collector)"})
-        dataset.save_log(path, log, how)
-        print_fn(f"logged {config.collect_steps} steps of random car driving in {time.time() - t0:.1f} s -> {path}")
-
-    tcfg = TrainRunConfig(data=config.data, results=config.train_results, train=config.train)
-    return harness.ensure_basis(config.checkpoint, tcfg, make_log=make_log, world=world, law=law, print_fn=print_fn)
+    tcfg = TrainRunConfig(vehicle="ackermann", data=config.data, results=config.train_results, train=config.train)
+    return harness.ensure_basis(config.checkpoint, tcfg, make_log=lambda path: collect_log(config, path, print_fn),
+                                world=world, law=nominal_law(config, params.car), print_fn=print_fn)
 
 
 def lateral_metrics(traj, trajectory, dt: float) -> dict:

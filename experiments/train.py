@@ -29,6 +29,7 @@ from magic_jax.meta_learning import TrainConfig
 DEFAULT_DATA = "data/train/tracked_sim.npz"
 DEFAULT_OUT = "checkpoints/basis"
 DEFAULT_RESULTS = "results/train"
+VEHICLES = ("tracked", "ackermann")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,8 +59,13 @@ class CollectorConfig(Config):
 @dataclasses.dataclass(frozen=True)
 class TrainRunConfig(Config):
     """``make train``: the log (``data``, collected on ``world`` by ``collector`` if missing), Algorithm 1's
-    hyperparameters (``train``, `magic_jax.meta_learning.TrainConfig`), checkpoints (``out``) and results."""
+    hyperparameters (``train``, `magic_jax.meta_learning.TrainConfig`), checkpoints (``out``) and results.
 
+    ``vehicle`` names whose log is collected when ``data`` is missing: ``"tracked"`` (``world`` and ``collector``
+    below) or ``"ackermann"`` (the car's world and random driving of `experiments.ackermann`'s default config,
+    ``collector.num_steps`` steps). Training itself is the same Algorithm 1 for every vehicle."""
+
+    vehicle: str = "tracked"
     data: str = DEFAULT_DATA
     out: str = DEFAULT_OUT
     results: str = DEFAULT_RESULTS
@@ -114,6 +120,11 @@ def make_log(config: TrainRunConfig, path: str, print_fn=print) -> dict:
 
     from magic_jax import dataset
 
+    if config.vehicle == "ackermann":
+        from experiments import ackermann
+
+        return ackermann.collect_log(ackermann.default_config().replace(collect_steps=config.collector.num_steps),
+                                     path, print_fn)
     t0 = time.perf_counter()
     world, params, A, B, info = build_world(config["world"])
     c = config["collector"]
@@ -181,7 +192,10 @@ def validate_config(config: TrainRunConfig) -> None:
     """ValueError naming the field for a bad training config (checked by `experiments.cli` before any work)."""
     from magic_jax.meta_learning import validate_config as validate_train
 
-    validate_train(TrainRunConfig.coerce(config).train)
+    config = TrainRunConfig.coerce(config)
+    if config.vehicle not in VEHICLES:
+        raise ValueError(f"vehicle must be one of {VEHICLES}, got {config.vehicle!r}")
+    validate_train(config.train)
 
 
 def run(config: TrainRunConfig, print_fn=print):

@@ -111,3 +111,13 @@ def test_kill_and_rerun_resumes_to_the_uninterrupted_result(tmp_path):
     assert (res_a / "training_curve.png").read_bytes()[:4] == b"\x89PNG"
     steps_logged = [h["step"] for h in summary["history"]]
     assert steps_logged == sorted(set(steps_logged)) and steps_logged[-1] == steps
+
+
+def test_train_collects_the_car_log_by_vehicle_name(tmp_path):
+    """``--set vehicle=ackermann``: the log is the car's lateral subsystem (x = (v_y, omega), u = delta)."""
+    cfg = train_cli.default_config().replace(vehicle="ackermann", data=str(tmp_path / "car.npz"))
+    cfg = cfg.replace(collector=cfg.collector.replace(num_steps=400))
+    train_cli.make_log(cfg, cfg.data, print_fn=lambda *a: None)
+    log, meta = dataset.load_log(cfg.data)
+    assert log.x.shape == (1, 400, 2) and log.u.shape == (1, 400, 1) and log.y.shape == (1, 400, 2)
+    assert meta["made_by"]["model"] == "LateralLaw" and np.abs(log.u).max() <= 0.25 + 1e-6
