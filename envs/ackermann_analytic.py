@@ -38,6 +38,7 @@ class CarWorldParams:
     init_noise: jnp.ndarray      # (3,) std of Gaussian noise on init_pose
     init_speed: jnp.ndarray      # () v_x at reset [m/s]
     obs_noise_std: jnp.ndarray   # (3,) std of additive noise on the measured (v_x, v_y, omega)
+    tiles: jnp.ndarray | None = None  # (K, h, w, p) each terrain's feature image, to lay the map out anew per seed
 
 
 @struct.dataclass

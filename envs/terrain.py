@@ -55,6 +55,24 @@ def one_hot_features(terrain_ids: jnp.ndarray, n_terrains: int) -> jnp.ndarray:
     return jax.nn.one_hot(terrain_ids, n_terrains, dtype=jnp.float32)
 
 
+def relayout(terrain: TerrainMap, ids: jnp.ndarray, tiles: jnp.ndarray) -> TerrainMap:
+    """The map with new terrain ids per cell and the features that go with them: each terrain's feature image
+    ``tiles[k]`` (h, w, p) tiled over the map, as `magic_jax.vision.feature_map.build_feature_map` lays them
+    out. Pure and jit-able, so a per-seed randomisation can redraw the layout."""
+    H, W = ids.shape
+    rows = jnp.arange(H) % tiles.shape[1]
+    cols = jnp.arange(W) % tiles.shape[2]
+    return terrain.replace(terrain_ids=ids.astype(jnp.int32), features=tiles[ids, rows[:, None], cols[None, :]])
+
+
+def cell_centres(terrain: TerrainMap) -> jnp.ndarray:
+    """(Hm, Wm, 2) world x, y of every cell's centre (the map convention above)."""
+    H, W = terrain.terrain_ids.shape
+    x = terrain.origin[0] + (jnp.arange(W) + 0.5) * terrain.cell_size
+    y = terrain.origin[1] + (jnp.arange(H) + 0.5) * terrain.cell_size
+    return jnp.stack(jnp.meshgrid(x, y), axis=-1)
+
+
 # ------------------------------------------------------------------------------------------ geometry
 
 def cell_index(map_shape: tuple[int, int], xy: jax.Array, cell_size, origin) -> tuple[jax.Array, jax.Array]:

@@ -4,9 +4,10 @@ DNN Phi on a circle that crosses concrete and grass.
 Scenario (``AckermannConfig``): the analytic car of `envs.ackermann_analytic` (the F1TENTH gym's 1/5-scale
 constants, `magic_jax.ackermann.CarParams`) on a 16 m x 16 m map, concrete (mu 0.9) for x < 0 and grass
 (mu 0.55) for x >= 0, features from the default encoder on the procedural concrete and grass images. A circle of
-radius 2 m about the boundary's midpoint at 1.5 m/s (`fig:trajectories_traxxas`) crosses the boundary twice per
-lap (8.4 s); 60 s per run, 40 runs per controller differing by the start pose noise and the velocity sensor
-noise. The nominal model is concrete's C_y (the car "identified" on concrete). Gains of
+radius 3 m about the boundary's midpoint at 1.5 m/s (`fig:trajectories_traxxas`) crosses the boundary twice per
+lap; 60 s per run, 40 runs per controller differing by the start pose noise, the velocity sensor noise and
+the terrain layout (the boundary turned by up to 30 deg and shifted by up to 0.5 m, ``BoundaryLayout``). The
+nominal model is concrete's C_y (the car "identified" on concrete). Gains of
 `tab:control_coeffs_ackermann`; the steering is limited to +-0.42 rad in the controller as in the car. Phi
 (n_theta = 4) is meta-trained with Algorithm 1 on 30 min of random speed / steering driving over the periodic map.
 A speed sweep (1.0 to 3.5 m/s) repeats the circle with 10 runs per point.
@@ -27,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.ackermann_analytic import AckermannAnalyticWorld
-from envs.terrain import TerrainMap
+from envs.terrain import TerrainMap, cell_centres, relayout
 from experiments import gains as paper_gains
 from experiments import harness
 from experiments.config import Config, Gains
@@ -55,6 +56,8 @@ class AckermannConfig(Config):
     dt: float = 0.05                   # 20 Hz
     init_noise: tuple = (0.05, 0.05, 0.03)
     obs_noise_std: tuple = (0.02, 0.02, 0.01)
+    layout_angle_deg: float = 30.0     # per seed: the boundary turned by up to this much ...
+    layout_shift_m: float = 0.5        # ... and shifted by up to this much (0, 0: the same layout for every run)
     mu_nominal: float = 0.9            # the nominal model's C_y is concrete's
     gains: Gains = dataclasses.field(default_factory=lambda: paper_gains.table("ackermann"))
     speed_sweep: tuple = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5)
@@ -91,8 +94,26 @@ def build_world(config: AckermannConfig, wrap_map: bool = False):
     terrain = TerrainMap(terrain_ids=ids, features=features, eta=jnp.ones(len(config.terrains)),
                          cell_size=jnp.float32(config.cell_size_m), origin=jnp.full(2, -half, jnp.float32))
     world = AckermannAnalyticWorld(dt=config.dt, feature_dim=int(features.shape[-1]), wrap_map=wrap_map)
-    params = world.default_params(terrain, config.mu).replace(obs_noise_std=jnp.asarray(config.obs_noise_std))
+    params = world.default_params(terrain, config.mu).replace(obs_noise_std=jnp.asarray(config.obs_noise_std),
+                                                              tiles=jnp.asarray(feature_images, jnp.float32))
     return world, params
+
+
+@dataclasses.dataclass(frozen=True)
+class BoundaryLayout:
+    """Per-seed terrain layout: the concrete | grass boundary turned by U[-angle, angle] about the map centre and
+    shifted by U[-shift, shift] along its normal (a pure function of the key; grass on the +x side)."""
+
+    angle_deg: float
+    shift_m: float
+
+    def __call__(self, params, key):
+        k_a, k_s = jax.random.split(key)
+        a = jnp.deg2rad(self.angle_deg) * jax.random.uniform(k_a, (), minval=-1.0, maxval=1.0)
+        shift = self.shift_m * jax.random.uniform(k_s, (), minval=-1.0, maxval=1.0)
+        xy = cell_centres(params.terrain)
+        ids = (xy[..., 0] * jnp.cos(a) + xy[..., 1] * jnp.sin(a) >= shift).astype(jnp.int32)
+        return params.replace(terrain=relayout(params.terrain, ids, params.tiles))
 
 
 def nominal_law(config: AckermannConfig, car: CarParams):
@@ -194,6 +215,7 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
             return out
 
         stats, trajs = harness.evaluate(world, p, controllers, lambda k, ref=ref: ref, run_seeds, n_steps,
+                                        randomize=BoundaryLayout(config.layout_angle_deg, config.layout_shift_m),
                                         stats_fn=stats_fn, label=f"circle {speed} m/s", say=say,
                                         metric="e_perp_rms", keep=keep)
         return stats, trajs, per_run
@@ -302,7 +324,8 @@ def report_markdown(summary: dict) -> str:
         "## What differs from the paper", "",
         "- The car is the analytic dynamic bicycle with the F1TENTH gym's 1/5-scale constants (the paper gives no "
         "m, I_z, L, C_y); tyre forces saturate at mu F_z; the circle radius, terrain friction and run count are ours.",
-        "- Runs differ by start pose noise and velocity sensor noise only; the terrain layout is fixed.",
+        f"- Runs differ by start pose noise, velocity sensor noise and the boundary's angle (+-{cfg['layout_angle_deg']}"
+        f" deg) and offset (+-{cfg['layout_shift_m']} m).",
         "- The speed law (u_v = |v_d| - k_s e_par, correction clipped to +-1.5 m/s) is ours: the paper's speed "
         "controller is not given.", ""])
 

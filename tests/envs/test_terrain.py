@@ -105,3 +105,22 @@ def test_both_worlds_use_this_module():
     assert mjx_tracked.features_under_robot is tr.features_under_robot and mjx_tracked.cell_index is tr.cell_index
     for name in ("cell_index", "features_under_robot", "track_points"):
         assert not hasattr(feature_map, name) and not hasattr(vision, name)
+
+
+def test_relayout_gives_each_cell_its_terrains_tiled_features():
+    import jax.numpy as jnp
+    import numpy as np
+
+    from envs.terrain import TerrainMap, cell_centres, relayout
+
+    tiles = jnp.arange(2 * 3 * 2 * 1, dtype=jnp.float32).reshape(2, 3, 2, 1)   # (K, h, w, p)
+    t = TerrainMap(terrain_ids=jnp.zeros((4, 5), jnp.int32), features=jnp.zeros((4, 5, 1)), eta=jnp.ones(2),
+                   cell_size=jnp.float32(0.5), origin=jnp.array([-1.0, -1.0]))
+    xy = cell_centres(t)
+    np.testing.assert_allclose(xy[0, 0], [-0.75, -0.75]) and np.testing.assert_allclose(xy[3, 4], [1.25, 0.75])
+    ids = (xy[..., 0] >= 0).astype(jnp.int32)
+    out = relayout(t, ids, tiles)
+    np.testing.assert_array_equal(out.terrain_ids, ids)
+    for r in range(4):
+        for c in range(5):
+            assert out.features[r, c, 0] == tiles[ids[r, c], r % 3, c % 2, 0]
