@@ -230,7 +230,10 @@ def run(config: TrainRunConfig, print_fn=print):
         bar.update(step - bar.n)
         bar.set_postfix(loss=m.get("loss", m.get("val_loss")))
         line = format_progress(step, tc.steps, m)
-        bar.write(line) if not bar.disable and print_fn is print else print_fn(line)
+        if not bar.disable and print_fn is print:
+            bar.write(line)             # printed above the bar on a terminal
+        else:
+            print_fn(line)
 
     result = train(tc, log, progress_fn=progress, checkpointer=ckpt)
     bar.close()
