@@ -204,9 +204,8 @@ def load_basis(directory: str, *, world=None, law=None, n: int | None = None, m:
     if world is not None and expected["feature_dim"] is None:
         expected["feature_dim"] = int(world.feature_dim)
     if law is not None:
-        (n_law, _), (_, m_law) = law.nominal_shapes()
-        expected["n"] = int(n_law) if expected["n"] is None else expected["n"]
-        expected["m"] = int(m_law) if expected["m"] is None else expected["m"]
+        expected["n"] = int(law.n) if expected["n"] is None else expected["n"]
+        expected["m"] = int(law.m) if expected["m"] is None else expected["m"]
     missing = [k for k in ("n", "m", "n_theta", "x_dim", "feature_dim", "hidden", "activation") if k not in arch]
     if missing:
         raise ValueError(f"checkpoint sidecar in {directory!r} is corrupt: architecture lacks {missing}")

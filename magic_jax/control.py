@@ -114,7 +114,7 @@ def make_controller(A, B, dt, basis, k_d, gamma0, Q, R, lam, theta0=None, theta_
 
 
 def init_controller(params: ControllerParams) -> ControllerState:
-    (n, _), (_, m) = params.law.nominal_shapes()
+    n, m = params.law.n, params.law.m
     k = params.theta0.shape[0]
     return ControllerState(adaptation=init_adaptation(params.theta0, params.adaptation),
                            x_prev=jnp.zeros(n), u_prev=jnp.zeros(m), A_prev=jnp.zeros((n, n)),
@@ -159,10 +159,4 @@ def control(params: ControllerParams, state: ControllerState, obs: Obs, ref):
                        phi_theta=B_hat - B_n, singular=singular, saturated=saturated,
                        gamma_bounded=adaptation.bounded)
     return law.world_input(obs, ref, u_clipped), new_state, info
-
-
-def nominal_sizes(params: ControllerParams) -> tuple[int, int]:
-    """(n, m) of the adaptive subsystem, from the law's nominal model."""
-    (n, _), (_, m) = params.law.nominal_shapes()
-    return int(n), int(m)
 

@@ -138,7 +138,6 @@ class Drive:
     v: jnp.ndarray      # (T + 1, n_v) obs.v
     pose: jnp.ndarray   # (T, 3) at the start of each interval
     u: jnp.ndarray      # (T, m) adaptive input of each interval (``model.adaptive_input``)
-    u_world: jnp.ndarray  # (T, m_world) what the world received
     E: jnp.ndarray      # (T, p) features at the start of each interval
     A: jnp.ndarray      # (T, n, n) nominal model of each interval
     B: jnp.ndarray      # (T, n, m)
@@ -160,14 +159,13 @@ def drive(world, params, driver, reset_key, num_steps: int, model) -> Drive:
         obs = world.observe(params, state)
         u_world, dstate = driver.act(dstate, obs, k)
         A_t, B_t = model.nominal(obs)
-        out = (obs.x, obs.v, obs.pose, model.adaptive_input(obs, u_world), u_world, obs.features, A_t, B_t)
+        out = (obs.x, obs.v, obs.pose, model.adaptive_input(obs, u_world), obs.features, A_t, B_t)
         return (world.step(params, state, u_world), dstate), out
 
-    (state, _), (x, v, pose, u, u_world, E, A_t, B_t) = jax.lax.scan(step, (state, driver.init(obs0)),
-                                                                     jnp.arange(num_steps))
+    (state, _), (x, v, pose, u, E, A_t, B_t) = jax.lax.scan(step, (state, driver.init(obs0)), jnp.arange(num_steps))
     last = world.observe(params, state)
     return Drive(x=jnp.concatenate([x, last.x[None]]), v=jnp.concatenate([v, last.v[None]]), pose=pose, u=u,
-                 u_world=u_world, E=E, A=A_t, B=B_t)
+                 E=E, A=A_t, B=B_t)
 
 
 def drive_residuals(d: Drive, dt: float, alpha: float = 1.0, constant=None) -> jnp.ndarray:

@@ -20,7 +20,7 @@ over them. The composite controller of `magic_jax.control` is generic; per step 
 * ``constant_nominal() -> (A_n, B_n) | None``: the model when it is constant (residuals of logs then use it
   unbatched).
 
-``n``, ``m`` and ``n_s`` (sizes) and ``validate()`` (host-side checks that raise ``ValueError``) complete it.
+``n``, ``m`` (sizes, from ``nominal_shapes()``) and ``validate()`` (host-side checks that raise ``ValueError``) complete it.
 """
 from __future__ import annotations
 
@@ -53,11 +53,6 @@ class VehicleLaw:
     def m(self) -> int:
         _, B = self.nominal_shapes()
         return B[1]
-
-    @property
-    def n_s(self) -> int:
-        """Rows of the tracking error s (and of H_track)."""
-        return self.n
 
     def nominal_shapes(self):
         raise NotImplementedError

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from magic_jax.interfaces import Obs, VehicleLaw
+from magic_jax.interfaces import ConstantNominal, Obs
 
 
 def tracking_error(v, v_ref):
@@ -76,23 +76,12 @@ def tracking_control(A, B_hat, k_d, s, v_ref, v_ref_dot, sigma_floor):
 
 
 @struct.dataclass
-class TrackedVelocityLaw(VehicleLaw):
-    """`eq:main_controller` on x = v with the constant nominal model (A_n, B_n) of `eq:dynamicsAB`."""
+class TrackedVelocityLaw(ConstantNominal):
+    """`eq:main_controller` on x = v with the constant nominal model (A_n, B_n) of `eq:dynamicsAB` (its fields
+    A, B and their nominal model come from `magic_jax.interfaces.ConstantNominal`)."""
 
-    A: jnp.ndarray                   # (n, n) nominal A_n
-    B: jnp.ndarray                   # (n, m) nominal B_n
     k_d: jnp.ndarray                 # (n,) diagonal of K = diag(k_dx, k_domega)
     sigma_floor: jnp.ndarray = 1e-3  # floor on the singular values of B_n + Phi theta_hat
-
-    def nominal_shapes(self):
-        return tuple(np.shape(self.A)), tuple(np.shape(self.B))
-
-    def nominal(self, obs: Obs):
-        del obs
-        return self.A, self.B
-
-    def constant_nominal(self):
-        return self.A, self.B
 
     def control(self, obs: Obs, ref, B_hat):
         s = tracking_error(obs.v, ref.v)

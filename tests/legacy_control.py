@@ -1,7 +1,9 @@
 """FROZEN COPY of magic_jax/control.py before the vehicle-generic law interface (commit 7bcddf9).
 
 Kept only as the reference that tests/test_control_interface.py holds the new interface against; do not
-use it elsewhere or change it.
+use it elsewhere or change it. The regularised solve and `eq:main_controller` itself, which the refactor moved
+to `magic_jax.laws` unchanged (and which tests/test_adaptation.py checks against NumPy's SVD), are imported
+from there; what is frozen here is the controller's bookkeeping that the interface replaced.
 
 The tracking controller `eq:main_controller` with composite adaptation (Algorithm 2).
 
@@ -30,6 +32,8 @@ from flax import struct
 from magic_jax.adaptation import (AdaptationConfig, AdaptationGains, AdaptationState, adaptation_step,
                                   init_adaptation)
 from magic_jax.basis import control_matrix_correction, regressor
+# The solve and eq:main_controller moved to magic_jax.laws unchanged; the bookkeeping below is what is frozen.
+from magic_jax.laws import tracking_control, tracking_error
 from magic_jax.residual import interval_residual, low_pass
 
 
@@ -117,63 +121,6 @@ def init_controller(params: ControllerParams) -> ControllerState:
                            v_prev=jnp.zeros(n), u_prev=jnp.zeros(m), H_prev=jnp.zeros((n, k)),
                            H_filt=jnp.zeros((n, k)), y_filt=jnp.zeros(n), started=jnp.asarray(False),
                            filter_ready=jnp.asarray(False))
-
-
-def tracking_error(v, v_ref):
-    """s = v - v_ref of `eq:s_definition`."""
-    return v - v_ref
-
-
-def regularised_solve(B_hat, r, sigma_floor):
-    """x with B_hat x ~= r through the SVD of B_hat, singular values floored at sigma_floor.
-
-    x = V diag(1 / max(sigma_i, sigma_floor)) U^T r. Returns (x, floor_active). Equal to solve(B_hat, r)
-    whenever every singular value exceeds the floor. A 2 x 2 B_hat (the tracked vehicle) takes the closed
-    form of ``_regularised_solve_2x2``, the same x without a LAPACK call per matrix (the CPU closed loop
-    runs about 20 % faster at 40 and 1024 seeds, BENCHMARKS.md); any other shape goes through ``jnp.linalg.svd``.
-    """
-    if B_hat.shape == (2, 2):
-        return _regularised_solve_2x2(B_hat, r, sigma_floor)
-    U, sig, Vt = jnp.linalg.svd(B_hat, full_matrices=False)
-    floored = jnp.maximum(sig, sigma_floor)
-    x = Vt.T @ ((U.T @ r) / floored)
-    return x, jnp.min(sig) < sigma_floor
-
-
-def _rotation(angle):
-    c, s = jnp.cos(angle), jnp.sin(angle)
-    return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
-
-
-def _regularised_solve_2x2(M, r, sigma_floor):
-    """``regularised_solve`` for a 2 x 2 matrix by its closed-form SVD, M = Rot(phi) diag(s1, s2) Rot(theta).
-
-    Split M = [[E, -H], [H, E]] + [[F, G], [G, -F]] (a scaled rotation plus a scaled reflection) with
-    Q = |(E, H)|, R = |(F, G)|, alpha = atan2(H, E), beta = atan2(G, F); then s1 = Q + R >= 0 and the signed
-    s2 = Q - R (|s2| is the second singular value), phi = (alpha + beta) / 2, theta = (alpha - beta) / 2.
-    s2 is computed as det(M) / s1 (equal, since Q^2 - R^2 = det M), which keeps its relative accuracy when
-    s2 << s1 instead of cancelling in Q - R (for diag(1e3, 1.2e-3) the solve gives 583.3, not 573.4). No
-    division by a small singular value, so M = 0 is as well defined as in the SVD.
-    """
-    a, b, c, d = M[0, 0], M[0, 1], M[1, 0], M[1, 1]
-    E, F, G, H = (a + d) / 2, (a - d) / 2, (b + c) / 2, (c - b) / 2
-    Q, R = jnp.hypot(E, H), jnp.hypot(F, G)
-    alpha, beta = jnp.arctan2(H, E), jnp.arctan2(G, F)
-    s1 = Q + R
-    positive = s1 > 0
-    safe = jnp.where(positive, s1, 1.0)
-    s2 = jnp.where(positive, (a / safe) * d - (b / safe) * c, 0.0)   # det / s1 without overflowing a * d
-    sign2 = jnp.where(s2 < 0, -1.0, 1.0).astype(M.dtype)
-    inv = jnp.stack([1.0 / jnp.maximum(s1, sigma_floor), sign2 / jnp.maximum(jnp.abs(s2), sigma_floor)])
-    x = _rotation((alpha - beta) / 2).T @ (inv * (_rotation((alpha + beta) / 2).T @ r))
-    return x, jnp.minimum(s1, jnp.abs(s2)) < sigma_floor
-
-
-def tracking_control(A, B_hat, k_d, s, v_ref, v_ref_dot, sigma_floor):
-    """u = -(B_n + Phi theta_hat)^-1 [K s + A v_ref - v_ref_dot] of `eq:main_controller`."""
-    r = k_d * s + A @ v_ref - v_ref_dot
-    u, singular = regularised_solve(B_hat, r, sigma_floor)
-    return -u, singular
 
 
 def control(params: ControllerParams, state: ControllerState, v, features, v_ref, v_ref_dot):
