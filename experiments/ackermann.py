@@ -36,6 +36,7 @@ from magic_jax.ackermann import CarParams, lateral_law, path_errors
 from magic_jax.basis import constant_phi
 from magic_jax.control import make_composite_controller
 from magic_jax.meta_learning import TrainConfig
+from magic_jax.metrics import seed_statistics
 from magic_jax.reference import PositionGains, PositionReference, circle_trajectory
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
 
@@ -154,11 +155,11 @@ def collect_log(config: AckermannConfig, path: str, print_fn=print) -> dict:
     return meta
 
 
-def ensure_basis(config: AckermannConfig, print_fn=print):
-    """Phi trained on random driving over the periodic map (logged and trained first if missing)."""
+def ensure_basis(config: AckermannConfig, world, params, print_fn=print):
+    """Phi trained on random driving over the periodic map (logged and trained first if missing); ``world``,
+    ``params`` (`build_world`) check the checkpoint's dimensions."""
     from experiments.train import TrainRunConfig
 
-    world, params = build_world(config, wrap_map=True)
     tcfg = TrainRunConfig(vehicle="ackermann", data=config.data, results=config.train_results, train=config.train)
     return harness.ensure_basis(config.checkpoint, tcfg, make_log=lambda path: collect_log(config, path, print_fn),
                                 world=world, law=nominal_law(config, params.car), print_fn=print_fn)
@@ -193,8 +194,8 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
     harness.seed_keys(seeds)
     say = print if verbose else (lambda *a, **k: None)
     t0 = time.time()
-    basis, info = ensure_basis(config, print_fn=lambda s: say(s, flush=True))
     world, params = build_world(config)
+    basis, info = ensure_basis(config, world, params, print_fn=lambda s: say(s, flush=True))
     law = nominal_law(config, params.car)
     controllers = make_controllers(config, law, basis, info)
     n_steps = int(round(config.duration_s / config.dt))
@@ -208,13 +209,9 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
         def stats_fn(name, traj):
             m, e = lateral_metrics(traj, trajectory, config.dt)
             per_run[name] = (m, e)
-            from magic_jax.metrics import seed_statistics
-            out = {k: seed_statistics(v) for k, v in m.items()}
-            out.update(singular_steps=int(np.asarray(traj.singular).sum()),
-                       saturated_steps=int(np.asarray(traj.saturated).sum()))
-            return out
+            return {**{k: seed_statistics(v) for k, v in m.items()}, **harness.step_counts(traj)}
 
-        stats, trajs = harness.evaluate(world, p, controllers, lambda k, ref=ref: ref, run_seeds, n_steps,
+        stats, trajs = harness.evaluate(world, p, controllers, harness.fixed_reference(ref), run_seeds, n_steps,
                                         randomize=BoundaryLayout(config.layout_angle_deg, config.layout_shift_m),
                                         stats_fn=stats_fn, label=f"circle {speed} m/s", say=say,
                                         metric="e_perp_rms", keep=keep)

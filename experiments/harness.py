@@ -27,15 +27,26 @@ def seed_keys(seeds) -> jax.Array:
     return jnp.stack([jax.random.key(s) for s in seeds])
 
 
-def controller_statistics(traj, dt: float) -> dict:
+def step_counts(traj) -> dict:
+    """Steps (over all runs) where the B_hat inversion was regularised, u was clipped, or the Gamma bound acted."""
+    return {"singular_steps": int(np.asarray(traj.singular).sum()),
+            "saturated_steps": int(np.asarray(traj.saturated).sum()),
+            "gamma_bound_steps": int(np.asarray(traj.gamma_bounded).sum())}
+
+
+def controller_statistics(traj, dt: float, metrics: dict | None = None) -> dict:
     """Per-controller statistics over seeds: every metric of ``trajectory_metrics`` (median, p25, p75, mean,
-    std) and the steps where the B_hat inversion was regularised, u was clipped, or the Gamma bound acted."""
-    m = trajectory_metrics(traj, dt)
+    std; pass ``metrics`` when the per-run values are already computed) and the ``step_counts``."""
+    m = trajectory_metrics(traj, dt) if metrics is None else metrics
     out = {k: seed_statistics(np.asarray(v)) for k, v in m.items()}
-    out["singular_steps"] = int(np.asarray(traj.singular).sum())
-    out["saturated_steps"] = int(np.asarray(traj.saturated).sum())
-    out["gamma_bound_steps"] = int(np.asarray(traj.gamma_bounded).sum())
+    out.update(step_counts(traj))
     return out
+
+
+def fixed_reference(reference):
+    """``make_reference`` for a reference that is the same for every seed (make it once per run, so the runs of
+    every controller share one compiled closed loop)."""
+    return lambda key: reference
 
 
 def evaluate(world, world_params, controllers: dict, make_reference, seeds, n_steps: int, *, randomize=None,

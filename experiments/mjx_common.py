@@ -83,11 +83,6 @@ class FrictionJitter:
         return params.replace(terrain_friction=params.terrain_friction * scale)
 
 
-def fixed_reference(reference):
-    """``make_reference`` for a reference that is the same for every seed."""
-    return lambda key: reference
-
-
 # ------------------------------------------------------------------------------------------ data log
 
 @struct.dataclass
@@ -208,8 +203,9 @@ def mjx_statistics(traj, dt, B=None, world=None, degradation=None, box=None) -> 
     from magic_jax.metrics import seed_statistics
     from magic_jax.rollout import trajectory_metrics
 
-    out = harness.controller_statistics(traj, dt)
-    out["position_rmse_per_run"] = [float(x) for x in np.asarray(trajectory_metrics(traj, dt)["position_rmse"])]
+    m = trajectory_metrics(traj, dt)
+    out = harness.controller_statistics(traj, dt, m)
+    out["position_rmse_per_run"] = [float(x) for x in np.asarray(m["position_rmse"])]
     u = np.asarray(traj.u)
     out["max_abs_u"] = [float(x) for x in np.abs(u).reshape(-1, u.shape[-1]).max(axis=0)]
     phi = np.asarray(traj.phi)

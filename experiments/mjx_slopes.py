@@ -129,7 +129,7 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
         out["segment_rmse"] = {k: float(np.sqrt(err2[:, sl].mean(1)).mean()) for k, sl in segments.items()}
         return out
 
-    stats, trajs = harness.evaluate(world, params, controllers, mjx_common.fixed_reference(reference), seeds, n_steps,
+    stats, trajs = harness.evaluate(world, params, controllers, harness.fixed_reference(reference), seeds, n_steps,
                                     randomize=mjx_common.FrictionJitter(tuple(e["friction_jitter"])),
                                     stats_fn=stats_fn, label="slopes", say=say, metric="position_rmse")
     c, d = (stats[k]["position_rmse"]["mean"] for k in ("constant_phi", "dnn_phi"))

@@ -75,7 +75,7 @@ def test_closed_loop_rejects_bad_inputs_before_tracing(world, case, match):
     elif case == "n_steps":
         n_steps = 0
     with pytest.raises(ValueError, match=match):
-        run_monte_carlo(world, params, cp, mjx_common.fixed_reference(ref), keys, n_steps,
+        run_monte_carlo(world, params, cp, harness.fixed_reference(ref), keys, n_steps,
                         randomize=mjx_common.FrictionJitter((0.05,)))
 
 
