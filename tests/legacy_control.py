@@ -32,6 +32,7 @@ from flax import struct
 from magic_jax.adaptation import (AdaptationConfig, AdaptationGains, AdaptationState, adaptation_step,
                                   init_adaptation)
 from magic_jax.basis import control_matrix_correction, regressor
+from magic_jax.control import as_matrix   # moved out of make_controller unchanged
 # The solve and eq:main_controller moved to magic_jax.laws unchanged; the bookkeeping below is what is frozen.
 from magic_jax.laws import tracking_control, tracking_error
 from magic_jax.residual import interval_residual, low_pass
@@ -89,14 +90,6 @@ def make_controller(A, B, dt, basis, k_d, gamma0, Q, R, lam, theta0=None, theta_
                     u_min=-jnp.inf, u_max=jnp.inf, sigma_floor=1e-3, lpf_alpha=1.0) -> ControllerParams:
     """Build ControllerParams; scalars or vectors for gamma0/Q/R mean their diagonal."""
     n_theta = basis.shape[-1] if theta0 is None else len(theta0)
-
-    def as_matrix(x, size):
-        x = jnp.asarray(x, jnp.float32)
-        if x.ndim == 0:
-            return x * jnp.eye(size)
-        if x.ndim == 1:
-            return jnp.diag(x)
-        return x
 
     theta0 = jnp.zeros(n_theta) if theta0 is None else jnp.asarray(theta0, jnp.float32)
     theta_prior = theta0 if theta_prior is None else jnp.asarray(theta_prior, jnp.float32)
