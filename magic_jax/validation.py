@@ -9,10 +9,6 @@ import numpy as np
 
 def array(name, x, allow_inf=False):
     """x as a float64 array, or ``ValueError`` naming ``name`` if it is not numeric or holds NaN (or inf)."""
-    return _array(name, x, allow_inf)
-
-
-def _array(name, x, allow_inf=False):
     try:
         a = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError) as e:
@@ -25,28 +21,28 @@ def _array(name, x, allow_inf=False):
 
 
 def check_scalar(name, x, allow_inf=False):
-    a = _array(name, x, allow_inf)
+    a = array(name, x, allow_inf)
     if a.ndim != 0:
         raise ValueError(f"{name} must be a scalar, got shape {a.shape}")
     return a
 
 
 def check_positive(name, x, allow_inf=False):
-    a = _array(name, x, allow_inf)
+    a = array(name, x, allow_inf)
     if (a <= 0).any():
         raise ValueError(f"{name} must be > 0, got {a}")
     return a
 
 
 def check_nonnegative(name, x):
-    a = _array(name, x)
+    a = array(name, x)
     if not np.isfinite(a).all() or (a < 0).any():
         raise ValueError(f"{name} must be finite and >= 0, got {a}")
     return a
 
 
 def check_spd(name, x, size=None):
-    a = _array(name, x)
+    a = array(name, x)
     if a.ndim != 2 or a.shape[0] != a.shape[1]:
         raise ValueError(f"{name} must be a square matrix, got shape {a.shape}")
     if size is not None and a.shape[0] != size:
@@ -61,7 +57,7 @@ def check_spd(name, x, size=None):
 
 
 def check_shape(name, x, shape):
-    a = _array(name, x)
+    a = array(name, x)
     if a.shape != tuple(shape):
         raise ValueError(f"{name} must have shape {tuple(shape)}, got {a.shape}")
     return a
@@ -83,14 +79,14 @@ def validate_controller(params) -> None:
     alpha = check_scalar("lpf_alpha", params.lpf_alpha)
     if not (0 < alpha <= 1):
         raise ValueError(f"lpf_alpha must be in (0, 1], got {alpha}")
-    lo = _array("u_min", params.u_min, allow_inf=True)
-    hi = _array("u_max", params.u_max, allow_inf=True)
+    lo = array("u_min", params.u_min, allow_inf=True)
+    hi = array("u_max", params.u_max, allow_inf=True)
     for name, a in (("u_min", lo), ("u_max", hi)):
         if a.shape not in ((), (m,)):
             raise ValueError(f"{name} must be a scalar or have shape ({m},), got {a.shape}")
     if (np.broadcast_to(lo, (m,)) >= np.broadcast_to(hi, (m,))).any():
         raise ValueError(f"u_min must be < u_max, got {lo} and {hi}")
-    theta0 = _array("theta0", params.theta0)
+    theta0 = array("theta0", params.theta0)
     if theta0.ndim != 1:
         raise ValueError(f"theta0 must be a vector, got shape {theta0.shape}")
     k = theta0.shape[0]
@@ -125,7 +121,7 @@ def validate_terrain(terrain) -> None:
     ids = np.asarray(terrain.terrain_ids)
     if ids.size and (ids.min() < 0 or ids.max() >= eta.shape[0]):
         raise ValueError(f"terrain.terrain_ids must be in [0, {eta.shape[0] - 1}], got [{ids.min()}, {ids.max()}]")
-    _array("terrain.features", terrain.features)
+    array("terrain.features", terrain.features)
     check_positive("terrain.cell_size", check_scalar("terrain.cell_size", terrain.cell_size))
 
 
@@ -138,13 +134,13 @@ def validate_reference(reference) -> None:
         check_nonnegative("reference.gains.v_eps", gains.v_eps)
     for name in ("v", "v_dot"):
         if hasattr(reference, name):
-            _array(f"reference.{name}", getattr(reference, name))
+            array(f"reference.{name}", getattr(reference, name))
 
 
 def validate_vehicle(vehicle) -> None:
     """Check VehicleParams: time constants and gains > 0, finite x_icr."""
     for name in ("tau_v", "tau_omega", "k1", "k2"):
         check_positive(f"vehicle.{name}", getattr(vehicle, name))
-    x = _array("vehicle.x_icr", vehicle.x_icr)
+    x = array("vehicle.x_icr", vehicle.x_icr)
     if not np.isfinite(x).all():
         raise ValueError(f"vehicle.x_icr must be finite, got {x}")
