@@ -115,8 +115,9 @@ def _check_map(terrain_map, n_terrains: int) -> np.ndarray:
     return tm.astype(np.int32)
 
 
-def _finish(name, model, terrain_names, terrain_map, cell_size, origin, planes, start_pose,
-            encoder: Callable | None, image_seed: int, images: Sequence[str] | None) -> Scene:
+def finish_scene(name, model, terrain_names, terrain_map, cell_size, origin, planes, start_pose,
+                 encoder: Callable | None, image_seed: int, images: Sequence[str] | None) -> Scene:
+    """The Scene of a compiled model (any vehicle asset) with its terrain map, images and feature map."""
     for n in terrain_names:
         if n not in TERRAINS:
             raise ValueError(f"unknown terrain {n!r}; expected one of {tuple(TERRAINS)}")
@@ -159,7 +160,7 @@ def flat_scene(terrain_map: np.ndarray | None = None,
     if origin is None:
         origin = (-tm.shape[1] * cell_size / 2, -tm.shape[0] * cell_size / 2) if tm.ndim == 2 else (0.0, 0.0)
     planes = np.array([[0.0, 0.0, 1.0, 0.0]])
-    return _finish("flat", model, tuple(terrain_names), terrain_map, cell_size, origin, planes,
+    return finish_scene("flat", model, tuple(terrain_names), terrain_map, cell_size, origin, planes,
                    (0.0, 0.0, 0.0), encoder, image_seed, images)
 
 
@@ -230,7 +231,7 @@ def slopes_scene(cross_slope_deg: float = 12.0, grades_deg: Sequence[float] = (0
     xc = origin[0] + (np.arange(wm) + 0.5) * cell_size
     col_terrain = np.clip(np.searchsorted(starts, xc, side="right") - 1, 0, len(lengths) - 1)
     terrain_map = np.broadcast_to(col_terrain, (hm, wm)).astype(np.int32)
-    return _finish("slopes", model, tuple(terrain_names), terrain_map, cell_size, origin, np.array(planes),
+    return finish_scene("slopes", model, tuple(terrain_names), terrain_map, cell_size, origin, np.array(planes),
                    (-1.0, 0.0, 0.0), encoder, image_seed, images)
 
 

@@ -166,3 +166,88 @@ def fit_vehicle(v_forward, u_forward, v_yaw, u_yaw, dt: float, method: str = "gn
         raise ValueError(f"method must be 'ls' or 'gn', got {method!r}")
     fit = fit_first_order_ls if method == "ls" else fit_first_order_gn
     return VehicleFit(forward=fit(v_forward, u_forward, dt), yaw=fit(v_yaw, u_yaw, dt))
+
+
+# ------------------------------------------------------------------------------ the car's lateral model
+
+@dataclasses.dataclass(frozen=True)
+class CorneringFit:
+    """The cornering stiffness C_y of `eq:simplified_dynamics_traxxas` fitted to logs at one speed."""
+
+    C_y: float          # [N/rad] per axle
+    v_x: float          # [m/s] mean forward speed of the logs
+    rmse: float         # of the simulated response x = (v_y, omega)
+    r2: float           # 1 - SSE / SST of the simulated response
+    n_samples: int
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def discretize_lateral(v_x, C_y, m, I_z, L, dt):
+    """(A_d, B_d): exact zero-order-hold discretisation of `eq:simplified_dynamics_traxxas` at speed v_x."""
+    from magic_jax.ackermann import lateral_model
+
+    A, B = lateral_model(v_x, C_y, m, I_z, L)
+    M = jnp.zeros((3, 3), A.dtype).at[:2, :2].set(A).at[:2, 2:].set(B)
+    E = jax.scipy.linalg.expm(M * dt)
+    return E[:2, :2], E[:2, 2:]
+
+
+def fit_cornering_stiffness(x, delta, v_x, dt: float, m: float, I_z: float, L: float,
+                            bounds=(1.0, 1e5), iterations: int = 80) -> CorneringFit:
+    """C_y minimising the output error of the simulated lateral response x_{k+1} = A_d(v_x,k, C_y) x_k + B_d delta_k.
+
+    Output error (every experiment simulated from its measured x_0 with the measured inputs), not the one-step
+    equation error: at 20 Hz the one-step prediction is dominated by the fast yaw transient and gives a C_y
+    several times too soft for the steady response (for the MJX car, 240 vs about 800 N/rad at 1.5 m/s).
+
+    Args:
+      x: (E, T+1, 2) measured (v_y, omega); delta: (E, T) steering angle held over each period; v_x: (E, T)
+      measured forward speed (the model is re-discretised at each sample's speed). The fit is a golden-section
+      search over log C_y within ``bounds``.
+    """
+    x, delta, v_x = (np.asarray(a, np.float64) for a in (x, delta, v_x))
+    if x.ndim == 2:
+        x, delta, v_x = x[None], delta[None], v_x[None]
+    if x.ndim != 3 or x.shape[-1] != 2 or delta.shape != (x.shape[0], x.shape[1] - 1) \
+            or v_x.shape != delta.shape:
+        raise ValueError(f"need x (E, T+1, 2), delta (E, T) and v_x (E, T); got {x.shape}, {delta.shape}, "
+                         f"{v_x.shape}")
+    if not np.all(v_x > 0):
+        raise ValueError("the lateral model needs v_x > 0 in every sample")
+    if not np.any(delta != 0):
+        raise ValueError("delta is zero everywhere: C_y is not identifiable")
+    xj, dj, vj = jnp.asarray(x), jnp.asarray(delta), jnp.asarray(v_x)
+
+    @jax.jit
+    def simulate(log_c):
+        def one(x0, d, v):
+            def f(xk, dv):
+                Ad, Bd = discretize_lateral(dv[1], jnp.exp(log_c), m, I_z, L, dt)
+                xn = Ad @ xk + Bd[:, 0] * dv[0]
+                return xn, xn
+            return jax.lax.scan(f, x0, jnp.stack([d, v], -1))[1]
+        return jax.vmap(one)(xj[:, 0], dj, vj)
+
+    def cost(log_c):
+        return float(jnp.sum((simulate(jnp.asarray(log_c, xj.dtype)) - xj[:, 1:]) ** 2))
+
+    lo, hi = np.log(bounds[0]), np.log(bounds[1])
+    g = (np.sqrt(5.0) - 1.0) / 2.0
+    a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+    fa, fb = cost(a), cost(b)
+    for _ in range(iterations):
+        if fa < fb:
+            hi, b, fb = b, a, fa
+            a = hi - g * (hi - lo)
+            fa = cost(a)
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + g * (hi - lo)
+            fb = cost(b)
+    log_c = 0.5 * (lo + hi)
+    err = np.asarray(simulate(jnp.asarray(log_c, xj.dtype))) - x[:, 1:]
+    sse, sst = float(np.sum(err ** 2)), float(np.sum((x[:, 1:] - x[:, 1:].mean((0, 1))) ** 2))
+    return CorneringFit(C_y=float(np.exp(log_c)), v_x=float(v_x.mean()), rmse=float(np.sqrt(sse / err.size)),
+                        r2=1.0 - sse / sst if sst > 0 else float("nan"), n_samples=int(delta.size))

@@ -79,3 +79,29 @@ def test_bad_method_and_dt():
         fit_vehicle(v, u, v, u, DT, method="magic")
     with pytest.raises(ValueError, match="dt"):
         fit_first_order_ls(v, u, 0.0)
+
+
+def test_cornering_stiffness_is_recovered_from_a_synthetic_lateral_log():
+    """Logs of `eq:simplified_dynamics_traxxas` (exact ZOH) at two speeds with held random steering and small
+    measurement noise: the output-error fit returns the C_y that made them."""
+    from magic_jax.sysid import discretize_lateral, fit_cornering_stiffness
+
+    m, I_z, L, dt, C_true = 15.32, 0.643, 0.531, 0.05, 300.0
+    rng = np.random.default_rng(0)
+    xs, ds, vs = [], [], []
+    for v in (1.2, 2.5):
+        Ad, Bd = (np.asarray(a, np.float64) for a in discretize_lateral(v, C_true, m, I_z, L, dt))
+        d = np.repeat(rng.uniform(-0.05, 0.05, 20), 6)
+        x = [np.zeros(2)]
+        for dk in d:
+            x.append(Ad @ x[-1] + Bd[:, 0] * dk)
+        xs.append(np.array(x) + 1e-4 * rng.standard_normal((len(x), 2)))
+        ds.append(d)
+        vs.append(np.full(d.shape, v))
+    fit = fit_cornering_stiffness(np.stack(xs), np.stack(ds), np.stack(vs), dt, m, I_z, L)
+    assert fit.C_y == pytest.approx(C_true, rel=0.03)
+    assert fit.r2 > 0.99
+    with pytest.raises(ValueError, match="delta is zero"):
+        fit_cornering_stiffness(np.stack(xs), np.zeros_like(np.stack(ds)), np.stack(vs), dt, m, I_z, L)
+    with pytest.raises(ValueError, match="need x"):
+        fit_cornering_stiffness(np.stack(xs)[:, :-1], np.stack(ds), np.stack(vs), dt, m, I_z, L)
