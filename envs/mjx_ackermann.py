@@ -150,6 +150,7 @@ class MjxCarParams:
     wheel_mu_scale: jnp.ndarray     # (4,) factor on each wheel's friction (1: the terrain's own)
     delta_max: jnp.ndarray          # () [rad] steering limit of the bicycle angle
     delta_rate: jnp.ndarray         # () [rad/s] steering rate limit
+    tiles: jnp.ndarray | None = None  # (K, fh, fw, p) each terrain's feature image, to lay the map out anew per seed
 
 
 @struct.dataclass
@@ -194,7 +195,8 @@ class MjxCarWorld:
             cell_size=jnp.float32(s.cell_size), origin=jnp.asarray(s.origin, jnp.float32),
             init_pose=jnp.asarray(s.start_pose, jnp.float32), init_noise=jnp.zeros(3, jnp.float32),
             init_speed=jnp.float32(0.0), obs_noise_std=jnp.zeros(3, jnp.float32),
-            wheel_mu_scale=jnp.ones(4, jnp.float32), delta_max=jnp.float32(0.42), delta_rate=jnp.float32(4.0))
+            wheel_mu_scale=jnp.ones(4, jnp.float32), delta_max=jnp.float32(0.42), delta_rate=jnp.float32(4.0),
+            tiles=jnp.asarray(s.feature_images, jnp.float32))
         p = p.replace(**{k: jnp.asarray(v) for k, v in overrides.items()})
         return self.validate_params(p)
 

@@ -171,3 +171,25 @@ def test_bad_params_raise_before_tracing(car):
         world.default_params(terrain_shear=np.full(3, 0.001, np.float32))
     with pytest.raises(ValueError, match="multiple of the physics timestep"):
         MjxCarWorld(world.scene, dt=0.0125)
+
+
+def test_the_mjx_car_experiments_layout_is_a_pure_function_of_the_key():
+    from experiments import mjx_ackermann as exp
+
+    config = exp.default_config().replace(map_size_m=4.0)
+    world, params = exp.build_world(config)
+    same = exp.MjxBoundaryLayout(0.0, 0.0)(params, jax.random.PRNGKey(5))
+    np.testing.assert_array_equal(same.terrain_map, params.terrain_map)
+    np.testing.assert_allclose(same.feature_map, params.feature_map)
+    layout = exp.MjxBoundaryLayout(30.0, 0.5)
+    a, b = layout(params, jax.random.PRNGKey(1)), layout(params, jax.random.PRNGKey(1))
+    c = layout(params, jax.random.PRNGKey(2))
+    np.testing.assert_array_equal(a.terrain_map, b.terrain_map)
+    assert not np.array_equal(a.terrain_map, c.terrain_map)
+    # the features follow the ids: every cell shows its terrain's feature image
+    k = np.asarray(c.terrain_map)
+    H, W = k.shape
+    tiles = np.asarray(params.tiles)
+    expect = tiles[k, np.arange(H)[:, None] % tiles.shape[1], np.arange(W)[None, :] % tiles.shape[2]]
+    np.testing.assert_allclose(c.feature_map, expect)
+    world.validate_params(c)
