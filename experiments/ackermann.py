@@ -7,12 +7,17 @@ constants, `magic_jax.ackermann.CarParams`) on a 16 m x 16 m map, concrete (mu 0
 radius 3 m about the boundary's midpoint at 1.5 m/s (`fig:trajectories_traxxas`) crosses the boundary twice per
 lap; 60 s per run, 40 runs per controller differing by the start pose noise, the velocity sensor noise and
 the terrain layout (the boundary turned by up to 30 deg and shifted by up to 0.5 m, ``BoundaryLayout``). The
-nominal model is concrete's C_y (the car "identified" on concrete). Gains of
+car follows the circle's path (``magic_jax.ackermann.PathReference``: the desired frame at the path point nearest
+the car, the speed command the path's own 1.5 m/s); ``--set reference=time`` runs the time-parametrised p_d(t)
+of `magic_jax.reference.PositionReference` instead, which runs away for every controller at >= 3 m/s
+(docs/ackermann.md). The nominal model is concrete's C_y (the car "identified" on concrete). Gains of
 `tab:control_coeffs_ackermann`; the steering is limited to +-0.42 rad in the controller as in the car. Phi
 (n_theta = 4) is meta-trained with Algorithm 1 on 30 min of random speed / steering driving over the periodic map.
 A speed sweep (1.0 to 3.5 m/s) repeats the circle with 10 runs per point.
 
-Metrics: RMS lateral error e_perp (`eq:e`), RMS v_y, max |e_perp|, RMS e_perp on each terrain.
+Metrics: RMS lateral error e_perp (`eq:e`, in the reference's desired frame: the cross-track distance for the path
+reference), RMS v_y, max |e_perp|, RMS e_perp on each terrain, the largest commanded speed, and the lag behind the
+trajectory's schedule at the end (t - tau, negative when ahead; path reference only).
 
     python -m experiments ackermann [--seeds 40] [--set speed_sweep=[1.5]] [--out results/ackermann]
 """
@@ -32,7 +37,7 @@ from envs.terrain import TerrainMap, cell_centres, relayout
 from experiments import gains as paper_gains
 from experiments import harness
 from experiments.config import Config, Gains
-from magic_jax.ackermann import CarParams, lateral_law, path_errors
+from magic_jax.ackermann import CarParams, PathReference, lateral_law, path_errors
 from magic_jax.basis import constant_phi
 from magic_jax.control import make_composite_controller
 from magic_jax.meta_learning import TrainConfig
@@ -53,6 +58,7 @@ class AckermannConfig(Config):
     cell_size_m: float = 0.25
     radius_m: float = 3.0              # a_y = v^2 / R stays below grass's mu g up to 3.5 m/s (4.1 of 5.4 m/s^2)
     speed: float = 1.5                 # fig:trajectories_traxxas
+    reference: str = "path"            # "path": PathReference on the circle's path; "time": p_d(t) (PositionReference)
     duration_s: float = 60.0
     dt: float = 0.05                   # 20 Hz
     init_noise: tuple = (0.05, 0.05, 0.03)
@@ -165,16 +171,27 @@ def ensure_basis(config: AckermannConfig, world, params, print_fn=print):
                                 world=world, law=nominal_law(config, params.car), print_fn=print_fn)
 
 
-def lateral_metrics(traj, trajectory, dt: float) -> dict:
-    """Per run: RMS e_perp, RMS v_y, max |e_perp|, and RMS e_perp on each terrain (NaN where never visited)."""
-    t = np.arange(np.shape(traj.pose)[1]) * dt
-    _, v_d, _ = jax.vmap(trajectory.desired)(jnp.asarray(t))
-    psi_d = np.arctan2(np.asarray(v_d)[:, 1], np.asarray(v_d)[:, 0])
-    e_perp = np.asarray(jax.vmap(jax.vmap(path_errors), in_axes=(0, 0, None))(
-        jnp.asarray(traj.pose), jnp.asarray(traj.p_d), jnp.asarray(psi_d))[1])
+def lateral_metrics(traj, reference, dt: float) -> dict:
+    """Per run: RMS e_perp, RMS v_y, max |e_perp|, RMS e_perp on each terrain (NaN where never visited), the largest
+    commanded speed u_v and, for a ``PathReference``, the lag behind the schedule at the end (t - tau) [s].
+
+    e_perp is taken in the desired frame the controller used: at the projections tau (replayed from the poses)
+    for a ``PathReference``, at p_d(t) for a time-parametrised reference."""
+    n_t = np.shape(traj.pose)[1]
+    t = np.arange(n_t) * dt
+    if isinstance(reference, PathReference):
+        tau = jax.vmap(reference.replay)(jnp.asarray(traj.pose))                      # (seeds, T)
+        psi_d = jax.vmap(jax.vmap(lambda x: reference.sample(x).psi_d))(tau)
+        lag = {"schedule_lag_s": (t[-1] - np.asarray(tau)[:, -1])}
+    else:
+        _, v_d, _ = jax.vmap(reference.trajectory.desired)(jnp.asarray(t))
+        psi_d = jnp.broadcast_to(jnp.arctan2(v_d[:, 1], v_d[:, 0]), np.shape(traj.pose)[:2])
+        lag = {}
+    e_perp = np.asarray(jax.vmap(jax.vmap(path_errors))(jnp.asarray(traj.pose), jnp.asarray(traj.p_d),
+                                                        jnp.asarray(psi_d))[1])
     v_y = np.asarray(traj.v)[..., 1]
     out = {"e_perp_rms": np.sqrt((e_perp**2).mean(1)), "v_y_rms": np.sqrt((v_y**2).mean(1)),
-           "e_perp_max": np.abs(e_perp).max(1)}
+           "e_perp_max": np.abs(e_perp).max(1), "u_v_max": np.asarray(traj.u)[..., 0].max(1), **lag}
     terrain = np.asarray(traj.terrain)
     for k, name in enumerate(("concrete", "grass")):
         on = terrain == k
@@ -183,13 +200,18 @@ def lateral_metrics(traj, trajectory, dt: float) -> dict:
 
 
 def _circle(config: AckermannConfig, speed: float):
+    """(trajectory, reference): the circle, followed as a path (``PathReference``) or as p_d(t)."""
     traj = circle_trajectory(jnp.zeros(2), config.radius_m, speed)
-    ref = PositionReference(trajectory=traj, gains=PositionGains())
-    return traj, ref
+    if config.reference == "path":
+        return traj, PathReference(trajectory=traj)
+    if config.reference == "time":
+        return traj, PositionReference(trajectory=traj, gains=PositionGains())
+    raise ValueError(f"reference must be 'path' or 'time', got {config.reference!r}")
 
 
 def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=True) -> dict:
     config = AckermannConfig.coerce(config)
+    _circle(config, config.speed)                       # an unknown reference fails here, before any work
     seeds = [int(s) for s in seeds]
     harness.seed_keys(seeds)
     say = print if verbose else (lambda *a, **k: None)
@@ -201,13 +223,13 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
     n_steps = int(round(config.duration_s / config.dt))
 
     def evaluate(speed, run_seeds, keep):
-        trajectory, ref = _circle(config, speed)
+        _, ref = _circle(config, speed)
         p = params.replace(init_pose=jnp.array([config.radius_m, 0.0, jnp.pi / 2], jnp.float32),
                            init_speed=jnp.float32(speed), init_noise=jnp.asarray(config.init_noise, jnp.float32))
         per_run = {}
 
         def stats_fn(name, traj):
-            m, e = lateral_metrics(traj, trajectory, config.dt)
+            m, e = lateral_metrics(traj, ref, config.dt)
             per_run[name] = (m, e)
             return {**{k: seed_statistics(v) for k, v in m.items()}, **harness.step_counts(traj)}
 
@@ -218,15 +240,17 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
         return stats, trajs, per_run
 
     stats, trajs, per_run = evaluate(config.speed, seeds, keep=figures)
-    sweep = {}
+    sweep, sweep_u_v = {}, {}
     for speed in config.speed_sweep:
         st, _, _ = evaluate(float(speed), seeds[:config.sweep_seeds], keep=False)
         sweep[f"{float(speed):g}"] = {k: v["e_perp_rms"] for k, v in st.items()}
+        sweep_u_v[f"{float(speed):g}"] = {k: v["u_v_max"] for k, v in st.items()}
     pd = stats["pd"]["e_perp_rms"]["median"]
     reductions = {k: harness.reduction_pct(pd, stats[k]["e_perp_rms"]["median"]) for k in controllers if k != "pd"}
     scenarios = {"circle": {"controllers": stats, "e_perp_rms_reduction_pct_vs_pd": reductions,
                             "paper": PAPER_CLAIM},
-                 "speed_sweep": {"seeds": seeds[:config.sweep_seeds], "e_perp_rms_by_speed": sweep}}
+                 "speed_sweep": {"seeds": seeds[:config.sweep_seeds], "e_perp_rms_by_speed": sweep,
+                                 "u_v_max_by_speed": sweep_u_v}}
     cfg_out = dict(config.to_dict(), checkpoint_step=int(info["step"]), n_steps=n_steps,
                    C_y_nominal=float(law.C_y), car=jax.tree.map(float, dataclasses.asdict(params.car)))
     summary = summary_dict("ackermann", seeds, cfg_out, scenarios)
@@ -298,14 +322,18 @@ def adaptation_figure(trajs, config, path):
 def report_markdown(summary: dict) -> str:
     cfg, body = summary["config"], summary["scenarios"]
     st = body["circle"]["controllers"]
-    metrics = ("e_perp_rms", "v_y_rms", "e_perp_max", "e_perp_rms_concrete", "e_perp_rms_grass")
+    metrics = ("e_perp_rms", "v_y_rms", "e_perp_max", "e_perp_rms_concrete", "e_perp_rms_grass",
+               *(k for k in ("u_v_max", "schedule_lag_s") if k in next(iter(st.values()))))
     red = body["circle"]["e_perp_rms_reduction_pct_vs_pd"]
     sweep = body["speed_sweep"]["e_perp_rms_by_speed"]
     names = list(next(iter(sweep.values())))
-    sweep_rows = ["| speed [m/s] | " + " | ".join(f"{n} RMS e_perp median [m]" for n in names) + " |",
-                  "|---|" + "---|" * len(names)]
+    u_v = body["speed_sweep"].get("u_v_max_by_speed", {})
+    sweep_rows = ["| speed [m/s] | " + " | ".join(f"{n} RMS e_perp median [m]" for n in names)
+                  + "".join(f" | {n} max u_v median [m/s]" for n in names if u_v) + " |",
+                  "|---|" + "---|" * len(names) * (2 if u_v else 1)]
     for speed, row in sweep.items():
-        sweep_rows.append(f"| {speed} | " + " | ".join(f"{row[n]['median']:.4f}" for n in names) + " |")
+        sweep_rows.append(f"| {speed} | " + " | ".join(f"{row[n]['median']:.4f}" for n in names)
+                          + "".join(f" | {u_v[speed][n]['median']:.2f}" for n in names if u_v) + " |")
     return "\n".join([
         "# Ackermann car (sec:experiments_traxxas) on the analytic dynamic bicycle, ours beside the paper", "",
         f"{summary['n_seeds']} runs per controller: a {cfg['radius_m']} m circle at {cfg['speed']} m/s for "
@@ -323,8 +351,13 @@ def report_markdown(summary: dict) -> str:
         "m, I_z, L, C_y); tyre forces saturate at mu F_z; the circle radius, terrain friction and run count are ours.",
         f"- Runs differ by start pose noise, velocity sensor noise and the boundary's angle (+-{cfg['layout_angle_deg']}"
         f" deg) and offset (+-{cfg['layout_shift_m']} m).",
-        "- The speed law (u_v = |v_d| - k_s e_par, correction clipped to +-1.5 m/s) is ours: the paper's speed "
-        "controller is not given.", ""])
+        (f"- The car follows the circle as a path (reference '{cfg['reference']}'): the desired frame sits at the "
+         "path point nearest the car, and the speed law (ours; the paper gives none) commands the path's own speed. "
+         "Following p_d(t) instead (`--set reference=time`) makes a car pushed outward speed up to keep its angle, "
+         "which raises its lateral acceleration demand and runs away for every controller at >= 3 m/s "
+         "(docs/ackermann.md)." if cfg.get("reference", "time") == "path" else
+         "- The car tracks the time-parametrised p_d(t); the speed law u_v = |v_d| - k_s e_par (correction clipped "
+         "to +-1.5 m/s) is ours: the paper's speed controller is not given."), ""])
 
 
 def main(argv=None):

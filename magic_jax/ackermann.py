@@ -20,14 +20,27 @@ s_perp_dot + k_v s_perp = -(phi_1 theta_tilde) u: the paper's `eq:s_traxxas` pri
 from the law gives -, the same sign as the tracked vehicle's closed loop, so the adaptation's tracking term
 +Gamma H_track^T s with H_track = phi_1 u is the one that makes V = s^2 + theta_tilde' Gamma^-1 theta_tilde decrease
 (tests/test_ackermann.py flips it and watches it fail).
+
+Reference (``PathReference``): the desired frame D sits at the point of the desired path nearest the car (the
+path parameter tau found by Newton's method, warm-started from the last step), not at the time-parametrised
+p_d(t); D carries the desired motion of the trajectory at tau (v_d(tau), psi_d, omega_d = kappa |v_d|). So
+e_par = 0, e_perp is the cross-track distance, and the speed law commands the path's own speed |v_d(tau)|. Why
+(docs/ackermann.md): with p_d(t) a car pushed outward on a curve must speed up to keep its angle with the
+reference, which raises its lateral acceleration demand to omega_d^2 (R + r) and pushes it further out. The
+loop's gain is omega_d^2 / (k_v k_p) times the slope of the tyres' model error in a_y; omega_d^2 / (k_v k_p) = 1
+at 3 m/s on the 3 m circle with the paper's gains, and there every controller ran away.
 """
 from __future__ import annotations
 
+from typing import Any
+
+import jax
 import jax.numpy as jnp
 from flax import struct
 
 from magic_jax.basis import regressor
 from magic_jax.interfaces import Obs, VehicleLaw
+from magic_jax.reference import RefSample, path_yaw_rate
 from magic_jax.vehicle import wrap_angle
 
 GRAVITY = 9.81
@@ -130,9 +143,16 @@ class LateralLaw(VehicleLaw):
 
     The nominal model is ``lateral_model`` at the measured v_x floored at ``v_min`` (A grows as 1 / v_x).
     b_hat = C_y / m + phi_1 theta_hat is floored at ``b_floor`` in magnitude with its sign kept, and the step
-    flagged. The speed law u_v = |v_d| - k_s e_par, with the correction clipped to +-``dv_max`` (a car that cannot
-    hold the path must not speed up without bound to catch its reference), keeps the car at its place along
-    the path through the speed servo. World input: (u_v, delta).
+    flagged. World input: (u_v, delta).
+
+    Speed law (ours; the paper gives none): u_v = |v_d| - k_s e_par, the correction clipped to +-``dv_max``.
+    Use it with ``PathReference``: there D is the path point nearest the car, e_par = 0 up to the projection's
+    residual, and u_v is the path's own speed |v_d(tau)|: the car never speeds up to make up a lag. With a
+    time-parametrised reference (``magic_jax.reference.PositionReference``) the e_par term chases p_d(t) instead:
+    a car pushed a distance r outward on a curve of radius R must drive omega_d (R + r) to keep its angle, so its
+    lateral acceleration demand omega_d^2 (R + r) grows with r, and once omega_d^2 d(model error)/d(a_y) exceeds
+    the lateral loop's stiffness k_v k_p there is no equilibrium (the car spirals out; docs/ackermann.md). The
+    clip bounds that chase but cannot remove it.
     """
 
     C_y: jnp.ndarray       # [N/rad] nominal cornering stiffness per axle
@@ -201,6 +221,66 @@ def lateral_law(car: CarParams, mu_nominal: float, **gains) -> LateralLaw:
     f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     return LateralLaw(C_y=f(C_y), mass=f(car.m), I_z=f(car.I_z), L=f(wheelbase(car)), tau_v=f(car.tau_v),
                       delta_max=f(car.delta_max), **{k: f(v) for k, v in gains.items()})
+
+
+@struct.dataclass
+class PathRefState:
+    tau: jnp.ndarray   # () path parameter of the car's projection (the trajectory's own time) [s]
+
+
+@struct.dataclass
+class PathReference:
+    """Path following on the path of a time-parametrised ``trajectory`` (``desired(t) -> p_d, v_d, a_d``).
+
+    Each step the path parameter tau of the point nearest the car is found by ``newton_steps`` Newton steps on
+    g(tau) = (p_d(tau) - p) . v_d(tau) = 0, warm-started from the last step's tau (the car must start near
+    p_d(0); the derivative |v_d|^2 + (p_d - p) . a_d is kept >= 0.1 |v_d|^2, so the step stays a descent step on
+    the distance even beyond the centre of curvature). The sample is the trajectory's desired motion at tau:
+    p_d(tau), v_d(tau), a_d(tau), psi_d = direction of v_d, omega_d = kappa |v_d| (``path_yaw_rate``), so
+    e_par = 0, e_perp is the signed cross-track distance and psi_e the heading error to the path's tangent.
+    v = (|v_d|, omega_d) is the scheduled body velocity; v_dot is not provided (zeros; the lateral law does not
+    use it). tau drifts from t (a car outside the path progresses along it more slowly, one inside faster, and the
+    speed servo loses speed in corners); nothing makes up that drift.
+    """
+
+    trajectory: Any
+    newton_steps: int = struct.field(pytree_node=False, default=3)
+
+    def init(self, pose):
+        del pose
+        return PathRefState(tau=jnp.zeros((), jnp.float32))
+
+    def project(self, tau, p):
+        """tau of the path point nearest p, from the guess tau (Newton)."""
+        def newton(tau, _):
+            p_d, v_d, a_d = self.trajectory.desired(tau)
+            d = p_d - p
+            speed2 = jnp.dot(v_d, v_d)
+            h = jnp.maximum(speed2 + jnp.dot(d, a_d), 0.1 * speed2)
+            return tau - jnp.dot(d, v_d) / jnp.maximum(h, 1e-9), None
+
+        tau, _ = jax.lax.scan(newton, jnp.asarray(tau, jnp.float32), None, length=self.newton_steps)
+        return tau
+
+    def sample(self, tau) -> RefSample:
+        p_d, v_d, a_d = self.trajectory.desired(tau)
+        omega_d = path_yaw_rate(v_d, a_d)
+        return RefSample(v=jnp.stack([jnp.linalg.norm(v_d), omega_d]), v_dot=jnp.zeros(2), p_d=p_d, v_d=v_d,
+                         a_d=a_d, psi_d=jnp.arctan2(v_d[1], v_d[0]), omega_d=omega_d)
+
+    def step(self, state: PathRefState, k, pose, dt):
+        del k, dt
+        tau = self.project(state.tau, pose[:2])
+        return self.sample(tau), PathRefState(tau=tau)
+
+    def replay(self, poses):
+        """tau at every step of a logged pose sequence (T, 3): the projections the closed loop used."""
+        def step(tau, pose):
+            tau = self.project(tau, pose[:2])
+            return tau, tau
+
+        _, taus = jax.lax.scan(step, self.init(poses[0]).tau, poses)
+        return taus
 
 
 def understeer_gradient(p: CarParams, mu_f=1.0, mu_r=1.0):

@@ -217,3 +217,64 @@ def test_constant_phi_theta_settles_and_e_perp_stays_inside_the_bound_of_collora
     s = np.abs(np.asarray(traj.s)[..., 0])
     bound = np.exp(-t) * np.abs(e[:, :1]) + np.maximum.accumulate(s, axis=1) / 1.0 + 0.01   # k_p = 1
     assert (np.abs(e) <= bound).all()
+
+
+def test_path_reference_puts_the_desired_frame_at_the_nearest_point_of_the_path():
+    """PathReference on a 3 m circle, for poses up to 1 m off it and up to 0.3 rad of travel per step: p_d is the
+    nearest point c + R (p - c) / |p - c|, e_par = 0, e_perp = R - |p - c| (left of a counter-clockwise path is
+    inside), psi_d the tangent; ``replay`` gives the same tau as the closed loop's steps."""
+    from magic_jax.ackermann import PathReference, path_errors
+
+    R = 3.0
+    ref = PathReference(trajectory=circle_trajectory(jnp.zeros(2), R, 2.0))
+    rng = np.random.default_rng(0)
+    angle = np.cumsum(rng.uniform(0.0, 0.3, 40))
+    radius = R + rng.uniform(-1.0, 1.0, 40)
+    poses = jnp.asarray(np.stack([radius * np.cos(angle), radius * np.sin(angle), angle + np.pi / 2], 1), jnp.float32)
+    state, taus, step = ref.init(poses[0]), [], jax.jit(ref.step)
+    for k, pose in enumerate(poses):
+        sample, state = step(state, k, pose, 0.05)
+        taus.append(float(state.tau))
+        e_par, e_perp = path_errors(pose, sample.p_d, sample.psi_d)
+        np.testing.assert_allclose(sample.p_d, R * np.array([np.cos(angle[k]), np.sin(angle[k])]), atol=1e-4)
+        np.testing.assert_allclose([float(e_par), float(e_perp)], [0.0, R - radius[k]], atol=1e-4)
+        np.testing.assert_allclose(np.cos(sample.psi_d - angle[k] - np.pi / 2), 1.0, atol=1e-6)
+        np.testing.assert_allclose(sample.omega_d, 2.0 / R, rtol=1e-5)     # kappa |v_d|: the schedule's yaw rate
+    np.testing.assert_allclose(ref.replay(poses), taus, rtol=1e-6)
+
+
+def test_following_the_path_holds_3_m_s_on_grass_where_chasing_p_d_t_runs_away():
+    """Uniform grass (mu 0.55), nominal model of concrete, 3 m circle at 3.0 m/s: a_y = 3.0 m/s^2, 55 % of mu g, a
+    feasible circle. With the time-parametrised p_d(t) a car pushed outward by r must drive omega_d (R + r) to keep
+    its angle, so its lateral demand omega_d^2 (R + r) grows with r; omega_d^2 = 1 1/s^2 = k_v k_p here, and with the
+    tyre's nonlinearity there is no equilibrium: the speed law sits at |v_d| + dv_max and constant Phi's car leaves
+    the circle. Following the path (PathReference) the speed command never exceeds |v_d| (no chase); nonlinear PD
+    keeps a bounded offset (its b_hat is concrete's) and constant Phi adapts until the cross-track error is below
+    5 cm (s_perp -> 0 as eq:s_traxxas says once theta_hat fits the grass)."""
+    from magic_jax.ackermann import PathReference
+
+    R, speed, n = 3.0, 3.0, 600
+    world, p = _world(mu=0.55)
+    p = p.replace(init_pose=jnp.array([R, 0.0, jnp.pi / 2]), init_speed=jnp.float32(speed),
+                  init_noise=jnp.array([0.05, 0.05, 0.02]))
+    law = lateral_law(CarParams(), 0.9)
+    circle = circle_trajectory(jnp.zeros(2), R, speed)
+    keys = jax.random.split(jax.random.key(3), 2)
+
+    def run(make_reference, adapt):
+        traj = run_monte_carlo(world, p, _circle_controller(law, adapt=adapt), make_reference, keys, n)
+        cross = R - np.linalg.norm(np.asarray(traj.pose)[..., :2], axis=-1)    # distance to the circle, inside > 0
+        return np.abs(cross), np.asarray(traj.u)[..., 0]
+
+    time_ref = PositionReference(trajectory=circle, gains=PositionGains())
+    cross, u_v = run(lambda k: time_ref, adapt=True)
+    assert (cross.max(1) > R).all()                                      # left the circle
+    np.testing.assert_allclose(u_v.max(1), speed + float(law.dv_max), atol=1e-3)   # chasing at the clip
+
+    path_ref = PathReference(trajectory=circle)
+    make_path = lambda k: path_ref          # one make_reference, so both controllers share one compiled loop
+    for adapt, late_bound in ((False, 0.5 * R), (True, 0.05)):
+        cross, u_v = run(make_path, adapt)
+        assert (u_v <= speed + 1e-3).all()                               # never speeds up
+        assert (cross.max(1) < 0.5 * R).all()
+        assert (cross[:, 200:].max(1) < late_bound).all()               # after 10 s
