@@ -26,7 +26,7 @@ test-fast: $(STAMP)
 eval: $(STAMP)
 	$(VPY) -m experiments eval --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
 
-# MJX experiments (sysid, slopes, track degradation): kept apart from make eval for their run time (docs/mjx.md gives measured times).
+# MJX experiments (sysid, slopes, track degradation, the Ackermann car): kept apart from make eval for their run time (docs/mjx.md gives measured times).
 eval-mjx: $(STAMP)
 	$(VPY) -m experiments eval_mjx --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
 

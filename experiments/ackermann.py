@@ -199,8 +199,9 @@ def lateral_metrics(traj, reference, dt: float) -> dict:
     return out, e_perp
 
 
-def _circle(config: AckermannConfig, speed: float):
-    """(trajectory, reference): the circle, followed as a path (``PathReference``) or as p_d(t)."""
+def circle_reference(config, speed: float):
+    """(trajectory, reference): the circle of ``config`` (radius_m, reference; the analytic or the MJX car's), followed
+    as a path (``PathReference``) or as p_d(t)."""
     traj = circle_trajectory(jnp.zeros(2), config.radius_m, speed)
     if config.reference == "path":
         return traj, PathReference(trajectory=traj)
@@ -211,7 +212,7 @@ def _circle(config: AckermannConfig, speed: float):
 
 def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=True) -> dict:
     config = AckermannConfig.coerce(config)
-    _circle(config, config.speed)                       # an unknown reference fails here, before any work
+    circle_reference(config, config.speed)      # an unknown reference fails here, before any work
     seeds = [int(s) for s in seeds]
     harness.seed_keys(seeds)
     say = print if verbose else (lambda *a, **k: None)
@@ -223,7 +224,7 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
     n_steps = int(round(config.duration_s / config.dt))
 
     def evaluate(speed, run_seeds, keep):
-        _, ref = _circle(config, speed)
+        _, ref = circle_reference(config, speed)
         p = params.replace(init_pose=jnp.array([config.radius_m, 0.0, jnp.pi / 2], jnp.float32),
                            init_speed=jnp.float32(speed), init_noise=jnp.asarray(config.init_noise, jnp.float32))
         per_run = {}

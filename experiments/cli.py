@@ -112,9 +112,12 @@ EXPERIMENTS = {
                                   out="results/mjx_degradation"),
     "ackermann": Experiment("ackermann", "the Ackermann car on the analytic bicycle (sec:experiments_traxxas)",
                             out="results/ackermann"),
+    "mjx_ackermann": Experiment("mjx_ackermann", "the Ackermann car in MJX: sysid, then the circle over concrete and grass",
+                                out="results/mjx_ackermann"),
     "train": Experiment("train", "meta-train Phi (Algorithm 1)", seeded=False),
 }
-GROUPS = {"eval": ("sim_study", "tracked_baseline", "ackermann"), "eval_mjx": ("sysid_mjx", "mjx_slopes", "mjx_degradation")}
+GROUPS = {"eval": ("sim_study", "tracked_baseline", "ackermann"), "eval_mjx": ("sysid_mjx", "mjx_slopes", "mjx_degradation",
+                                                                                    "mjx_ackermann")}
 BENCHMARKS = ("bench_rollout", "bench_training", "bench_encoder", "bench_mjx")
 TOOLS = BENCHMARKS + ("vfm_analysis", "make_terrains", "convert_dino")
 

@@ -29,7 +29,7 @@ from magic_jax.meta_learning import TrainConfig
 DEFAULT_DATA = "data/train/tracked_sim.npz"
 DEFAULT_OUT = "checkpoints/basis"
 DEFAULT_RESULTS = "results/train"
-VEHICLES = ("tracked", "ackermann")
+VEHICLES = ("tracked", "ackermann", "mjx_ackermann")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,8 +62,9 @@ class TrainRunConfig(Config):
     hyperparameters (``train``, `magic_jax.meta_learning.TrainConfig`), checkpoints (``out``) and results.
 
     ``vehicle`` names whose log is collected when ``data`` is missing: ``"tracked"`` (``world`` and ``collector``
-    below) or ``"ackermann"`` (the car's world and random driving of `experiments.ackermann`'s default config,
-    ``collector.num_steps`` steps). Training itself is the same Algorithm 1 for every vehicle."""
+    below), ``"ackermann"`` (the car's world and random driving of `experiments.ackermann`'s default config,
+    ``collector.num_steps`` steps) or ``"mjx_ackermann"`` (the MJX car, identified first, and the random driving
+    of `experiments.mjx_ackermann`'s default config). Training itself is the same Algorithm 1 for every vehicle."""
 
     vehicle: str = "tracked"
     data: str = DEFAULT_DATA
@@ -125,6 +126,13 @@ def make_log(config: TrainRunConfig, path: str, print_fn=print) -> dict:
 
         return ackermann.collect_log(ackermann.default_config().replace(collect_steps=config.collector.num_steps),
                                      path, print_fn)
+    if config.vehicle == "mjx_ackermann":
+        from experiments import mjx_ackermann as mc
+
+        cfg = mc.default_config()
+        world, params = mc.build_world(cfg)
+        law = mc.nominal_law(cfg, mc.identify(cfg, world, params))
+        return mc.collect_log(cfg, world, params, law, path, print_fn)
     t0 = time.perf_counter()
     world, params, A, B, info = build_world(config["world"])
     c = config["collector"]
