@@ -72,13 +72,17 @@ def monte_carlo(world, world_params, ctrl_params: ControllerParams, make_referen
     and, with ``randomize``, this seed's world: ``randomize(world_params, key) -> world_params``, a pure function
     of the key (friction fields, sensor noise, faults: anything that is a leaf of the world's params)."""
 
-    def one(key):
-        k_world, k_ref = jax.random.split(key)
-        wp = world_params if randomize is None else randomize(world_params,
-                                                               jax.random.fold_in(key, RANDOMIZE_STREAM))
-        return rollout(world, wp, ctrl_params, make_reference(k_ref), k_world, n_steps)
+    return jax.vmap(lambda key: seeded_rollout(world, world_params, ctrl_params, make_reference, key, n_steps,
+                                               randomize))(keys)
 
-    return jax.vmap(one)(keys)
+
+def seeded_rollout(world, world_params, ctrl_params: ControllerParams, make_reference: Callable[[jax.Array], Any],
+                   key, n_steps: int, randomize: Callable | None = None) -> Trajectory:
+    """One seed's run of ``monte_carlo``: the key gives the reset (start pose, noise), ``make_reference`` and the
+    optional randomisation of the world, each from its own stream. Sweeps (`magic_jax.sweep`) run exactly this."""
+    k_world, k_ref = jax.random.split(key)
+    wp = world_params if randomize is None else randomize(world_params, jax.random.fold_in(key, RANDOMIZE_STREAM))
+    return rollout(world, wp, ctrl_params, make_reference(k_ref), k_world, n_steps)
 
 
 def trajectory_metrics(traj: Trajectory, dt: float) -> dict:

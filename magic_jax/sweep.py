@@ -1,0 +1,244 @@
+"""Sweeps: many closed-loop configurations x seeds, in bounded memory, sharded over the local devices.
+
+A sweep is a list of points (one ControllerParams and one world params pytree each, same structure) crossed with
+the same seeds. Every run is ``magic_jax.rollout.seeded_rollout``, the run of ``monte_carlo``, so a sweep point
+gives what that configuration gives when run alone. Only per-run metrics (``metric_fn(traj) -> {name: scalar}``)
+leave the device; trajectories stay inside the jitted call.
+
+Layout of one call (a chunk of ``chunk_points`` points): the flattened (points x seeds) run axis, padded to a
+multiple of the device count, is sharded over a 1-D mesh of all local devices (``NamedSharding``); every run
+gathers its point's parameters (only the leaves that differ between points are stacked) and its seed's key, and
+``vmap`` runs them. Every chunk has the same shapes (the last is padded with copies of its last point), so a sweep
+compiles once. Chunk size comes from a memory budget (the trajectory bytes of one run, from ``jax.eval_shape``,
+times a safety factor). Finished chunks can be written to a ``SweepStore`` as they finish (atomically); a rerun
+with the same fingerprint skips them.
+
+Multi-host runs use the same code: start every process with ``jax.distributed.initialize()``, and the mesh spans
+``jax.devices()`` of all hosts (see README, "Sweeps").
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from magic_jax.rollout import seeded_rollout
+
+TRAJECTORY_MEMORY_FACTOR = 3.0   # live bytes per run over its trajectory's bytes (carries, gradients-free temporaries)
+
+
+# ------------------------------------------------------------------------------------------- batching
+
+def _leaves_equal(a, b) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return a.shape == b.shape and a.dtype == b.dtype and bool(np.array_equal(a, b, equal_nan=True))
+
+
+def stack_points(trees: Sequence[Any], what: str = "params"):
+    """(stacked, batched): one pytree whose leaves that differ between ``trees`` are stacked on a new axis 0, and a
+    matching pytree of bools saying which leaves are stacked. ValueError if the structures or shapes differ."""
+    trees = list(trees)
+    if not trees:
+        raise ValueError(f"a sweep needs at least one point ({what})")
+    structs = [jax.tree.structure(t) for t in trees]
+    if any(s != structs[0] for s in structs[1:]):
+        i = next(i for i, s in enumerate(structs) if s != structs[0])
+        raise ValueError(f"sweep point {i}'s {what} have another structure than point 0's (a swept value changes "
+                         f"what the closed loop is, not just its numbers)")
+    columns = zip(*[jax.tree.leaves(t) for t in trees])
+    leaves, batched = [], []
+    for col in columns:
+        shapes = {np.shape(x) for x in col}
+        if len(shapes) > 1:
+            raise ValueError(f"sweep points' {what} differ in a leaf's shape ({sorted(shapes)}): that value cannot "
+                             f"be swept in one compiled loop")
+        same = all(_leaves_equal(col[0], x) for x in col[1:])
+        leaves.append(jnp.asarray(col[0]) if same else jnp.stack([jnp.asarray(x) for x in col]))
+        batched.append(not same)
+    return jax.tree.unflatten(structs[0], leaves), jax.tree.unflatten(structs[0], batched)
+
+
+def _take(tree, batched, i):
+    return jax.tree.map(lambda a, b: a[i] if b else a, tree, batched)
+
+
+def _pad_points(tree, batched, n_points: int, chunk_points: int, start: int):
+    """The chunk [start, start + chunk_points) of a stacked tree, padded with copies of its last point."""
+    idx = np.minimum(np.arange(start, start + chunk_points), n_points - 1)
+    return jax.tree.map(lambda a, b: a[idx] if b else a, tree, batched)
+
+
+# ------------------------------------------------------------------------------------------ the call
+
+def run_bytes(world, world_params, ctrl_params, make_reference, n_steps: int) -> int:
+    """Bytes of one run's trajectory (``jax.eval_shape``, nothing runs)."""
+    key = jax.random.key(0)
+    out = jax.eval_shape(lambda: seeded_rollout(world, world_params, ctrl_params, make_reference, key, n_steps))
+    return int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(out)))
+
+
+def default_mesh(devices=None) -> Mesh:
+    """1-D mesh ``("runs",)`` over ``devices`` (default: every device JAX sees, all hosts included)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices), ("runs",))
+
+
+def _chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batched, wp_batched, mesh):
+    runs = NamedSharding(mesh, PartitionSpec("runs"))
+
+    def call(wp, cp, keys, point_idx, seed_idx):
+        def one(i, j):
+            traj = seeded_rollout(world, _take(wp, wp_batched, i), _take(cp, cp_batched, i), make_reference,
+                                  keys[j], n_steps, randomize)
+            return metric_fn(traj)
+
+        return jax.vmap(one)(point_idx, seed_idx)
+
+    return jax.jit(call, out_shardings=runs), runs
+
+
+def fingerprint(*parts) -> str:
+    """sha256 (16 hex) of a JSON rendering of ``parts``: what a resumed sweep must match."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class SweepStore:
+    """Finished chunks of one sweep in ``directory`` (``chunk_00000.npz`` ..., written atomically), tied to a
+    fingerprint of the sweep (``manifest.json``): a directory that holds another sweep is refused."""
+
+    def __init__(self, directory: str, fingerprint: str):
+        self.directory, self.fingerprint = directory, fingerprint
+        os.makedirs(directory, exist_ok=True)
+        manifest = os.path.join(directory, "manifest.json")
+        if os.path.exists(manifest):
+            with open(manifest) as f:
+                old = json.load(f).get("fingerprint")
+            if old != fingerprint:
+                raise ValueError(f"{directory} holds chunks of another sweep (fingerprint {old}, this one "
+                                 f"{fingerprint}); give the sweep another name or delete that folder")
+        else:
+            _atomic_write(manifest, json.dumps({"fingerprint": fingerprint}).encode())
+
+    def _path(self, i: int) -> str:
+        return os.path.join(self.directory, f"chunk_{i:05d}.npz")
+
+    def load(self, i: int):
+        path = self._path(i)
+        if not os.path.exists(path):
+            return None
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+
+    def save(self, i: int, metrics: dict) -> None:
+        import io
+
+        buf = io.BytesIO()
+        np.savez(buf, **metrics)
+        _atomic_write(self._path(i), buf.getvalue())
+
+
+def _atomic_write(path: str, data: bytes) -> None:
+    tmp = f"{path}.tmp.{os.getpid()}"
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, keys, n_steps: int,
+              metric_fn: Callable, *, randomize: Callable | None = None, chunk_points: int | None = None,
+              memory_budget_bytes: float = 2**30, mesh: Mesh | None = None, store: SweepStore | None = None,
+              progress: Callable | None = None) -> tuple[dict, dict]:
+    """Per-run metrics {name: (points, seeds)} of every point of ``ctrl_params`` (a list, one per point) on
+    ``world_params`` (one pytree for all points, or a list with one per point) over ``keys``.
+
+    ``chunk_points``: points per jitted call; None chooses it from ``memory_budget_bytes``; 0 runs every point in
+    one call and raises ValueError if that does not fit the budget. ``progress(done_runs, total_runs, info)`` is
+    called after every chunk. Returns (metrics, timing): timing holds wall and compute seconds, the first call's
+    seconds (compile included), chunking and run counts.
+    """
+    from magic_jax.rollout import check_keys, validate_rollout_inputs
+
+    ctrl_params = list(ctrl_params)
+    n_points = len(ctrl_params)
+    wp_list = list(world_params) if isinstance(world_params, (list, tuple)) else [world_params] * n_points
+    if len(wp_list) != n_points:
+        raise ValueError(f"world_params has {len(wp_list)} points but ctrl_params has {n_points}")
+    keys = check_keys(keys)
+    n_seeds = int(keys.shape[0])
+    for i, (wp, cp) in enumerate(zip(wp_list, ctrl_params)):
+        try:
+            validate_rollout_inputs(world, wp, cp, make_reference(keys[0]), keys, n_steps)
+        except ValueError as e:
+            raise ValueError(f"sweep point {i}: {e}") from None
+    cp_stack, cp_batched = stack_points(ctrl_params, "controller params")
+    wp_stack, wp_batched = stack_points(wp_list, "world params")
+    mesh = default_mesh() if mesh is None else mesh
+    n_dev = int(mesh.devices.size)
+
+    per_run = run_bytes(world, wp_list[0], ctrl_params[0], make_reference, n_steps) * TRAJECTORY_MEMORY_FACTOR
+    fit = int(memory_budget_bytes // max(per_run * n_seeds, 1.0))
+    if chunk_points is None:
+        if fit < 1:
+            raise ValueError(f"one point's {n_seeds} runs need about {per_run * n_seeds / 2**20:.0f} MiB, more than "
+                             f"the memory budget of {memory_budget_bytes / 2**20:.0f} MiB; raise the budget or use "
+                             f"fewer seeds")
+        chunk_points = min(n_points, fit)
+    elif chunk_points == 0:
+        if fit < n_points:
+            raise ValueError(f"{n_points} points x {n_seeds} seeds in one call need about "
+                             f"{per_run * n_seeds * n_points / 2**20:.0f} MiB, more than the memory budget of "
+                             f"{memory_budget_bytes / 2**20:.0f} MiB; let the sweep chunk (chunk_points None) or "
+                             f"raise the budget")
+        chunk_points = n_points
+    elif chunk_points < 0:
+        raise ValueError(f"chunk_points must be None (auto), 0 (one call) or > 0, got {chunk_points}")
+    chunk_points = min(int(chunk_points), n_points)
+    n_chunks = -(-n_points // chunk_points)
+
+    runs_per_chunk = chunk_points * n_seeds
+    padded = -(-runs_per_chunk // n_dev) * n_dev
+    flat = np.arange(padded) % runs_per_chunk
+    call, runs_sharding = _chunk_fn(world, make_reference, int(n_steps), metric_fn, randomize, cp_batched,
+                                    wp_batched, mesh)
+    point_idx = jax.device_put(jnp.asarray(flat // n_seeds, jnp.int32), runs_sharding)
+    seed_idx = jax.device_put(jnp.asarray(flat % n_seeds, jnp.int32), runs_sharding)
+
+    results: list = [None] * n_chunks
+    t_start, t_compute, first_call_s, computed = time.perf_counter(), 0.0, None, 0
+    for c in range(n_chunks):
+        start = c * chunk_points
+        n_here = min(chunk_points, n_points - start)
+        got = store.load(c) if store is not None else None
+        if got is None:
+            t0 = time.perf_counter()
+            cp_c = _pad_points(cp_stack, cp_batched, n_points, chunk_points, start)
+            wp_c = _pad_points(wp_stack, wp_batched, n_points, chunk_points, start)
+            out = call(wp_c, cp_c, keys, point_idx, seed_idx)
+            got = {k: np.asarray(v)[:runs_per_chunk].reshape(chunk_points, n_seeds)[:n_here]
+                   for k, v in out.items()}
+            dt_c = time.perf_counter() - t0
+            first_call_s = dt_c if first_call_s is None else first_call_s
+            t_compute += dt_c
+            computed += 1
+            if store is not None:
+                store.save(c, got)
+        results[c] = got
+        if progress is not None:
+            progress(min((c + 1) * chunk_points, n_points) * n_seeds, n_points * n_seeds,
+                     {"chunk": c + 1, "chunks": n_chunks})
+    metrics = {k: np.concatenate([r[k] for r in results], axis=0) for k in results[0]}
+    timing = {"wall_s": time.perf_counter() - t_start, "compute_s": t_compute,
+                          "first_call_s": first_call_s, "chunks": n_chunks, "chunks_computed": computed,
+                          "chunk_points": chunk_points, "devices": n_dev,
+                          "run_bytes_estimate": per_run, "runs": n_points * n_seeds,
+                          "closed_loop_steps": n_points * n_seeds * int(n_steps)}
+    return metrics, timing
