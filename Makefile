@@ -6,8 +6,9 @@ STAMP   := $(VENV)/.installed
 SEEDS   ?= 40
 SEED_LIST ?=
 PYTEST_ARGS ?=
+SWEEP_ARGS ?=
 
-.PHONY: test test-fast eval eval-mjx train bench clean venv
+.PHONY: test test-fast eval eval-mjx train sweep bench clean venv
 
 $(STAMP): pyproject.toml
 	@test -x $(VPY) || $(PY) -m venv $(VENV)
@@ -29,6 +30,11 @@ eval: $(STAMP)
 # MJX experiments (sysid, slopes, track degradation, the Ackermann car): kept apart from make eval for their run time (docs/mjx.md gives measured times).
 eval-mjx: $(STAMP)
 	$(VPY) -m experiments eval_mjx --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
+
+# Default: the simulation study's Q x R map (experiments/sweep.py); SWEEP_ARGS passes --set options, e.g.
+#   make sweep SWEEP_ARGS="--set 'axes={\"gains.gamma0\": [0.5, 1, 2]}'"
+sweep: $(STAMP)
+	$(VPY) -m experiments sweep --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),) $(SWEEP_ARGS)
 
 train: $(STAMP)
 	$(VPY) -m experiments train

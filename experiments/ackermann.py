@@ -24,6 +24,7 @@ trajectory's schedule at the end (t - tau, negative when ahead; path reference o
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 import time
@@ -208,6 +209,42 @@ def circle_reference(config, speed: float):
     if config.reference == "time":
         return traj, PositionReference(trajectory=traj, gains=PositionGains())
     raise ValueError(f"reference must be 'path' or 'time', got {config.reference!r}")
+
+
+def sweep_metrics(traj) -> dict:
+    """Per-run metrics of a sweep, computed on the device: RMS distance to the reference point p_d (with the path
+    reference, the RMS of e_perp: e_par is zero at the projection), RMS v_y and max distance."""
+    d = jnp.linalg.norm(traj.pose[..., :2] - traj.p_d, axis=-1)
+    return {"e_perp_rms": jnp.sqrt(jnp.mean(d**2, axis=-1)), "v_y_rms": jnp.sqrt(jnp.mean(traj.v[..., 1] ** 2, axis=-1)),
+            "e_perp_max": jnp.max(d, axis=-1)}
+
+
+def sweep_target(config, scenario: str, names, cache: dict):
+    """What `experiments.sweep` runs at one point (see `experiments.sim_study.sweep_target`); scenario "circle"."""
+    config = AckermannConfig.coerce(config)
+    if scenario != "circle":
+        raise ValueError(f"unknown scenario {scenario!r} for ackermann; expected 'circle'")
+    if config.reference != "path":
+        raise ValueError("sweeps of the car measure e_perp as the distance to p_d, which needs reference='path'")
+    wkey = json.dumps(["world", config.mu, config.map_size_m, config.cell_size_m, config.dt, config.image_seed,
+                       config.obs_noise_std, config.terrains], default=str)
+    if wkey not in cache:
+        cache[wkey] = build_world(config)
+    world, params = cache[wkey]
+    if "basis" not in cache:
+        cache["basis"] = ensure_basis(config, world, params)
+    basis, info = cache["basis"]
+    law = nominal_law(config, params.car)
+    controllers = make_controllers(config, law, basis, info)
+    unknown = [n for n in names if n not in controllers]
+    if unknown:
+        raise ValueError(f"unknown controllers {unknown}; the car has {list(controllers)}")
+    _, ref = circle_reference(config, config.speed)
+    p = params.replace(init_pose=jnp.array([config.radius_m, 0.0, jnp.pi / 2], jnp.float32),
+                       init_speed=jnp.float32(config.speed), init_noise=jnp.asarray(config.init_noise, jnp.float32))
+    n_steps = int(round(config.duration_s / config.dt))
+    return (world, p, {n: controllers[n] for n in names}, harness.fixed_reference(ref), n_steps, sweep_metrics,
+            BoundaryLayout(config.layout_angle_deg, config.layout_shift_m))
 
 
 def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=True) -> dict:

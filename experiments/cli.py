@@ -115,6 +115,7 @@ EXPERIMENTS = {
     "mjx_ackermann": Experiment("mjx_ackermann", "the Ackermann car in MJX: sysid, then the circle over concrete and grass",
                                 out="results/mjx_ackermann"),
     "train": Experiment("train", "meta-train Phi (Algorithm 1)", seeded=False),
+    "sweep": Experiment("sweep", "a grid or random set of config values x seeds for every controller (make sweep)"),
 }
 GROUPS = {"eval": ("sim_study", "tracked_baseline", "ackermann"), "eval_mjx": ("sysid_mjx", "mjx_slopes", "mjx_degradation",
                                                                                     "mjx_ackermann")}

@@ -95,6 +95,32 @@ def run_scenario(config, scenario, seeds, basis, info, verbose=True):
     return stats, trajs, (world, wp, winfo)
 
 
+def sweep_target(config, scenario: str, names, cache: dict):
+    """What `experiments.sweep` runs at one point of a sweep: (world, world params, {name: ControllerParams},
+    make_reference, n_steps, metric_fn, randomize). ``cache`` keeps worlds (and the basis) between points that share
+    them, so a gain sweep builds the world once."""
+    import functools
+    import json
+
+    from magic_jax.rollout import trajectory_metrics
+
+    if scenario not in config["scenarios"]:
+        raise ValueError(f"unknown scenario {scenario!r}; expected one of {list(config['scenarios'])}")
+    if "basis" not in cache:
+        cache["basis"] = ensure_checkpoint(config)
+    basis, info = cache["basis"]
+    wkey = json.dumps([config["world"].to_dict(), config["scenarios"][scenario], list(config["start_box"])],
+                      sort_keys=True, default=str)
+    if wkey not in cache:
+        cache[wkey] = scenario_world(config, scenario)
+    world, wp, A, B, _ = cache[wkey]
+    n_steps = int(round(config["duration_s"] / world.dt))
+    controllers = paper_gains.tracked_controllers(config["gains"], A, B, world.dt, config["adaptation"], names, basis,
+                                                  info)
+    return (world, wp, controllers, reference_fn(config, n_steps, world.dt), n_steps,
+            functools.partial(trajectory_metrics, dt=world.dt), None)
+
+
 def reduction_pct(stats: dict, metric: str = "cumulative_error", stat: str = "median") -> float:
     """(constant - dnn) / constant in percent, for the median over seeds."""
     return harness.reduction_pct(stats["constant_phi"][metric][stat], stats["dnn_phi"][metric][stat])
