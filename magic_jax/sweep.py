@@ -104,6 +104,15 @@ def _chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batched, 
     return jax.jit(call, out_shardings=runs), runs
 
 
+def _to_host(tree):
+    """NumPy copies of (possibly multi-process) sharded arrays: every process gets the whole result."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
+    return jax.tree.map(np.asarray, tree)
+
+
 def fingerprint(*parts) -> str:
     """sha256 (16 hex) of a JSON rendering of ``parts``: what a resumed sweep must match."""
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -222,9 +231,8 @@ def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, k
             t0 = time.perf_counter()
             cp_c = _pad_points(cp_stack, cp_batched, n_points, chunk_points, start)
             wp_c = _pad_points(wp_stack, wp_batched, n_points, chunk_points, start)
-            out = call(wp_c, cp_c, keys, point_idx, seed_idx)
-            got = {k: np.asarray(v)[:runs_per_chunk].reshape(chunk_points, n_seeds)[:n_here]
-                   for k, v in out.items()}
+            out = _to_host(call(wp_c, cp_c, keys, point_idx, seed_idx))
+            got = {k: v[:runs_per_chunk].reshape(chunk_points, n_seeds)[:n_here] for k, v in out.items()}
             dt_c = time.perf_counter() - t0
             first_call_s = dt_c if first_call_s is None else first_call_s
             t_compute += dt_c
