@@ -259,6 +259,10 @@ def make_summary(config, scenario, metric, name, seeds, pts, per_controller, tim
     return summary
 
 
+def _label(v) -> str:
+    return f"{v:g}" if _numeric(v) else json.dumps(v)
+
+
 def _grid(summary, key_fn):
     """(values of axis 0, values of axis 1, matrix) over the first two axes; other axes at their first value."""
     axes = list(summary["sweep"]["axes"])
@@ -293,26 +297,29 @@ def figures_for(summary: dict, out_dir: str) -> None:
             im = ax.imshow(M, origin="lower", aspect="auto", cmap="viridis")
             for (r, c), v in np.ndenumerate(M):
                 ax.text(c, r, f"{v:.3g}", ha="center", va="center", fontsize=7, color="w")
-            ax.set_xticks(range(len(a1)), [f"{v:g}" for v in a1])
-            ax.set_yticks(range(len(a0)), [f"{v:g}" for v in a0])
+            ax.set_xticks(range(len(a1)), [_label(v) for v in a1], fontsize=7)
+            ax.set_yticks(range(len(a0)), [_label(v) for v in a0], fontsize=7)
             ax.set_xlabel(names[1])
             ax.set_ylabel(names[0])
             pv = cfg["paper_values"]
             if pv.get(names[0]) in a0 and pv.get(names[1]) in a1:
-                ax.plot(a1.index(pv[names[1]]), a0.index(pv[names[0]]), "r*", ms=12, label="paper")
-                ax.legend(fontsize=7, loc="upper left")
-            ax.set_title(title + (f" ({rest})" if rest else ""), fontsize=8)
+                ax.plot(a1.index(pv[names[1]]), a0.index(pv[names[0]]), "s", ms=26, mfc="none", mec="r", mew=2)
+            ax.set_title(title + (f" ({rest})" if rest else "") + "; red box: the paper's values", fontsize=8)
             fig.colorbar(im, ax=ax, shrink=0.8)
         fig.tight_layout()
         harness.save_figure(fig, os.path.join(out_dir, "heatmaps.png"))
     else:
         a0 = summary["sweep"]["axes"][axes[0]]
         fig, ax = plt.subplots(figsize=(6, 4))
+        scalar = all(_numeric(v) for v in a0)
+        xs = a0 if scalar else list(range(len(a0)))
         for tag, fn, title in panels[:len(controllers)]:
             ys = [fn(e) for e in summary["scenarios"].values()]
-            ax.plot(a0, ys, "o-", label=tag)
-        if all(_numeric(v) and v > 0 for v in a0):
+            ax.plot(xs, ys, "o-", label=tag)
+        if scalar and all(v > 0 for v in a0):
             ax.set_xscale("log")
+        if not scalar:
+            ax.set_xticks(xs, [_label(v) for v in a0], fontsize=7)
         ax.set_xlabel(axes[0])
         ax.set_ylabel(f"median {metric}")
         pv = cfg["paper_values"].get(axes[0])
