@@ -226,11 +226,13 @@ def sweep_target(config, scenario: str, names, cache: dict):
         raise ValueError(f"unknown scenario {scenario!r} for ackermann; expected 'circle'")
     if config.reference != "path":
         raise ValueError("sweeps of the car measure e_perp as the distance to p_d, which needs reference='path'")
-    wkey = json.dumps(["world", config.mu, config.map_size_m, config.cell_size_m, config.dt, config.image_seed,
-                       config.obs_noise_std, config.terrains], default=str)
+    wkey = json.dumps(["world", config.map_size_m, config.cell_size_m, config.dt, config.image_seed, config.terrains],
+                      default=str)
     if wkey not in cache:
         cache[wkey] = build_world(config)
     world, params = cache[wkey]
+    params = params.replace(mu=jnp.asarray(config.mu, jnp.float32),
+                            obs_noise_std=jnp.asarray(config.obs_noise_std, jnp.float32))
     if "basis" not in cache:
         cache["basis"] = ensure_basis(config, world, params)
     basis, info = cache["basis"]

@@ -213,6 +213,37 @@ def ensure_basis(config: MjxAckermannConfig, world, params, law, print_fn=print)
 
 # ------------------------------------------------------------------------------------------- experiment
 
+def sweep_target(config, scenario: str, names, cache: dict):
+    """What `experiments.sweep` runs at one point (see `experiments.sim_study.sweep_target`); scenario "circle".
+    The car is identified once per sweep (identification and basis are cached between points)."""
+    config = MjxAckermannConfig.coerce(config)
+    if scenario != "circle":
+        raise ValueError(f"unknown scenario {scenario!r} for mjx_ackermann; expected 'circle'")
+    if config.reference != "path":
+        raise ValueError("sweeps of the car measure e_perp as the distance to p_d, which needs reference='path'")
+    wkey = json.dumps(["world", config.terrains, config.map_size_m, config.cell_size_m, config.dt, config.image_seed],
+                      default=str)
+    if wkey not in cache:
+        world, params = build_world(config)
+        cache[wkey] = (world, params, identify(config, world, params))
+    world, params, sysid = cache[wkey]
+    params = params.replace(obs_noise_std=jnp.asarray(config.obs_noise_std, jnp.float32))
+    law = nominal_law(config, sysid)
+    if "basis" not in cache:
+        cache["basis"] = ensure_basis(config, world, params, law)
+    basis, info = cache["basis"]
+    controllers = analytic.make_controllers(config, law, basis, info)
+    unknown = [n for n in names if n not in controllers]
+    if unknown:
+        raise ValueError(f"unknown controllers {unknown}; the car has {list(controllers)}")
+    _, ref = analytic.circle_reference(config, config.speed)
+    p = params.replace(init_pose=jnp.array([config.radius_m, 0.0, jnp.pi / 2], jnp.float32),
+                       init_speed=jnp.float32(config.speed), init_noise=jnp.asarray(config.init_noise, jnp.float32))
+    n_steps = int(round(config.duration_s / config.dt))
+    return (world, p, {n: controllers[n] for n in names}, harness.fixed_reference(ref), n_steps,
+            analytic.sweep_metrics, MjxBoundaryLayout(config.layout_angle_deg, config.layout_shift_m))
+
+
 def run(seeds, config=None, out_dir="results/mjx_ackermann", figures=True, verbose=True) -> dict:
     config = MjxAckermannConfig.coerce(config)
     analytic.circle_reference(config, config.speed)      # an unknown reference fails here, before any work
