@@ -46,11 +46,12 @@ class Degradation:
     factor: jnp.ndarray    # () fraction of the right track's commanded speed removed (0.7 in the paper)
     period: jnp.ndarray    # () [s] (3 s in the paper)
     duty: jnp.ndarray      # () fraction of each period the fault is on
+    phase: jnp.ndarray = 0.0   # () [s] the square wave's clock runs ahead of the run's by this much
 
 
 def no_degradation() -> Degradation:
     return Degradation(enabled=jnp.float32(0.0), factor=jnp.float32(0.7), period=jnp.float32(3.0),
-                       duty=jnp.float32(0.5))
+                       duty=jnp.float32(0.5), phase=jnp.float32(0.0))
 
 
 def paper_degradation() -> Degradation:
@@ -70,6 +71,16 @@ class MjxTrackedParams:
     init_pose: jnp.ndarray           # (3,) x, y, psi at reset
     init_noise: jnp.ndarray          # (3,) std of Gaussian noise added to init_pose at reset
     degradation: Degradation
+    # What varies from run to run on hardware (envs.mjx_randomization draws them per seed; defaults: none).
+    friction_field: jnp.ndarray | None = None    # (Hm, Wm) factor on the terrain friction, per cell
+    shear_field: jnp.ndarray | None = None       # (Hm, Wm) factor on the friction softness time constant
+    resistance_field: jnp.ndarray | None = None  # (Hm, Wm) factor on the motion resistance
+    pose_noise_std: jnp.ndarray = 0.0            # (3,) measured x, y, yaw: Gaussian noise std per step
+    vel_noise_std: jnp.ndarray = 0.0             # (2,) measured v_x^B, omega: Gaussian noise std per step
+    vel_bias: jnp.ndarray = 0.0                  # (2,) constant bias of the measured v_x^B, omega
+    servo_gain: jnp.ndarray = 1.0                # () factor between commanded and servo-target track speed
+    cmd_noise_std: jnp.ndarray = 0.0             # (2,) Gaussian noise on (u_v, u_omega) per step
+    cmd_delay: jnp.ndarray = 0.0                 # () [s] the new command reaches the servos this late (< dt)
 
 
 @struct.dataclass
@@ -77,6 +88,8 @@ class MjxTrackedState:
     data: mjx.Data
     t: jnp.ndarray           # () [s] time since reset
     track_cmd: jnp.ndarray   # (2,) left/right track speeds sent to the servos last step (after degradation)
+    key: jax.Array | None = None        # per-step sensor and command noise stream
+    obs_noise: jnp.ndarray | None = None  # (5,) noise of the current observation (x, y, yaw, v_x^B, omega)
 
 
 def _cell(params: MjxTrackedParams, xy: jnp.ndarray):
@@ -193,6 +206,23 @@ class MjxTrackedWorld:
             raise ValueError(f"cell_size must be > 0, got {p.cell_size}")
         if p.init_pose.shape[-1:] != (3,) or p.init_noise.shape[-1:] != (3,):
             raise ValueError("init_pose and init_noise must have 3 entries (x, y, psi)")
+        for name in ("friction_field", "shear_field", "resistance_field"):
+            f = getattr(p, name)
+            if f is None:
+                continue
+            if f.shape[-2:] != tm.shape[-2:]:
+                raise ValueError(f"{name} {f.shape} must have the terrain map's shape {tm.shape}")
+            if concrete(f) and not bool(jnp.all(jnp.isfinite(f) & (f > 0))):
+                raise ValueError(f"{name} must be finite and > 0 everywhere")
+        for name in ("pose_noise_std", "vel_noise_std", "cmd_noise_std"):
+            x = jnp.asarray(getattr(p, name))
+            if concrete(x) and not bool(jnp.all(jnp.isfinite(x) & (x >= 0))):
+                raise ValueError(f"{name} must be finite and >= 0, got {np.asarray(x)}")
+        if concrete(p.servo_gain) and not bool(jnp.all(jnp.asarray(p.servo_gain) > 0)):
+            raise ValueError(f"servo_gain must be > 0, got {p.servo_gain}")
+        cd = jnp.asarray(p.cmd_delay)
+        if concrete(cd) and not bool(jnp.all((cd >= 0) & (cd < self.dt))):
+            raise ValueError(f"cmd_delay must be in [0, dt = {self.dt}) s, got {np.asarray(cd)}")
         d = p.degradation
         if concrete(d.factor) and not bool(jnp.all((d.factor >= 0) & (d.factor <= 1))):
             raise ValueError(f"degradation factor must be in [0, 1], got {d.factor}")
@@ -216,13 +246,17 @@ class MjxTrackedWorld:
     @staticmethod
     def degradation_active(deg: Degradation, t: jnp.ndarray) -> jnp.ndarray:
         """1.0 while the fault is on at time t, else 0.0."""
-        phase = jnp.mod(t, deg.period) / deg.period
+        phase = jnp.mod(t + deg.phase, deg.period) / deg.period
         return deg.enabled * (phase < deg.duty).astype(jnp.float32)
 
     def degrade(self, deg: Degradation, t: jnp.ndarray, tracks: jnp.ndarray) -> jnp.ndarray:
         """Scale the right track's commanded speed by (1 - factor) while the fault is on."""
         scale = 1.0 - deg.factor * self.degradation_active(deg, t)
         return tracks * jnp.stack([jnp.ones_like(scale), scale])
+
+    def track_commands(self, params: MjxTrackedParams, t, u) -> jnp.ndarray:
+        """(2,) the servos' target track speeds for world input u at time t: the degradation, then the servo gain."""
+        return self.degrade(params.degradation, t, self.track_speeds(u)) * params.servo_gain
 
     def wheel_positions(self, qpos: jnp.ndarray) -> jnp.ndarray:
         """(8, 3) world positions of the wheel centres (rigidly offset from the chassis) from qpos."""
@@ -237,17 +271,24 @@ class MjxTrackedWorld:
     def terrain_model(self, params: MjxTrackedParams, qpos: jnp.ndarray) -> mjx.Model:
         """The mjx.Model with each wheel's pair friction and friction softness, and the motion resistance,
         of the terrain under it (pair rows of a wheel get that wheel's terrain; resistance: wheel mean)."""
-        ids = self.wheel_terrain(params, qpos)
-        mu = params.terrain_friction[ids][self._pair_wheel]                  # (npair,)
+        r, c = _cell(params, self.wheel_positions(qpos)[:, :2])
+        ids = params.terrain_map[r, c]
+        mu, tc, res = params.terrain_friction[ids], params.terrain_shear[ids], params.terrain_resistance[ids]
+        if params.friction_field is not None:
+            mu = mu * params.friction_field[r, c]
+        if params.shear_field is not None:
+            tc = tc * params.shear_field[r, c]
+        if params.resistance_field is not None:
+            res = res * params.resistance_field[r, c]
+        mu, tc = mu[self._pair_wheel], tc[self._pair_wheel]                  # (npair,)
         pf = self.model.pair_friction.at[:, 0].set(mu).at[:, 1].set(mu)
-        tc = params.terrain_shear[ids][self._pair_wheel]
         srf = jnp.stack([tc, jnp.ones_like(tc)], axis=-1)                    # (timeconst, dampratio 1)
-        damping = self.model.dof_damping.at[self.ids.slide_xy_dofs].set(params.terrain_resistance[ids].mean())
+        damping = self.model.dof_damping.at[self.ids.slide_xy_dofs].set(res.mean())
         return self.model.replace(pair_friction=pf, pair_solreffriction=srf, dof_damping=damping)
 
     def _terrain_fields_from_qpos(self, params: MjxTrackedParams, qpos: jnp.ndarray, t: jnp.ndarray, u: jnp.ndarray):
         m = self.terrain_model(params, qpos)
-        tracks = self.degrade(params.degradation, t, self.track_speeds(u))
+        tracks = self.track_commands(params, t, u)
         return m.pair_friction, m.pair_solreffriction, m.dof_damping, tracks[self._wheel_side]
 
     # ------------------------------------------------------------------------------------- World API
@@ -271,21 +312,27 @@ class MjxTrackedWorld:
         # no mjx.forward here: everything step and observe read is a function of qpos and qvel, and
         # mjx.step computes the kinematics itself (this keeps reset cheap to compile)
         d = self._data0.replace(qpos=self.initial_qpos(pose))
-        return MjxTrackedState(data=d, t=jnp.zeros(()), track_cmd=jnp.zeros(2))
+        return MjxTrackedState(data=d, t=jnp.zeros(()), track_cmd=jnp.zeros(2), key=jax.random.fold_in(key, 1),
+                               obs_noise=jnp.zeros(5))
 
     def step(self, params: MjxTrackedParams, state: MjxTrackedState, u) -> MjxTrackedState:
         u = jnp.asarray(u)
         if u.shape != (2,):
             raise ValueError(f"u must have shape (2,) = (u_v, u_omega), got {u.shape}")
-        tracks = self.degrade(params.degradation, state.t, self.track_speeds(u))
+        k_cmd, k_obs, k_next = jax.random.split(state.key, 3)
+        u = u + params.cmd_noise_std * jax.random.normal(k_cmd, (2,))
+        tracks = self.track_commands(params, state.t, u)
         model = self.terrain_model(params, state.data.qpos)
-        data = state.data.replace(ctrl=tracks[self._wheel_side])
+        new, old = tracks[self._wheel_side], state.track_cmd[self._wheel_side]
+        n_late = jnp.round(params.cmd_delay / float(self.mj_model.opt.timestep))   # substeps on the old command
 
-        def substep(d, _):
-            return mjx.step(model, d), None
+        def substep(d, i):
+            return mjx.step(model, d.replace(ctrl=jnp.where(i < n_late, old, new))), None
 
-        data, _ = jax.lax.scan(substep, data, None, length=self.substeps)
-        return MjxTrackedState(data=data, t=state.t + self.dt, track_cmd=tracks)
+        data, _ = jax.lax.scan(substep, state.data, jnp.arange(self.substeps))
+        noise = jnp.concatenate([params.pose_noise_std * jax.random.normal(k_obs, (3,)),
+                                 params.vel_noise_std * jax.random.normal(jax.random.fold_in(k_obs, 1), (2,))])
+        return MjxTrackedState(data=data, t=state.t + self.dt, track_cmd=tracks, key=k_next, obs_noise=noise)
 
     def observe(self, params: MjxTrackedParams, state: MjxTrackedState) -> Obs:
         d = state.data
@@ -295,7 +342,10 @@ class MjxTrackedWorld:
         v = jnp.stack([R[:, 0] @ d.qvel[0:3], d.qvel[5]])
         r, c = _cell(params, pose[:2])
         feats = features_under_robot(params.feature_map, pose, params.cell_size, params.origin,
-                                     self.ids.half_track_width)
+                                     self.ids.half_track_width)   # the camera sees the ground under the true pose
+        if state.obs_noise is not None:
+            pose = pose + state.obs_noise[:3]
+            v = v + state.obs_noise[3:] + params.vel_bias
         return Obs(pose=pose, v=v, x=v, features=feats, terrain=params.terrain_map[r, c])
 
     # ---------------------------------------------------------------------------------- diagnostics

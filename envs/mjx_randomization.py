@@ -1,0 +1,132 @@
+"""Per-seed randomisation of the MJX tracked world: what varies from run to run on hardware.
+
+``MjxRandomization(...)(params, key)`` is a pure function of the key that returns the world's params with every
+randomised quantity redrawn; `magic_jax.rollout.monte_carlo` vmaps it with the closed loop (no host loop), and
+every quantity is a leaf of `envs.mjx_tracked.MjxTrackedParams`, so `make sweep` can sweep it too. Each range is
+a field; all zero (``MjxRandomization()``) leaves the params exactly as they are.
+
+Ranges and their sources (``DEFAULT`` below; all are ours, chosen once, before any controller ran on them):
+
+- **terrain, in space**: friction, friction softness (shear time constant) and motion resistance times
+  ``1 + std * f(x, y)``, with f a smooth unit-variance random field per seed and per quantity (bilinear upsampling
+  of a Gaussian grid with one node every ``field_cells`` cells, 2 m at 0.25 m cells), clipped to [0.5, 1.5].
+  Friction 10 %: textbook rubber-soil coefficients vary by about 0.05-0.1 within one surface (grass 0.5-0.6,
+  gravel 0.4-0.5); softness and resistance 20 %: soil moisture and compaction vary more than friction does.
+  Per terrain class, a factor U[1 - j, 1 + j] on its friction (``friction_jitter``, the earlier "raked between
+  runs" jitter; the same draw from the same key, so zero other ranges reproduce the earlier runs exactly).
+- **sensing**: pose noise 1 cm, 1 cm, 0.3 deg per step (visual-inertial odometry over a few metres; VN100-class
+  yaw), body-velocity noise 0.02 m/s and 0.01 rad/s per step with a constant bias up to 0.01 m/s and
+  0.005 rad/s per run (wheel odometry and gyro bias). The camera image is not randomised: the features come from
+  the terrain's image unchanged.
+- **actuation**: the servos' speed gain x U[0.95, 1.05] (track tension, wear), the command reaching them up to
+  20 ms late (4 physics substeps; network and driver latency), command noise 0.01 m/s and 0.01 rad/s.
+- **the fault** (where enabled): degradation factor 0.7 +- 0.1, period 3 +- 0.5 s, switching phase U[0, period)
+  (`tab:tracking_error_fault` gives 70 % and 3 s; how repeatable they are on hardware is not given).
+- **start pose**: `MjxTrackedParams.init_noise`, drawn by ``reset`` from the run's key (unchanged).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+
+def smooth_field(key, shape, cells: float) -> jnp.ndarray:
+    """(H, W) smooth random field of unit variance at the grid nodes: Gaussian values on a coarse grid with one node
+    every ``cells`` cells, upsampled bilinearly."""
+    H, W = shape
+    gh, gw = int(H // cells) + 2, int(W // cells) + 2
+    coarse = jax.random.normal(key, (gh, gw))
+    # the H x W map lies inside the coarse grid's span, so every cell interpolates between four nodes
+    ys = (jnp.arange(H) + 0.5) / cells
+    xs = (jnp.arange(W) + 0.5) / cells
+    y0, x0 = jnp.floor(ys).astype(jnp.int32), jnp.floor(xs).astype(jnp.int32)
+    ty, tx = (ys - y0)[:, None], (xs - x0)[None, :]
+    c = lambda dy, dx: coarse[(y0 + dy)[:, None], (x0 + dx)[None, :]]  # noqa: E731
+    return (c(0, 0) * (1 - ty) * (1 - tx) + c(1, 0) * ty * (1 - tx) + c(0, 1) * (1 - ty) * tx + c(1, 1) * ty * tx)
+
+
+@dataclasses.dataclass(frozen=True)
+class MjxRandomization:
+    """Ranges of what varies per run (module docstring). Frozen and hashable: runs with equal ranges share one
+    compiled closed loop. Every field zero: the params come back unchanged."""
+
+    friction_jitter: tuple = (0.0,)          # per terrain class (or one for all): friction x U[1 - j, 1 + j]
+    friction_field_std: float = 0.0          # relative std of the smooth friction field
+    shear_field_std: float = 0.0             # ... of the friction softness (shear time constant)
+    resistance_field_std: float = 0.0        # ... of the motion resistance
+    field_cells: float = 8.0                 # correlation length of the fields [cells]
+    pose_noise_std: tuple = (0.0, 0.0, 0.0)  # [m, m, rad] per step
+    vel_noise_std: tuple = (0.0, 0.0)        # [m/s, rad/s] per step
+    vel_bias_max: tuple = (0.0, 0.0)         # [m/s, rad/s] per run, U[-b, b]
+    servo_gain_range: float = 0.0            # servo gain x U[1 - g, 1 + g]
+    cmd_delay_max: float = 0.0               # [s] U[0, max]
+    cmd_noise_std: tuple = (0.0, 0.0)        # [m/s, rad/s] per step
+    fault_factor_range: float = 0.0          # degradation factor + U[-r, r] (clipped to [0, 1])
+    fault_period_range: float = 0.0          # [s] period + U[-r, r]
+    fault_phase: bool = False                # switching phase U[0, period)
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            vals = v if isinstance(v, tuple) else (v,)
+            if f.name != "fault_phase" and not all(isinstance(x, (int, float)) and x >= 0 for x in vals):
+                raise ValueError(f"randomisation range {f.name} must be >= 0, got {v!r}")
+        if self.field_cells <= 0:
+            raise ValueError(f"field_cells must be > 0, got {self.field_cells}")
+        if self.servo_gain_range >= 1 or max(self.friction_jitter) >= 1:
+            raise ValueError("servo_gain_range and friction_jitter must be < 1 (factors stay positive)")
+
+    def __call__(self, params, key):
+        # the per-class friction jitter draws from the key itself, as the earlier FrictionJitter did
+        j = jnp.asarray(self.friction_jitter, jnp.float32)
+        scale = 1.0 + j * jax.random.uniform(key, j.shape, minval=-1.0, maxval=1.0)
+        p = params.replace(terrain_friction=params.terrain_friction * scale)
+        k = jax.random.split(jax.random.fold_in(key, 1), 9)
+        shape = params.terrain_map.shape[-2:]
+
+        def field(kk, std):
+            if std == 0:
+                return None
+            return jnp.clip(1.0 + std * smooth_field(kk, shape, self.field_cells), 0.5, 1.5)
+
+        fields = {}
+        for name, kk, std in (("friction_field", k[0], self.friction_field_std),
+                              ("shear_field", k[1], self.shear_field_std),
+                              ("resistance_field", k[2], self.resistance_field_std)):
+            f = field(kk, std)
+            if f is not None:
+                fields[name] = f
+        p = p.replace(**fields)
+        if "shear_field" in fields:
+            # the friction constraint's time constant stays >= 2 physics steps (MuJoCo's stability limit)
+            floor = 0.010 / jnp.maximum(params.terrain_shear.min(), 1e-6)
+            p = p.replace(shear_field=jnp.maximum(p.shear_field, floor))
+        u = lambda kk, n=(): jax.random.uniform(kk, n, minval=-1.0, maxval=1.0)  # noqa: E731
+        if any(self.pose_noise_std):
+            p = p.replace(pose_noise_std=jnp.asarray(self.pose_noise_std, jnp.float32))
+        if any(self.vel_noise_std):
+            p = p.replace(vel_noise_std=jnp.asarray(self.vel_noise_std, jnp.float32))
+        if any(self.vel_bias_max):
+            p = p.replace(vel_bias=jnp.asarray(self.vel_bias_max, jnp.float32) * u(k[3], (2,)))
+        if self.servo_gain_range:
+            p = p.replace(servo_gain=1.0 + self.servo_gain_range * u(k[4]))
+        if self.cmd_delay_max:
+            p = p.replace(cmd_delay=self.cmd_delay_max * jax.random.uniform(k[5], ()))
+        if any(self.cmd_noise_std):
+            p = p.replace(cmd_noise_std=jnp.asarray(self.cmd_noise_std, jnp.float32))
+        d = p.degradation
+        if self.fault_factor_range:
+            d = d.replace(factor=jnp.clip(d.factor + self.fault_factor_range * u(k[6]), 0.0, 1.0))
+        if self.fault_period_range:
+            d = d.replace(period=jnp.maximum(d.period + self.fault_period_range * u(k[7]), 0.1))
+        if self.fault_phase:
+            d = d.replace(phase=d.period * jax.random.uniform(k[8], ()))
+        return p.replace(degradation=d)
+
+
+DEFAULT = dict(friction_field_std=0.10, shear_field_std=0.20, resistance_field_std=0.20, field_cells=8.0,
+               pose_noise_std=(0.01, 0.01, 0.005), vel_noise_std=(0.02, 0.01), vel_bias_max=(0.01, 0.005),
+               servo_gain_range=0.05, cmd_delay_max=0.02, cmd_noise_std=(0.01, 0.01))
+FAULT = dict(fault_factor_range=0.1, fault_period_range=0.5, fault_phase=True)

@@ -1,0 +1,119 @@
+"""Per-seed randomisation of the MJX tracked world (`envs/mjx_randomization.py`): a pure function of the key, inside
+its documented ranges, the identity when every range is zero, and each quantity really acting on the world."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.mjx_randomization import DEFAULT, FAULT, MjxRandomization, smooth_field
+from envs.mjx_scenes import flat_scene
+from envs.mjx_tracked import MjxTrackedWorld, paper_degradation
+from experiments.mjx_common import FrictionJitter
+
+
+@pytest.fixture(scope="module")
+def world():
+    return MjxTrackedWorld(flat_scene(terrain_map=np.zeros((40, 40), np.int32), cell_size=0.25))
+
+
+def _leaves(p):
+    return [np.asarray(x) for x in jax.tree.leaves(p)]
+
+
+def test_the_randomisation_is_a_pure_function_of_the_key(world):
+    p = world.default_params(degradation=paper_degradation())
+    r = MjxRandomization(friction_jitter=(0.1,), **DEFAULT, **FAULT)
+    a, b = r(p, jax.random.key(3)), r(p, jax.random.key(3))
+    c = r(p, jax.random.key(4))
+    for x, y in zip(_leaves(a), _leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a.friction_field, c.friction_field)
+    assert not np.array_equal(np.asarray(a.degradation.phase), np.asarray(c.degradation.phase))
+    batched = jax.vmap(r, in_axes=(None, 0))(p, jax.random.split(jax.random.key(0), 8))   # vmaps with the loop
+    assert batched.friction_field.shape == (8, 40, 40)
+    world.validate_params(a)
+
+
+def test_draws_stay_inside_their_documented_ranges(world):
+    p = world.default_params(degradation=paper_degradation())
+    r = MjxRandomization(friction_jitter=(0.1,), **DEFAULT, **FAULT)
+    q = jax.vmap(r, in_axes=(None, 0))(p, jax.random.split(jax.random.key(1), 200))
+    for name in ("friction_field", "shear_field", "resistance_field"):
+        f = np.asarray(getattr(q, name))
+        assert f.min() >= 0.5 and f.max() <= 1.5, name
+    assert np.asarray(q.shear_field * p.terrain_shear.min()).min() >= 0.010 - 1e-7   # >= 2 physics steps
+    assert np.all(np.abs(np.asarray(q.vel_bias)) <= np.asarray(DEFAULT["vel_bias_max"]) + 1e-7)
+    assert np.all(np.abs(np.asarray(q.servo_gain) - 1) <= 0.05 + 1e-6)
+    assert np.all((np.asarray(q.cmd_delay) >= 0) & (np.asarray(q.cmd_delay) <= 0.02))
+    d = q.degradation
+    assert np.all(np.abs(np.asarray(d.factor) - 0.7) <= 0.1 + 1e-6)
+    assert np.all(np.abs(np.asarray(d.period) - 3.0) <= 0.5 + 1e-6)
+    assert np.all((np.asarray(d.phase) >= 0) & (np.asarray(d.phase) < np.asarray(d.period)))
+    jit = np.asarray(q.terrain_friction) / np.asarray(p.terrain_friction)
+    assert np.all(np.abs(jit - 1) <= 0.1 + 1e-6)
+    # the field is smooth: neighbouring cells are far more alike than cells 10 m apart
+    f = np.asarray(q.friction_field)
+    near = np.abs(np.diff(f, axis=-1)).mean()
+    far = np.abs(f[:, :, :1] - f[:, :, -1:]).mean()
+    assert near < 0.25 * far
+
+
+def test_zero_ranges_leave_the_params_unchanged_and_the_jitter_alone_is_the_old_friction_jitter(world):
+    p = world.default_params()
+    key = jax.random.key(7)
+    same = MjxRandomization()(p, key)
+    assert jax.tree.structure(same) == jax.tree.structure(p)
+    for x, y in zip(_leaves(same), _leaves(p)):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(MjxRandomization(friction_jitter=(0.1, 0.2, 0.3, 0.4))(p, key).terrain_friction,
+                                  FrictionJitter((0.1, 0.2, 0.3, 0.4))(p, key).terrain_friction)
+
+
+def test_smooth_field_has_unit_variance_at_its_nodes():
+    f = jax.vmap(lambda k: smooth_field(k, (64, 64), 8.0))(jax.random.split(jax.random.key(0), 64))
+    assert 0.3 < float(jnp.var(f)) < 1.2        # bilinear interpolation between unit-variance nodes
+
+
+def test_bad_ranges_are_refused():
+    with pytest.raises(ValueError, match="must be >= 0"):
+        MjxRandomization(friction_field_std=-0.1)
+    with pytest.raises(ValueError, match="< 1"):
+        MjxRandomization(servo_gain_range=1.2)
+
+
+def _variant(base, **kw):
+    d = dict(pose_noise_std=jnp.zeros(3), vel_noise_std=jnp.zeros(2), vel_bias=jnp.zeros(2),
+             servo_gain=jnp.float32(1.0), cmd_delay=jnp.float32(0.0))
+    d.update({k: jnp.asarray(v, jnp.float32) for k, v in kw.items()})
+    return base.replace(**d)
+
+
+def test_noise_gain_and_delay_act_on_the_world(world):
+    """One compiled rollout of three variants: none; sensor noise and servo gain 1.05; a 20 ms command delay."""
+    base = world.default_params()
+    variants = [_variant(base),
+                _variant(base, pose_noise_std=[0.01, 0.01, 0.005], vel_noise_std=[0.02, 0.01], 
+                         servo_gain=1.05),
+                _variant(base, cmd_delay=0.02)]
+    P = jax.tree.map(lambda *a: jnp.stack(a), *variants)
+    us = jnp.tile(jnp.array([[0.8, 0.0]]), (40, 1))
+
+    def roll(p):
+        st = world.reset(p, jax.random.PRNGKey(0))
+
+        def f(st, u):
+            st = world.step(p, st, u)
+            o = world.observe(p, st)
+            return st, (o.pose, o.v, st.data.qpos[:2], world.wheel_surface_speed(st))
+
+        return jax.lax.scan(f, st, us)[1]
+
+    pose, v, q, wheels = (np.asarray(a) for a in jax.jit(jax.vmap(roll))(P))
+    # sensor noise: the measured pose differs from the true one by about its std; without noise it is the truth
+    np.testing.assert_array_equal(pose[0, :, :2], q[0])
+    assert 0.005 < (pose[1, :, :2] - q[1]).std() < 0.02
+    # servo gain 1.05: the wheels turn 5 % faster at steady state
+    assert wheels[1, -5:].mean() / wheels[0, -5:].mean() == pytest.approx(1.05, rel=0.01)
+    # a 20 ms delay of the new command: the wheels lag in the first step, then the same speed
+    assert wheels[2, 0].mean() < 0.8 * wheels[0, 0].mean()
+    assert wheels[2, -1].mean() == pytest.approx(wheels[0, -1].mean(), rel=0.01)
