@@ -92,7 +92,7 @@ def test_noise_gain_and_delay_act_on_the_world(world):
     """One compiled rollout of three variants: none; sensor noise and servo gain 1.05; a 20 ms command delay."""
     base = world.default_params()
     variants = [_variant(base),
-                _variant(base, pose_noise_std=[0.01, 0.01, 0.005], vel_noise_std=[0.02, 0.01], 
+                _variant(base, pose_noise_std=[0.01, 0.01, 0.005], vel_noise_std=[0.02, 0.01],
                          servo_gain=1.05),
                 _variant(base, cmd_delay=0.02)]
     P = jax.tree.map(lambda *a: jnp.stack(a), *variants)
