@@ -11,13 +11,16 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from envs.mjx_randomization import MjxRandomization
 from envs.mjx_scenes import slopes_scene
 from envs.mjx_tracked import MjxTrackedWorld, no_degradation
 from experiments import gains as paper_gains
 from experiments import harness
+from experiments.config import Config
 from magic_jax import dataset
 from magic_jax.laws import tracked_velocity_law
 from magic_jax.reference import PositionGains
+from magic_jax.rollout import RANDOMIZE_STREAM
 from magic_jax.vehicle import nominal_matrices, wrap_angle
 
 
@@ -83,6 +86,96 @@ class FrictionJitter:
         return params.replace(terrain_friction=params.terrain_friction * scale)
 
 
+@dataclasses.dataclass(frozen=True)
+class RandomizationConfig(Config):
+    """Per-seed ranges of `envs.mjx_randomization.MjxRandomization` (its docstring gives each range's source);
+    ``off()`` sets every range to zero. The per-terrain friction jitter stays in each experiment's own config."""
+
+    enabled: bool = True               # False: every range below counts as zero (the earlier, unrandomised runs)
+    friction_field_std: float = 0.10
+    shear_field_std: float = 0.20
+    resistance_field_std: float = 0.20
+    field_cells: float = 8.0
+    pose_noise_std: tuple = (0.01, 0.01, 0.005)
+    vel_noise_std: tuple = (0.02, 0.01)
+    vel_bias_max: tuple = (0.01, 0.005)
+    servo_gain_range: float = 0.05
+    cmd_delay_max: float = 0.02
+    cmd_noise_std: tuple = (0.01, 0.01)
+    fault_factor_range: float = 0.0
+    fault_period_range: float = 0.0
+    fault_phase: bool = False
+
+    def off(self) -> "RandomizationConfig":
+        zero = {f.name: (tuple(0.0 for _ in getattr(self, f.name)) if isinstance(getattr(self, f.name), tuple)
+                         else (False if f.name == "fault_phase" else 0.0))
+                for f in dataclasses.fields(self) if f.name not in ("field_cells", "enabled")}
+        return self.replace(**zero)
+
+
+FAULT_RANDOMIZATION = RandomizationConfig(fault_factor_range=0.1, fault_period_range=0.5, fault_phase=True)
+
+
+def randomization(friction_jitter, cfg) -> MjxRandomization:
+    """The per-seed randomisation of an experiment: its per-terrain friction jitter and the ranges of ``cfg``."""
+    cfg = RandomizationConfig.coerce(cfg)
+    if not cfg.enabled:
+        cfg = cfg.off()
+    kw = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "enabled"}
+    kw = {k: tuple(float(x) for x in v) if isinstance(v, (list, tuple)) else v for k, v in kw.items()}
+    return MjxRandomization(friction_jitter=tuple(float(j) for j in friction_jitter), **kw)
+
+
+def bootstrap_reduction(baseline, ours, stat=np.mean, n: int = 4000, seed: int = 0) -> dict:
+    """100 (stat(baseline) - stat(ours)) / stat(baseline) over per-seed values, with a 95 % percentile bootstrap
+    interval (seeds resampled with replacement, the same resample for both: the runs are paired by seed)."""
+    a, b = np.asarray(baseline, np.float64), np.asarray(ours, np.float64)
+    if a.shape != b.shape or a.ndim != 1 or a.size < 2:
+        raise ValueError(f"need two paired 1-D samples of >= 2 seeds, got {a.shape} and {b.shape}")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, a.size, (n, a.size))
+    sa, sb = stat(a[idx], axis=1), stat(b[idx], axis=1)
+    boot = 100.0 * (sa - sb) / sa
+    return {"value": float(100.0 * (stat(a) - stat(b)) / stat(a)), "ci95": [float(np.percentile(boot, 2.5)),
+                                                                            float(np.percentile(boot, 97.5))],
+            "n_boot": n}
+
+
+def spread_figure(trajs: dict, dt: float, path: str, title: str, colours: dict | None = None) -> None:
+    """Per-seed spread: every run's position error over time (thin lines) per controller, and the distribution of
+    per-seed position RMSE (box and points)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = colours or {"pd": "tab:gray", "constant_phi": "tab:blue", "dnn_phi": "tab:red"}
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [2.2, 1]})
+    names = list(trajs)
+    rmse = []
+    for name in names:
+        tr = trajs[name]
+        err = np.linalg.norm(np.asarray(tr.pose)[..., :2] - np.asarray(tr.p_d), axis=-1)
+        t = np.arange(err.shape[1]) * dt
+        for e in err:
+            ax0.plot(t, e, color=colours.get(name), lw=0.4, alpha=0.35)
+        ax0.plot([], [], color=colours.get(name), label=name.replace("_", " "))
+        rmse.append(np.sqrt((err ** 2).mean(1)))
+    ax0.set_xlabel("t [s]")
+    ax0.set_ylabel("position error [m] (each run)")
+    ax0.legend(fontsize=8)
+    ax0.grid(alpha=0.3)
+    ax1.boxplot(rmse, showfliers=False)
+    ax1.set_xticks(range(1, len(names) + 1), [n.replace("_", " ") for n in names])
+    rng = np.random.default_rng(0)
+    for i, r in enumerate(rmse, start=1):
+        ax1.plot(i + 0.08 * rng.standard_normal(r.size), r, ".", color=colours.get(names[i - 1]), ms=4)
+    ax1.set_ylabel("position RMSE per run [m]")
+    ax1.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    harness.save_figure(fig, path)
+
+
 # ------------------------------------------------------------------------------------------ data log
 
 @struct.dataclass
@@ -121,9 +214,11 @@ class WaypointDriver:
         return jnp.clip(u, -self.u_max, self.u_max), (wp, speed, pert, hold)
 
 
-def waypoint_drives(world: MjxTrackedWorld, params, A, B, cfg: dict) -> dataset.DrivingLog:
+def waypoint_drives(world: MjxTrackedWorld, params, A, B, cfg: dict, randomize=None) -> dataset.DrivingLog:
     """``num_drives`` drives of ``drive_s`` seconds by a `WaypointDriver` from random start poses; a DrivingLog
-    with residuals of the nominal model (A_n, B_n), through `magic_jax.dataset.drive`."""
+    with residuals of the nominal model (A_n, B_n), through `magic_jax.dataset.drive`. ``randomize(params, key)``
+    redraws each drive's world (the evaluation's randomisation; its key comes from the drive's key, and the drive
+    keys from ``cfg["seed"]``, so they are not the keys of evaluation seeds)."""
     dt = world.dt
     n_steps = int(round(cfg["drive_s"] / dt))
     x0, x1, y0, y1 = cfg["region"]
@@ -136,6 +231,8 @@ def waypoint_drives(world: MjxTrackedWorld, params, A, B, cfg: dict) -> dataset.
         start = jax.random.uniform(k_start, (2,), minval=lo, maxval=hi)
         psi0 = jax.random.uniform(k_psi, (), minval=-jnp.pi, maxval=jnp.pi)
         p = params.replace(init_pose=jnp.concatenate([start, psi0[None]]))
+        if randomize is not None:
+            p = randomize(p, jax.random.fold_in(key, RANDOMIZE_STREAM))
         driver = WaypointDriver(key=k_run, lo=lo, hi=hi, speed_range=jnp.asarray(cfg["speed_range"], jnp.float32),
                                 perturb_std=jnp.asarray(cfg["perturb_std"], jnp.float32),
                                 u_max=jnp.asarray(cfg["u_max"], jnp.float32),
@@ -156,7 +253,9 @@ def slopes_basis(config: dict, print_fn=print):
 
     def make_log(path):
         t0 = time.time()
-        log = waypoint_drives(world, params, A, B, config["data"])
+        d = config["data"]
+        log = waypoint_drives(world, params, A, B, d,
+                              randomize=randomization(config["eval"]["friction_jitter"], d["randomization"]))
         how = {"kind": "mjx_slopes waypoint drives", "data_config": config["data"].to_dict(),
                "scene": config["scene"].to_dict(),
                "A": np.asarray(A).tolist(), "B": np.asarray(B).tolist(),

@@ -61,6 +61,9 @@ class FaultConfig(Config):
 class DegradationEvalConfig(Config):
     init_noise: tuple = (0.05, 0.05, 0.03)
     friction_jitter: tuple = (0.05,)
+    # per-seed randomisation (envs.mjx_randomization), the fault's factor, period and phase included
+    randomization: mjx_common.RandomizationConfig = dataclasses.field(
+        default_factory=lambda: mjx_common.FAULT_RANDOMIZATION)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -226,7 +229,7 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
     if config.get("box_u_limits") is not None and config["box_u_limits"] != config["u_limits"]:
         runs.append(("degraded_box_limits", fault, config["box_u_limits"]))
     make_ref = harness.fixed_reference(reference)
-    randomize = mjx_common.FrictionJitter(tuple(e["friction_jitter"]))
+    randomize = mjx_common.randomization(e["friction_jitter"], e["randomization"])
     params = mjx_common.seed_params(base, [f8["center"][0], f8["center"][1], psi0], e["init_noise"])
     scenarios, fault_trajs, box_trajs, plant = {}, {}, {}, {}
     for scen, deg, limits in runs:
@@ -249,10 +252,15 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
         elif scen == "degraded_box_limits":
             box_trajs = trajs
         pd = stats["pd"]["position_rmse"]["mean"]
+        boot = {k: {stat: mjx_common.bootstrap_reduction(stats["pd"]["position_rmse_per_run"],
+                                                          stats[k]["position_rmse_per_run"], fn)
+                    for stat, fn in (("mean", np.mean), ("median", np.median))}
+                for k in ("constant_phi", "dnn_phi")} if len(seeds) > 1 else {}
         scenarios[scen] = {"controllers": stats, "u_limits": limits, "fault": scen != "nominal",
                            "position_rmse_improvement_pct_vs_pd": {
                                k: 100.0 * (pd - stats[k]["position_rmse"]["mean"]) / pd
-                               for k in ("constant_phi", "dnn_phi")}}
+                               for k in ("constant_phi", "dnn_phi")},
+                           "improvement_vs_pd_bootstrap_95": boot}
     for fit in plant.values():
         fit["B_singular_values"] = np.linalg.svd(np.asarray(B) + np.asarray(fit["dB"]), compute_uv=False).tolist()
     scenarios["degraded"]["plant_fit_from_pd"] = plant
@@ -265,6 +273,8 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
     write_summary(out_dir, summary)
     if figures_on:
         figures(fault_trajs, world.dt, d, out_dir, len(seeds))
+        mjx_common.spread_figure(fault_trajs, world.dt, os.path.join(out_dir, "spread.png"),
+                                 f"MJX track degradation: every run ({len(seeds)} per controller) and per-run RMSE")
         if box_trajs:
             sigma_figure({_limits_text(config["u_limits"], short=True): fault_trajs,
                           _limits_text(config["box_u_limits"], short=True): box_trajs}, B, world.dt, d,
@@ -299,7 +309,13 @@ def report_markdown(summary: dict) -> str:
         r = deg["controllers"][name]["position_rmse"]
         imp = deg["position_rmse_improvement_pct_vs_pd"].get(name)
         pimp = PAPER_IMPROVEMENT_PCT.get(name)
-        row = (f"| {name} | {r['mean']:.3f} +- {r['std']:.3f} | {'-' if imp is None else f'{imp:.0f} %'} | "
+        b = (deg.get("improvement_vs_pd_bootstrap_95") or {}).get(name, {}).get("mean")
+        if imp is not None and b:
+            imp_txt = f"{imp:.0f} % (95 % bootstrap {b['ci95'][0]:.0f} to {b['ci95'][1]:.0f} %)"
+        else:
+            imp_txt = "-" if imp is None else f"{imp:.0f} %"
+        row = (f"| {name} | {r['mean']:.3f} +- {r['std']:.3f}, median {r['median']:.3f} [{r['p25']:.3f}, "
+               f"{r['p75']:.3f}] | {imp_txt} | "
                f"{PAPER_RMSE[name]:.3f} | {'-' if pimp is None else f'{pimp:.0f} %'} |")
         if nominal:
             n = sc["nominal"]["controllers"][name]["position_rmse"]
@@ -386,14 +402,17 @@ def report_markdown(summary: dict) -> str:
         "## Input limits and diagnostics", "",
         *diag, "",
         *notes, *([""] if notes else []),
-        "![tracking error](tracking_error.png) ![paths](paths.png)", "",
+        "![tracking error](tracking_error.png) ![paths](paths.png) ![spread](spread.png)", "",
         *(["![smallest singular value of the estimated control matrix](sigma_min.png)", ""]
           if "degraded_box_limits" in sc else []),
         "## What differs from the paper", "",
         "- The paper's figure-8 size and speed, its GVR-Bot gains for this experiment and its input limits are not "
         "given: ours are in the config. The vehicle is our MJCF, not the GVR-Bot; only the fault (70 %, 3 s, right "
         "track, downstream of the controller) is the paper's.",
-        f"- {summary['n_seeds']} simulated runs (start pose noise, floor friction +-5 %) instead of hardware runs.",
+        f"- {summary['n_seeds']} simulated runs instead of hardware runs. They differ by start pose noise, floor "
+        f"friction +-{cfg['eval']['friction_jitter'][0]:g}, and the per-seed randomisation of envs.mjx_randomization "
+        f"({mjx_slopes._randomization_text(cfg['eval']['randomization'])}). The RMSE is of the measured pose, as on "
+        "hardware.",
         ""])
 
 

@@ -56,7 +56,7 @@ class SceneConfig(Config):
 class SlopesDataConfig(Config):
     """The training log: random-waypoint drives on the slopes (`experiments.mjx_common.waypoint_drives`)."""
 
-    path: str = "data/mjx_slopes/slopes_drive.npz"
+    path: str = "data/mjx_slopes/slopes_drive_randomised.npz"
     num_drives: int = 4
     drive_s: float = 300.0
     seed: int = 0
@@ -66,17 +66,21 @@ class SlopesDataConfig(Config):
     perturb_hold_s: tuple = (0.5, 2.0)
     u_max: tuple = (1.0, 2.0)
     lpf_tau: float = 0.0
+    # each drive under the evaluation's kind of randomisation (its own keys, from ``seed``)
+    randomization: mjx_common.RandomizationConfig = dataclasses.field(default_factory=mjx_common.RandomizationConfig)
 
 
 @dataclasses.dataclass(frozen=True)
 class SlopesEvalConfig(Config):
-    """The evaluation: a straight line across both slopes, start pose noise, friction jitter per terrain."""
+    """The evaluation: a straight line across both slopes, start pose noise, friction jitter per terrain and the
+    per-seed randomisation of `envs.mjx_randomization` (``randomization``; its ``off()`` gives the runs without)."""
 
     start: tuple = (-1.0, 0.0)
     end_x: float = 12.5
     speed: float = 0.4
     init_noise: tuple = (0.05, 0.05, 0.03)
     friction_jitter: tuple = (0.05, 0.10)
+    randomization: mjx_common.RandomizationConfig = dataclasses.field(default_factory=mjx_common.RandomizationConfig)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,7 +88,7 @@ class SlopesConfig(Config):
     scene: SceneConfig = dataclasses.field(default_factory=SceneConfig)
     sysid_dir: str = "results/sysid"
     data: SlopesDataConfig = dataclasses.field(default_factory=SlopesDataConfig)
-    checkpoint: str = "checkpoints/mjx_slopes"
+    checkpoint: str = "checkpoints/mjx_slopes_randomised"
     train_results: str = "results/mjx_slopes/train"
     train: TrainConfig = TrainConfig(steps=2000)   # tab:hyperparameters; steps: ours (CPU budget)
     eval: SlopesEvalConfig = dataclasses.field(default_factory=SlopesEvalConfig)
@@ -130,7 +134,7 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
         return out
 
     stats, trajs = harness.evaluate(world, params, controllers, harness.fixed_reference(reference), seeds, n_steps,
-                                    randomize=mjx_common.FrictionJitter(tuple(e["friction_jitter"])),
+                                    randomize=mjx_common.randomization(e["friction_jitter"], e["randomization"]),
                                     stats_fn=stats_fn, label="slopes", say=say, metric="position_rmse")
     c, d = (stats[k]["position_rmse"]["mean"] for k in ("constant_phi", "dnn_phi"))
     improvement = 100.0 * (c - d) / c
@@ -138,7 +142,11 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
                    checkpoint_step=int(info["step"]), duration_s=duration, n_steps=n_steps,
                    theta_converged=np.asarray(info["theta_converged"]).tolist(),
                    encoder={"encoder": type(default_encoder()).__name__, "feature_dim": int(world.feature_dim)})
+    per_run = {k: stats[k]["position_rmse_per_run"] for k in CONTROLLERS}
+    boot = {stat: mjx_common.bootstrap_reduction(per_run["constant_phi"], per_run["dnn_phi"], fn)
+            for stat, fn in (("mean", np.mean), ("median", np.median))} if len(seeds) > 1 else {}
     scenarios = {"slopes": {"controllers": stats, "position_rmse_improvement_pct_dnn_vs_constant": improvement,
+                            "improvement_bootstrap_95": boot,
                             "paper": {"position_rmse_mean_std": PAPER_RMSE, "improvement_pct": PAPER_IMPROVEMENT_PCT}}}
     summary = summary_dict("mjx_slopes", seeds, cfg_out, scenarios)
     summary["wall_s"] = time.time() - t0
@@ -146,6 +154,8 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
     if figures:
         harness.tracking_error_figure(trajs, world.dt, os.path.join(out_dir, "tracking_error.png"),
                               f"MJX slopes: {len(seeds)} runs per controller", marks={"flagstone -> gravel": t_cross})
+        mjx_common.spread_figure(trajs, world.dt, os.path.join(out_dir, "spread.png"),
+                                 f"MJX slopes: every run ({len(seeds)} per controller) and per-run RMSE")
     atomic_write_text(os.path.join(out_dir, "report.md"), report_markdown(summary, improvement))
     say(metrics_table(stats, metrics=("position_rmse", "velocity_rmse")))
     return summary
@@ -161,7 +171,12 @@ def report_markdown(summary: dict, improvement: float) -> str:
         pm, ps = PAPER_RMSE[name]
         rows.append(f"| {name} | {r['mean']:.3f} +- {r['std']:.3f} | {r['median']:.3f} [{r['p25']:.3f}, {r['p75']:.3f}] "
                     f"| {pm:.3f} +- {ps:.3f} |")
-    rows.append(f"| improvement of DNN Phi over constant Phi | {improvement:.0f} % | | {PAPER_IMPROVEMENT_PCT:.0f} % |")
+    boot = body.get("improvement_bootstrap_95") or {}
+    ci = lambda k: (f" (95 % bootstrap {boot[k]['ci95'][0]:.0f} to {boot[k]['ci95'][1]:.0f} %)"  # noqa: E731
+                    if k in boot else "")
+    rows.append(f"| improvement of DNN Phi over constant Phi | {improvement:.0f} %{ci('mean')} | "
+                f"{boot['median']['value']:.0f} %{ci('median')} | {PAPER_IMPROVEMENT_PCT:.0f} % |" if boot else
+                f"| improvement of DNN Phi over constant Phi | {improvement:.0f} % | | {PAPER_IMPROVEMENT_PCT:.0f} % |")
     sy = cfg["sysid"]
     return "\n".join([
         "# Slopes (sec:experiments_mars_slopes_JPL) in MuJoCo/MJX, ours beside the paper", "",
@@ -171,7 +186,7 @@ def report_markdown(summary: dict, improvement: float) -> str:
         f"k2 {sy['k2']:.3f}, tau_omega {sy['tau_omega']:.3f} s); DNN Phi trained on 20 min of logged slope driving "
         f"(checkpoint step {cfg['checkpoint_step']}); device {summary['device']}, wall {summary['wall_s']:.0f} s.", "",
         *rows, "",
-        "![tracking error](tracking_error.png)", "",
+        "![tracking error](tracking_error.png) ![spread](spread.png)", "",
         metrics_table(st, metrics=("position_rmse", "velocity_rmse")), "",
         "## What differs from the paper", "",
         "- Slip emerges from the MuJoCo contact: " + "; ".join(
@@ -184,8 +199,10 @@ def report_markdown(summary: dict, improvement: float) -> str:
             f"{st[n]['segment_rmse']['gravel_first_5s']:.3f} m, last 5 s {st[n]['segment_rmse']['last_5s']:.3f} m"
             for n in ("constant_phi", "dnn_phi")) + ". On the gravel the downhill creep is partly a lateral drift "
         "that a control-matrix correction cannot cancel (the vehicle crabs uphill to hold the line).",
-        f"- {summary['n_seeds']} simulated runs instead of 5 hardware runs; the runs differ by start pose and friction "
-        "jitter only.",
+        f"- {summary['n_seeds']} simulated runs instead of 5 hardware runs. Runs differ by start pose, friction "
+        "jitter per terrain, and the per-seed randomisation of envs.mjx_randomization "
+        f"({_randomization_text(cfg['eval']['randomization'])}); the training drives are randomised the same way. "
+        "The RMSE is of the measured pose, as on hardware.",
         f"- Input limits: {cfg['u_limits'] or 'none on the controller side'}; u was clipped by the controller in "
         + ", ".join(f"{st[n]['saturated_steps']}" for n in ('constant_phi', 'dnn_phi')) + " steps (constant / DNN), "
         "and a track speed sent to the servos exceeded their ctrlrange in "
@@ -193,6 +210,18 @@ def report_markdown(summary: dict, improvement: float) -> str:
         f"- Features come from the project's default encoder ({cfg['encoder']['encoder']}, feature_dim "
         f"{cfg['encoder']['feature_dim']}) on procedural images.",
         "- The training log is a random-waypoint driver, not tele-operation; the training step count is ours.", ""])
+
+
+def _randomization_text(r: dict) -> str:
+    if not r.get("enabled", True) or not any(v for k, v in r.items() if k not in ("field_cells", "enabled")):
+        return "all ranges zero"
+    return (f"friction / softness / resistance fields +-{r['friction_field_std']:g} / {r['shear_field_std']:g} / "
+            f"{r['resistance_field_std']:g} (std, {r['field_cells']:g}-cell correlation), pose noise "
+            f"{list(r['pose_noise_std'])}, velocity noise {list(r['vel_noise_std'])} and bias up to "
+            f"{list(r['vel_bias_max'])}, servo gain +-{r['servo_gain_range']:g}, command delay up to "
+            f"{r['cmd_delay_max']:g} s and noise {list(r['cmd_noise_std'])}"
+            + (f", fault factor +-{r['fault_factor_range']:g}, period +-{r['fault_period_range']:g} s"
+               + (", random phase" if r["fault_phase"] else "") if r["fault_factor_range"] or r["fault_phase"] else ""))
 
 
 def main(argv=None):

@@ -117,3 +117,23 @@ def test_noise_gain_and_delay_act_on_the_world(world):
     # a 20 ms delay of the new command: the wheels lag in the first step, then the same speed
     assert wheels[2, 0].mean() < 0.8 * wheels[0, 0].mean()
     assert wheels[2, -1].mean() == pytest.approx(wheels[0, -1].mean(), rel=0.01)
+
+
+def test_experiment_randomisation_config_and_the_paired_bootstrap():
+    from experiments import mjx_common
+
+    cfg = mjx_common.RandomizationConfig()
+    r = mjx_common.randomization((0.05, 0.1), cfg)
+    assert r.friction_field_std == 0.1 and r.friction_jitter == (0.05, 0.1)
+    off = mjx_common.randomization((0.05,), cfg.replace(enabled=False))
+    assert off == MjxRandomization(friction_jitter=(0.05,), field_cells=cfg.field_cells)
+    a = np.linspace(1.0, 2.0, 40)
+    b = 0.5 * a
+    boot = mjx_common.bootstrap_reduction(a, b)
+    assert boot["value"] == pytest.approx(50.0) and boot["ci95"] == pytest.approx([50.0, 50.0])
+    rng = np.random.default_rng(0)
+    noisy = mjx_common.bootstrap_reduction(a, b + 0.2 * rng.standard_normal(40))
+    lo, hi = noisy["ci95"]
+    assert lo < noisy["value"] < hi and hi - lo > 1.0
+    with pytest.raises(ValueError, match="paired"):
+        mjx_common.bootstrap_reduction(a, b[:-1])
