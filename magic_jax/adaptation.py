@@ -66,9 +66,17 @@ class AdaptationState:
     bounded: jnp.ndarray   # () bool: the Gamma bound was active at the last step (or Gamma escaped)
 
 
+def as_float(x) -> jnp.ndarray:
+    """x as an array of JAX's default float dtype: float32, or float64 under ``jax_enable_x64``.
+
+    The one dtype rule of the controller: every gain and state is cast to the default float, so float32 stays
+    the default and, with x64 on, a float64 check of a result runs in float64 throughout.
+    """
+    return jnp.asarray(x, dtype=jnp.result_type(float))
+
+
 def init_adaptation(theta0: jnp.ndarray, gains: AdaptationGains) -> AdaptationState:
-    return AdaptationState(theta=jnp.asarray(theta0, jnp.float32), Gamma=jnp.asarray(gains.gamma0, jnp.float32),
-                           bounded=jnp.asarray(False))
+    return AdaptationState(theta=as_float(theta0), Gamma=as_float(gains.gamma0), bounded=jnp.asarray(False))
 
 
 def information_matrix(H: jnp.ndarray, R: jnp.ndarray) -> jnp.ndarray:

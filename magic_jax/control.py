@@ -20,11 +20,12 @@ from __future__ import annotations
 
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 from flax import struct
 
 from magic_jax.adaptation import (AdaptationConfig, AdaptationGains, AdaptationState, adaptation_step,
-                                  init_adaptation)
+                                  as_float, init_adaptation)
 from magic_jax.basis import control_matrix_correction, regressor
 from magic_jax.interfaces import Obs
 from magic_jax.laws import tracked_velocity_law
@@ -74,8 +75,8 @@ class ControlInfo:
 
 
 def as_matrix(x, size):
-    """A scalar (times I), a vector (its diagonal) or a matrix, as a float32 (size, size) matrix."""
-    x = jnp.asarray(x, jnp.float32)
+    """A scalar (times I), a vector (its diagonal) or a matrix, as a (size, size) matrix of the default float."""
+    x = as_float(x)
     if x.ndim == 0:
         return x * jnp.eye(size)
     if x.ndim == 1:
@@ -86,17 +87,21 @@ def as_matrix(x, size):
 def make_composite_controller(law, dt, basis, gamma0, Q, R, lam, theta0=None, theta_prior=None, *,
                               law_name="full", gamma_sign=-1, discretisation="exact", adapt=True,
                               gamma_max=jnp.inf, u_min=-jnp.inf, u_max=jnp.inf, lpf_alpha=1.0) -> ControllerParams:
-    """ControllerParams for any law; scalars or vectors for gamma0/Q/R mean their diagonal (R is n x n)."""
+    """ControllerParams for any law; scalars or vectors for gamma0/Q/R mean their diagonal (R is n x n).
+
+    Every number is cast to JAX's default float (``magic_jax.adaptation.as_float``): float32, or float64 under
+    ``jax_enable_x64``. The law and the basis keep their own dtypes.
+    """
     n_theta = basis.shape[-1] if theta0 is None else len(theta0)
-    theta0 = jnp.zeros(n_theta) if theta0 is None else jnp.asarray(theta0, jnp.float32)
-    theta_prior = theta0 if theta_prior is None else jnp.asarray(theta_prior, jnp.float32)
+    theta0 = as_float(jnp.zeros(n_theta) if theta0 is None else theta0)
+    theta_prior = theta0 if theta_prior is None else as_float(theta_prior)
     return ControllerParams(
-        law=law, dt=jnp.asarray(dt, jnp.float32),
+        law=law, dt=as_float(dt),
         adaptation=AdaptationGains(gamma0=as_matrix(gamma0, n_theta), Q=as_matrix(Q, n_theta), R=as_matrix(R, law.n),
-                                   lam=jnp.asarray(lam, jnp.float32), gamma_max=jnp.asarray(gamma_max, jnp.float32)),
+                                   lam=as_float(lam), gamma_max=as_float(gamma_max)),
         basis=basis, theta0=theta0, theta_prior=theta_prior,
-        u_min=jnp.asarray(u_min, jnp.float32), u_max=jnp.asarray(u_max, jnp.float32),
-        lpf_alpha=jnp.asarray(lpf_alpha, jnp.float32),
+        u_min=as_float(u_min), u_max=as_float(u_max),
+        lpf_alpha=as_float(lpf_alpha),
         config=AdaptationConfig(law=law_name, gamma_sign=int(gamma_sign), discretisation=discretisation,
                                 enabled=adapt),
     )
@@ -152,9 +157,15 @@ def control(params: ControllerParams, state: ControllerState, obs: Obs, ref):
 
     adaptation = adaptation_step(state.adaptation, H_pred, y, H_track, s, params.dt, params.adaptation,
                                  params.config, params.theta_prior)
-    new_state = ControllerState(adaptation=adaptation, x_prev=x, u_prev=u_clipped, A_prev=A_n, B_prev=B_n,
-                                H_prev=H, H_filt=H_filt, y_filt=y_filt, started=jnp.asarray(True),
-                                filter_ready=state.started)
+    # The state keeps the dtypes ``init_controller`` gave it (the default float), whatever the law's or the
+    # world's dtype, so a float32 law or world still closes the loop under x64 (a scan carry cannot change dtype).
+    keep = lambda new, old: jnp.asarray(new, old.dtype)  # noqa: E731
+    adaptation = jax.tree.map(keep, adaptation, state.adaptation)
+    new_state = ControllerState(adaptation=adaptation, x_prev=keep(x, state.x_prev),
+                                u_prev=keep(u_clipped, state.u_prev), A_prev=keep(A_n, state.A_prev),
+                                B_prev=keep(B_n, state.B_prev), H_prev=keep(H, state.H_prev),
+                                H_filt=keep(H_filt, state.H_filt), y_filt=keep(y_filt, state.y_filt),
+                                started=jnp.asarray(True), filter_ready=state.started)
     info = ControlInfo(s=s, y=y, u=u_clipped, theta=theta, Gamma=state.adaptation.Gamma, phi=phi,
                        phi_theta=B_hat - B_n, singular=singular, saturated=saturated,
                        gamma_bounded=adaptation.bounded)

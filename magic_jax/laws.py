@@ -104,8 +104,9 @@ class TrackedVelocityLaw(ConstantNominal):
 
 
 def tracked_velocity_law(A, B, k_d, sigma_floor=1e-3) -> TrackedVelocityLaw:
-    """``TrackedVelocityLaw`` in float32 (k_d a scalar or one gain per row of A)."""
+    """``TrackedVelocityLaw`` in JAX's default float, float32 or float64 under x64 (k_d a scalar or one gain per
+    row of A)."""
     n = np.shape(A)[0]
-    return TrackedVelocityLaw(A=jnp.asarray(A, jnp.float32), B=jnp.asarray(B, jnp.float32),
-                              k_d=jnp.broadcast_to(jnp.asarray(k_d, jnp.float32), (n,)),
-                              sigma_floor=jnp.asarray(sigma_floor, jnp.float32))
+    f = jnp.result_type(float)
+    return TrackedVelocityLaw(A=jnp.asarray(A, f), B=jnp.asarray(B, f), k_d=jnp.broadcast_to(jnp.asarray(k_d, f), (n,)),
+                              sigma_floor=jnp.asarray(sigma_floor, f))

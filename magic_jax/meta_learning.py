@@ -135,10 +135,10 @@ def validate_config(config: TrainConfig) -> None:
 
 
 def theta_r_vector(config: TrainConfig) -> jnp.ndarray:
-    """The regularisation target theta_r as an (n_theta,) array."""
+    """The regularisation target theta_r as an (n_theta,) array of the default float (float64 under x64)."""
     if isinstance(config.theta_r, (tuple, list)):
-        return jnp.asarray(config.theta_r, jnp.float32)
-    return jnp.full((config.n_theta,), float(config.theta_r), jnp.float32)
+        return jnp.asarray(config.theta_r, jnp.result_type(float))
+    return jnp.full((config.n_theta,), float(config.theta_r), jnp.result_type(float))
 
 
 def window_steps(config: TrainConfig, dt: float) -> tuple[int, int]:
@@ -222,20 +222,24 @@ class Chunks(NamedTuple):
 
 
 def sample_windows(key, seg_offset, seg_length, num: int, l_min: int, l_max: int) -> Windows:
-    """Algorithm 1's sampler: n ~ U{trajectories}, l ~ U{l_min..l_max}, s ~ U{0..len_n - l} (in the segment)."""
+    """Algorithm 1's sampler: n ~ U{trajectories}, l ~ U{l_min..l_max}, s ~ U{0..len_n - l} (in the segment).
+
+    Every sampler draws int32 (also under x64, where the default int is int64 and would draw other windows), so a
+    float64 run trains on the same windows as a float32 run.
+    """
     k_traj, k_len, k_start = jax.random.split(key, 3)
-    traj = jax.random.randint(k_traj, (num,), 0, seg_offset.shape[0])
-    length = jax.random.randint(k_len, (num,), l_min, l_max + 1)
-    start = seg_offset[traj] + jax.random.randint(k_start, (num,), 0, seg_length[traj] - length + 1)
+    traj = jax.random.randint(k_traj, (num,), 0, seg_offset.shape[0], dtype=jnp.int32)
+    length = jax.random.randint(k_len, (num,), l_min, l_max + 1, dtype=jnp.int32)
+    start = seg_offset[traj] + jax.random.randint(k_start, (num,), 0, seg_length[traj] - length + 1, dtype=jnp.int32)
     return Windows(traj.astype(jnp.int32), start.astype(jnp.int32), length.astype(jnp.int32))
 
 
 def sample_chunks(key, seg_offset, seg_length, num: int, chunk_len: int) -> Chunks:
     """Chunks of min(chunk_len, segment length) steps: trajectory uniform, start uniform in the segment."""
     k_traj, k_start = jax.random.split(key)
-    traj = jax.random.randint(k_traj, (num,), 0, seg_offset.shape[0])
+    traj = jax.random.randint(k_traj, (num,), 0, seg_offset.shape[0], dtype=jnp.int32)
     length = jnp.minimum(chunk_len, seg_length[traj])
-    start = seg_offset[traj] + jax.random.randint(k_start, (num,), 0, seg_length[traj] - length + 1)
+    start = seg_offset[traj] + jax.random.randint(k_start, (num,), 0, seg_length[traj] - length + 1, dtype=jnp.int32)
     return Chunks(traj.astype(jnp.int32), start.astype(jnp.int32), length.astype(jnp.int32))
 
 
@@ -243,8 +247,8 @@ def sample_windows_in_chunks(key, chunk_length, num: int, l_min: int, l_max: int
     """Windows spread evenly over the chunks: l ~ U{l_min..l_max}, start uniform inside the chunk."""
     k_len, k_start = jax.random.split(key)
     chunk = jnp.arange(num, dtype=jnp.int32) % chunk_length.shape[0]
-    length = jax.random.randint(k_len, (num,), l_min, l_max + 1)
-    start = jax.random.randint(k_start, (num,), 0, chunk_length[chunk] - length + 1)
+    length = jax.random.randint(k_len, (num,), l_min, l_max + 1, dtype=jnp.int32)
+    start = jax.random.randint(k_start, (num,), 0, chunk_length[chunk] - length + 1, dtype=jnp.int32)
     return ChunkWindows(chunk, start.astype(jnp.int32), length.astype(jnp.int32))
 
 
@@ -267,7 +271,9 @@ class LogArrays(NamedTuple):
 
 
 def _slice_time(a, traj, start, size):
-    return jax.lax.dynamic_slice(a, (traj, start, 0), (1, size, a.shape[2]))[0]
+    # One index dtype (int32): under x64 the callers' indices mix int32 and int64, which dynamic_slice refuses.
+    index = (jnp.asarray(traj, jnp.int32), jnp.asarray(start, jnp.int32), jnp.zeros((), jnp.int32))
+    return jax.lax.dynamic_slice(a, index, (1, size, a.shape[2]))[0]
 
 
 def gather(arrays: LogArrays, traj, start, size: int) -> LogArrays:
@@ -464,9 +470,11 @@ def prepare(config: TrainConfig, log) -> Prepared:
     pad = max(chunk_pad, l_max, val_pad) + config.prefix_block
     T = log.x.shape[1]
 
+    dtype = jnp.result_type(float)  # the default float: float32, float64 under x64
+
     def padded(a):
-        a = np.asarray(a, np.float32)
-        return jnp.asarray(np.concatenate([a, np.zeros((a.shape[0], pad, a.shape[2]), np.float32)], axis=1))
+        a = np.asarray(a, dtype)
+        return jnp.asarray(np.concatenate([a, np.zeros((a.shape[0], pad, a.shape[2]), dtype)], axis=1))
 
     mask = np.arange(T)[None, :] < t_len[:, None]
     norm = networks.normalisation_stats(np.asarray(log.x), np.asarray(log.E), mask)
@@ -481,12 +489,18 @@ def prepare(config: TrainConfig, log) -> Prepared:
 
 
 def init_basis(config: TrainConfig, prep: Prepared, key) -> networks.MLPBasis:
-    """The MLP basis for this log's dimensions with the training set's normalisation statistics."""
+    """The MLP basis for this log's dimensions with the training set's normalisation statistics.
+
+    Its weights and statistics are cast to the default float: float32, or float64 under x64 (then training runs
+    in float64 from the same initial weights as a float32 run).
+    """
     x_mean, x_std, e_mean, e_std = prep.norm
-    return networks.init_mlp_basis(
+    basis = networks.init_mlp_basis(
         key, n=prep.n, m=prep.m, n_theta=config.n_theta, x_dim=prep.x_dim, feature_dim=prep.feature_dim,
         hidden=config.hidden, activation=config.activation, spectral_bound=config.spectral_bound,
         x_mean=x_mean, x_std=x_std, e_mean=e_mean, e_std=e_std)
+    dtype = jnp.result_type(float)
+    return jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, basis)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -188,7 +188,7 @@ class VelocityReference:
     v_dot: jnp.ndarray  # (T, n)
 
     def init(self, pose):
-        return VelocityRefState(pose_d=jnp.asarray(pose, jnp.float32))
+        return VelocityRefState(pose_d=jnp.asarray(pose, jnp.result_type(float)))  # float64 under x64
 
     def step(self, state: VelocityRefState, k, pose, dt):
         v, v_dot = self.v[k], self.v_dot[k]
