@@ -3,7 +3,8 @@
 A ``DrivingLog`` holds N trajectories of (x, u, E, y) on a common time axis (shorter trajectories are
 zero-padded, their true lengths in ``lengths``): x_t the body velocity, u_t the input held over
 [t, t+1], E_t the terrain features and y_t the dynamics residual of that interval computed as on hardware
-(finite differences of measured velocity, `eq:dyn_res_tracked_vehicle`, see ``magic_jax.residual``).
+(finite differences of measured velocity, `eq:dyn_res_tracked_vehicle`, see ``magic_jax.residual``), unfiltered:
+the controller filters y and the regressor alike (``check_unfiltered``).
 
 Files are a single ``.npz`` whose ``__metadata__`` entry is a JSON string (dt, dimensions, how the log
 was made), so training can be rerun from the file alone.
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from magic_jax.residual import lpf_alpha, residuals_from_log
+from magic_jax.residual import residuals_from_log
 
 FORMAT_VERSION = 1
 ARRAY_FIELDS = ("x", "u", "E", "y", "lengths")
@@ -176,10 +177,26 @@ def drive_residuals(d: Drive, dt: float, alpha: float = 1.0, constant=None) -> j
     return residuals_from_log(d.x, u, A, B, dt, alpha)
 
 
+def check_unfiltered(lpf_tau) -> None:
+    """Raise ValueError unless ``lpf_tau`` is 0: a log holds the unfiltered residual of each interval.
+
+    The controller (`magic_jax.control`) low-passes the residual y and the regressor H with one filter, so it
+    regresses y_f = F[y] on H_f = F[H], which fit the same theta as (y, H). A log cannot hold H_f: training builds
+    H = Phi(x, E) u from the basis it is learning, unfiltered. Filtering only the logged y would pair F[y] with H,
+    which no theta fits once u varies (F[y] lags H theta). So the log holds the unfiltered (y, H) pairs, and the
+    controller's ``lpf_alpha`` turns those same pairs into what it sees.
+    """
+    if not (isinstance(lpf_tau, (int, float, np.floating, np.integer)) and lpf_tau == 0):
+        raise ValueError(f"lpf_tau must be 0, got {lpf_tau!r}: a log holds the unfiltered residual y, since "
+                         "training pairs it with the unfiltered regressor H = Phi(x, E) u; filter in the "
+                         "controller instead (lpf_alpha filters y and H alike)")
+
+
 def log_from_drives(d: Drive, dt: float, lpf_tau: float = 0.0, constant=None) -> DrivingLog:
-    """A DrivingLog from a batch of drives (leading axis: trajectories), residuals as on hardware."""
-    alpha = 1.0 if lpf_tau == 0 else lpf_alpha(dt, lpf_tau)
-    y = jax.vmap(lambda di: drive_residuals(di, dt, alpha, constant))(d)
+    """A DrivingLog from a batch of drives (leading axis: trajectories), unfiltered residuals as on hardware
+    (``lpf_tau`` must be 0, see ``check_unfiltered``)."""
+    check_unfiltered(lpf_tau)
+    y = jax.vmap(lambda di: drive_residuals(di, dt, 1.0, constant))(d)
     N, T = d.u.shape[:2]
     log = DrivingLog(x=np.asarray(d.x[:, :-1], np.float32), u=np.asarray(d.u, np.float32),
                      E=np.asarray(d.E, np.float32), y=np.asarray(y, np.float32),
@@ -203,7 +220,8 @@ def collect(world, params, key, *, num_trajectories: int, num_steps: int, model=
         (n, n), (n, m) instead, with u the world input.
       u_low, u_high: bounds of the uniform distribution of the world's input (one bound per input, or scalars).
       hold_s: (min, max) seconds an input is held.
-      lpf_tau: time constant of the residual's low-pass filter (0 = none).
+      lpf_tau: must be 0 (kept for configs that name it): the log holds the unfiltered residual, which training
+        pairs with the unfiltered regressor; the controller filters y and H alike (``check_unfiltered``).
       return_poses: also return the (N, T, 3) poses driven (for coverage plots; not part of the log).
     Returns:
       (DrivingLog, metadata dict describing how it was made) [, poses]. The log's x is ``obs.x``.
@@ -232,9 +250,7 @@ def collect(world, params, key, *, num_trajectories: int, num_steps: int, model=
     hold_max = max(hold_min, int(round(hold_s[1] / dt)))
     if not 0 < hold_s[0] <= hold_s[1]:
         raise ValueError(f"hold_s must be (min, max) with 0 < min <= max, got {hold_s}")
-    if lpf_tau < 0:
-        raise ValueError(f"lpf_tau must be >= 0, got {lpf_tau}")
-    alpha = 1.0 if lpf_tau == 0 else lpf_alpha(dt, lpf_tau)
+    check_unfiltered(lpf_tau)
     constant = model.constant_nominal()
     # Shapes of x and of the logged u for this world and model, checked against the nominal model.
     obs = jax.eval_shape(lambda k: world.observe(params, world.reset(params, k)), key)
@@ -251,7 +267,7 @@ def collect(world, params, key, *, num_trajectories: int, num_steps: int, model=
         u_world = piecewise_constant_inputs(k_u, num_steps + 1, jnp.asarray(u_low), jnp.asarray(u_high),
                                             hold_min, hold_max)
         d = drive(world, params, OpenLoopInputs(u_world[:-1]), k_reset, num_steps, model)
-        y = drive_residuals(d, dt, alpha, constant)
+        y = drive_residuals(d, dt, 1.0, constant)
         return d.x[:-1], d.u, d.E, y, d.pose
 
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(num_trajectories))

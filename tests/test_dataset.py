@@ -158,3 +158,80 @@ def test_synthetic_log_residual_is_phi_theta_u():
     d = np.einsum("ntamk,ntk,ntm->nta", phi, truth["theta"], log.u)
     np.testing.assert_allclose(log.y, d, rtol=1e-4, atol=1e-5)
     assert len(np.unique(truth["theta"][0], axis=0)) == 300 // 100  # theta redrawn every 5 s
+
+
+def _closed_loop_with_filter_state(eta, lpf_alpha, n_steps, key):
+    """A closed loop of the tracked controller (constant Phi, filter on) as a Drive, plus what the controller
+    regressed on at each step: its filtered residual y_f and filtered regressor H_f."""
+    from magic_jax.control import control, init_controller
+    from tests.helpers import velocity_reference_fn, world_and_controller
+
+    world, wp, cp = world_and_controller(eta=eta, lpf_alpha=lpf_alpha)
+    reference = velocity_reference_fn(n_steps, world.dt, v_range=(-1.0, 1.0), omega_range=(-1.0, 1.0))(key)
+    ws = world.reset(wp, key)
+
+    def step(carry, k):
+        ws, cs, rs = carry
+        obs = world.observe(wp, ws)
+        ref, rs = reference.step(rs, k, obs.pose, world.dt)
+        u, cs, info = control(cp, cs, obs, ref)
+        A_n, B_n = cp.law.nominal(obs)
+        out = (obs.x, obs.v, obs.pose, info.u, obs.features, A_n, B_n, cs.y_filt, cs.H_filt)
+        return (world.step(wp, ws, u), cs, rs), out
+
+    @jax.jit
+    def run():
+        (ws_end, _, _), out = jax.lax.scan(step, (ws, init_controller(cp), reference.init(ws.q)), jnp.arange(n_steps))
+        last = world.observe(wp, ws_end)
+        x, v, pose, u, E, A, B, y_f, H_f = out
+        d = dataset.Drive(x=jnp.concatenate([x, last.x[None]]), v=jnp.concatenate([v, last.v[None]]), pose=pose,
+                          u=u, E=E, A=A, B=B)
+        return d, y_f, H_f
+
+    d, y_f, H_f = run()
+    return cp, d, np.asarray(y_f), np.asarray(H_f)
+
+
+def test_logged_residual_and_regressor_are_what_the_filtered_controller_regresses_on():
+    """With the controller's low-pass filter on (alpha = 0.3, tau = 0.12 s), the log of the same drive holds the
+    unfiltered (y, H) pairs (H as training builds it, Phi(x, E) u) and the controller's (y_f, H_f) are both of
+    them through one filter; y = H theta* and y_f = H_f theta* hold alike for the true theta* of eta B_n, while a
+    log that filtered y only (the former collector) would pair F[y] with H, which theta* misses far worse (measured:
+    RMS misfit 5e-4 for both consistent pairs, 0.058 for F[y] against H, y's RMS being 0.87)."""
+    from magic_jax import meta_learning as ml
+    from magic_jax.residual import low_pass
+
+    eta, alpha, T = 0.6, 0.3, 300
+    cp, d, y_f, H_f = _closed_loop_with_filter_state(eta, alpha, T, jax.random.key(4))
+    A, B = np.asarray(cp.law.A), np.asarray(cp.law.B)
+    log = dataset.log_from_drives(jax.tree.map(lambda a: a[None], d), 0.05, 0.0, constant=(A, B))
+    y = np.asarray(log.y[0])                                                           # (T, n): interval t
+    H = np.asarray(ml.regressors(cp.basis, jnp.asarray(log.x[0]), jnp.asarray(log.u[0]), jnp.asarray(log.E[0])))
+
+    def lpf(a):
+        return np.asarray(jax.lax.scan(lambda c, r: (low_pass(c, r, alpha),) * 2, a[0], a)[1])
+
+    # The controller at step t + 1 regresses on the filter of the log's intervals 0..t.
+    np.testing.assert_allclose(y_f[1:], lpf(y)[:-1], rtol=0, atol=1e-5 * np.abs(y).max())
+    np.testing.assert_allclose(H_f[1:], lpf(H)[:-1], rtol=0, atol=1e-6 * np.abs(H).max())
+    assert np.abs(y_f[0]).max() == 0 and np.abs(H_f[0]).max() == 0  # no measured interval at step 0
+
+    theta_true = ((eta - 1.0) * B).reshape(-1)  # constant Phi: Phi theta = theta reshaped to (n, m)
+    miss = lambda y_, H_: np.sqrt(np.mean((y_ - H_ @ theta_true) ** 2))  # noqa: E731
+    scale = np.sqrt(np.mean(y ** 2))
+    log_miss, ctrl_miss, filtered_y_only = miss(y, H), miss(y_f[1:], H_f[1:]), miss(lpf(y), H)
+    assert log_miss < 0.005 * scale and ctrl_miss < 0.005 * scale, (log_miss, ctrl_miss, scale)
+    assert filtered_y_only > 30 * max(log_miss, ctrl_miss), (filtered_y_only, log_miss, ctrl_miss)
+
+
+def test_collector_refuses_a_filtered_log():
+    world = TrackedAnalyticWorld(dt=0.05)
+    params = world.default_params(terrain=uniform_terrain(eta=0.6))
+    A, B = nominal_matrices(params.vehicle)
+    for tau in (0.2, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="lpf_tau must be 0"):
+            dataset.collect(world, params, jax.random.key(0), num_trajectories=1, num_steps=20, A=A, B=B,
+                            u_low=[0.0, -1.0], u_high=[1.0, 1.0], lpf_tau=tau)
+    cp, d, _, _ = _closed_loop_with_filter_state(0.6, 0.3, 20, jax.random.key(0))
+    with pytest.raises(ValueError, match="lpf_tau must be 0"):
+        dataset.log_from_drives(jax.tree.map(lambda a: a[None], d), 0.05, 0.2, constant=(A, B))
