@@ -11,8 +11,28 @@ def position_rmse(p, p_d):
 
 
 def velocity_rmse(v, v_ref):
-    """RMSE of the velocity tracking error s = v - v_ref over time; (..., L, n) -> (...)."""
+    """Combined RMSE of the whole velocity error s = v - v_ref over time, ||s|| with m/s and rad/s in one norm;
+    (..., L, n) -> (...).
+
+    Kept under its old name for the reports that print it; its value depends on the units chosen. The paper's
+    tables give the linear and angular errors apart: ``velocity_rmse_linear`` and ``velocity_rmse_angular``.
+    """
     return jnp.sqrt(jnp.mean(jnp.sum((v - v_ref) ** 2, axis=-1), axis=-1))
+
+
+def velocity_rmse_linear(v, v_ref):
+    """RMSE over time of the linear body-velocity error [m/s], the paper's "v error"; (..., L, n) -> (...).
+
+    v is laid out as ``Obs.v``: translational components first, the yaw rate omega last ((v_x, omega) tracked,
+    (v_x, v_y, omega) car), so this is the norm of every component but the last.
+    """
+    return jnp.sqrt(jnp.mean(jnp.sum((v[..., :-1] - v_ref[..., :-1]) ** 2, axis=-1), axis=-1))
+
+
+def velocity_rmse_angular(v, v_ref):
+    """RMSE over time of the yaw-rate error [rad/s], the paper's "omega error" (the last component of ``Obs.v``);
+    (..., L, n) -> (...)."""
+    return jnp.sqrt(jnp.mean((v[..., -1] - v_ref[..., -1]) ** 2, axis=-1))
 
 
 def cumulative_error_curve(v, v_ref, dt):

@@ -58,9 +58,18 @@ def write_summary(out_dir: str, summary: dict) -> str:
     return path
 
 
-def metrics_table(controllers: dict, metrics=("cumulative_error", "position_rmse", "velocity_rmse")) -> str:
-    """A markdown table: one row per controller, median [p25, p75] per metric."""
-    head = "| controller | " + " | ".join(f"{m} median [p25, p75]" for m in metrics) + " |"
+# Units shown in table headers (metrics of `magic_jax.rollout.trajectory_metrics`); others are shown bare.
+METRIC_UNITS = {"position_rmse": "m", "velocity_rmse_linear": "m/s", "velocity_rmse_angular": "rad/s",
+                "velocity_rmse": "m/s and rad/s combined"}
+
+
+def metrics_table(controllers: dict, metrics=("cumulative_error", "position_rmse", "velocity_rmse_linear",
+                                              "velocity_rmse_angular")) -> str:
+    """A markdown table: one row per controller, median [p25, p75] per metric (its unit in the header)."""
+    def label(m):
+        return f"{m} [{METRIC_UNITS[m]}]" if m in METRIC_UNITS else m
+
+    head = "| controller | " + " | ".join(f"{label(m)} median [p25, p75]" for m in metrics) + " |"
     rule = "|" + "---|" * (len(metrics) + 1)
     rows = [head, rule]
     for name, stats in controllers.items():

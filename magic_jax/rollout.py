@@ -16,7 +16,8 @@ import numpy as np
 from flax import struct
 
 from magic_jax.control import ControllerParams, control, init_controller
-from magic_jax.metrics import cumulative_error, position_rmse, velocity_rmse
+from magic_jax.metrics import (cumulative_error, position_rmse, velocity_rmse, velocity_rmse_angular,
+                               velocity_rmse_linear)
 
 
 @struct.dataclass
@@ -86,8 +87,12 @@ def seeded_rollout(world, world_params, ctrl_params: ControllerParams, make_refe
 
 
 def trajectory_metrics(traj: Trajectory, dt: float) -> dict:
-    """Per-seed metrics of a (seeds, T, ...) trajectory: position/velocity RMSE and cumulative error."""
+    """Per-seed metrics of a (seeds, T, ...) trajectory: position RMSE [m], the linear [m/s] and angular [rad/s]
+    velocity RMSE (as the paper's tables), the combined velocity RMSE (m/s and rad/s in one norm, kept for
+    older reports) and the cumulative error."""
     return {"position_rmse": position_rmse(traj.pose[..., :2], traj.p_d),
+            "velocity_rmse_linear": velocity_rmse_linear(traj.v, traj.v_ref),
+            "velocity_rmse_angular": velocity_rmse_angular(traj.v, traj.v_ref),
             "velocity_rmse": velocity_rmse(traj.v, traj.v_ref),
             "cumulative_error": cumulative_error(traj.v, traj.v_ref, dt)}
 
