@@ -27,6 +27,15 @@ Two discretisations at the control period dt:
   which for the full law with the Kalman sign is exactly the Kalman measurement update (for the other
   combinations it is an O(dt)-consistent, unconditionally stable step). The tracking term uses the posterior
   gain: theta+ += dt Gamma+ H^T s. Every step is O(dt)-consistent with the continuous law.
+
+  "Exact" is per sub-step: each part is solved exactly for inputs (H, y, s) frozen over the period, but the
+  parts are applied one after the other (a splitting) and the inputs do vary, so overall the scheme is first
+  order, like Euler: its local error falls 4x and its global error 2x when dt halves
+  (``tests/test_adaptation.py``). What it buys is not accuracy but, at any dt, stability and positivity: with the
+  Kalman sign Gamma stays symmetric positive definite (diagonal law: gamma+ = gamma / (1 + dt gamma M_ii) > 0;
+  Euler's gamma (1 - dt gamma M_ii) turns negative once dt gamma M_ii > 1), and the implicit prediction term
+  moves theta towards the data's fit without overshoot (Euler overshoots once dt |Gamma M| > 2 and diverges).
+  With the + sign the update keeps Gamma positive definite until the Riccati escape, which it flags.
 """
 from __future__ import annotations
 

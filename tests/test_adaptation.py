@@ -223,3 +223,116 @@ def test_closed_form_2x2_solve_equals_the_svd_solve():
     B = np.array([[3.0, -0.5], [1.0, 2.0]])
     np.testing.assert_allclose(np.asarray(regularised_solve(jnp.asarray(B), jnp.array([1.0, -2.0]), floor)[0]),
                                np.linalg.solve(B, [1.0, -2.0]), rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Order of accuracy and what the exact discretisation buys
+
+
+def _smooth_inputs(k=4, n=2, seed=0):
+    """Time-varying regressor, residual of a drifting theta and tracking error, all smooth: t -> (H, y, H, s)."""
+    rng = np.random.default_rng(seed)
+    H0, H1, H2 = (jnp.asarray(rng.normal(size=(n, k))) for _ in range(3))
+    theta = jnp.asarray(rng.normal(size=k))
+
+    def inputs(t):
+        H = H0 + H1 * jnp.sin(1.3 * t) + H2 * jnp.cos(0.7 * t)
+        y = H @ (theta * (1.0 + 0.3 * jnp.sin(0.5 * t)))
+        s = jnp.stack([0.2 * jnp.sin(t), 0.1 * jnp.cos(2.0 * t)])
+        return H, y, H, s
+
+    return inputs
+
+
+def _order_problem(law, sign):
+    # R large enough for the + sign not to escape within the horizon (Gamma grows from 1 to ~2).
+    k = 4
+    gains = AdaptationGains(gamma0=jnp.eye(k), Q=0.5 * jnp.eye(k), R=(0.5 if sign < 0 else 50.0) * jnp.eye(2),
+                            lam=jnp.asarray(0.1), gamma_max=jnp.asarray(jnp.inf))
+    return gains, AdaptationConfig(law=law, gamma_sign=sign), jnp.zeros(k)
+
+
+def _continuous_reference(law, sign, T, dt):
+    """The continuous law (theta_rate, gamma_rate) integrated by RK4 with the inputs evaluated in continuous time."""
+    from magic_jax.adaptation import gamma_rate, theta_rate
+
+    gains, config, prior = _order_problem(law, sign)
+    inputs = _smooth_inputs()
+
+    def f(z, t):
+        H, y, H_t, s = inputs(t)
+        return theta_rate(z[0], z[1], H, y, H_t, s, gains, prior), gamma_rate(z[1], H, gains, config)
+
+    def rk4(z, i):
+        t = i * dt
+        plus = lambda d, h: jax.tree.map(lambda a, b: a + h * b, z, d)  # noqa: E731
+        k1 = f(z, t)
+        k2 = f(plus(k1, dt / 2), t + dt / 2)
+        k3 = f(plus(k2, dt / 2), t + dt / 2)
+        k4 = f(plus(k3, dt), t + dt)
+        return jax.tree.map(lambda a, b1, b2, b3, b4: a + dt / 6 * (b1 + 2 * b2 + 2 * b3 + b4), z, k1, k2, k3, k4), None
+
+    z, _ = jax.lax.scan(rk4, (prior, gains.gamma0), jnp.arange(int(round(T / dt))))
+    return z
+
+
+def _discrete(law, sign, discretisation, T, dt):
+    """adaptation_step at period dt with the inputs sampled at the start of each period (as the controller holds
+    them over the period)."""
+    gains, config, prior = _order_problem(law, sign)
+    config = config.replace(discretisation=discretisation)
+    inputs = _smooth_inputs()
+
+    def body(i, st):
+        return adaptation_step(st, *inputs(i * dt), dt, gains, config, prior)
+
+    st = jax.lax.fori_loop(0, jnp.round(T / dt).astype(jnp.int32), body, init_adaptation(prior, gains))
+    return st.theta, st.Gamma
+
+
+@pytest.mark.parametrize("law,sign", [("full", -1), ("full", +1), ("diagonal", -1), ("diagonal", +1)])
+def test_exact_and_euler_discretisations_are_both_first_order(law, sign):
+    """The "exact" form solves each sub-step exactly (forgetting, then the Riccati update, for the step's frozen
+    regressor) but splits the law and freezes its inputs over the step, so like Euler it is first order: the error
+    at T = 2 s against an RK4 solution of the continuous law halves when dt halves (measured orders 0.98-1.04 for
+    exact and 1.00-1.09 for Euler over dt = 20 ... 2.5 ms, in float64 so rounding does not floor the errors)."""
+    T, dts = 2.0, (0.02, 0.01, 0.005, 0.0025)
+    with jax.enable_x64(True):
+        theta_ref, Gamma_ref = jax.jit(lambda: _continuous_reference(law, sign, T, 1e-4))()
+        for discretisation in ("exact", "euler"):
+            run = jax.jit(lambda dt: _discrete(law, sign, discretisation, T, dt))
+            errors = []
+            for dt in dts:
+                theta, Gamma = run(jnp.asarray(dt))
+                errors.append([np.abs(np.asarray(theta - theta_ref)).max(), np.abs(np.asarray(Gamma - Gamma_ref)).max()])
+            errors = np.asarray(errors)
+            order = np.log2(errors[:-1] / errors[1:])  # (halvings, [theta, Gamma])
+            assert (errors[-1] < 5e-3).all(), (discretisation, errors)       # it converges ...
+            assert (np.abs(order - 1.0) < 0.15).all(), (discretisation, order)  # ... at first order
+
+
+@pytest.mark.parametrize("law", ["full", "diagonal"])
+def test_exact_step_keeps_gamma_positive_and_theta_contracting_at_any_step_size(law):
+    """One prediction step (Kalman sign, lambda = 0, s = 0, no Q) from theta = 0 towards theta* = 1, at step sizes
+    dt gamma M from 0.5 to 1000: the exact step keeps Gamma symmetric positive definite and moves theta towards
+    theta* without overshoot; forward Euler loses Gamma's positivity once dt gamma M > 1 (gamma (1 - dt gamma M))
+    and overshoots theta* by more than its distance once dt gamma M > 2."""
+    k, gamma0, M = 2, 1.0, 1.0  # H = I, R = I: M = I
+    gains = AdaptationGains(gamma0=gamma0 * jnp.eye(k), Q=jnp.zeros((k, k)), R=jnp.eye(k), lam=jnp.asarray(0.0),
+                            gamma_max=jnp.asarray(jnp.inf))
+    H, theta_star = jnp.eye(k), jnp.ones(k)
+    for x in (0.5, 1.5, 3.0, 10.0, 1000.0):
+        dt = x / (gamma0 * M)
+        out = {}
+        for disc in ("exact", "euler"):
+            cfg = AdaptationConfig(law=law, gamma_sign=-1, discretisation=disc)
+            st = adaptation_step(init_adaptation(jnp.zeros(k), gains), H, H @ theta_star, H, jnp.zeros(k), dt, gains,
+                                 cfg, jnp.zeros(k))
+            G = np.asarray(st.Gamma, np.float64)
+            out[disc] = (np.linalg.eigvalsh(0.5 * (G + G.T)).min(), np.abs(np.asarray(st.theta) - 1.0).max(), G)
+        eig, err, G = out["exact"]
+        assert eig > 0 and np.allclose(G, G.T) and err < 1.0, (x, eig, err)
+        np.testing.assert_allclose(G, gamma0 / (1 + x) * np.eye(k), rtol=1e-5)  # gamma+ = gamma / (1 + dt gamma M)
+        eig_e, err_e, _ = out["euler"]
+        assert (eig_e <= 0) == (x >= 1.0), (x, eig_e)
+        assert (err_e >= 1.0) == (x >= 2.0), (x, err_e)
