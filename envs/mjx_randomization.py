@@ -14,10 +14,14 @@ Ranges and their sources (``DEFAULT`` below; all are ours, chosen once, before a
   gravel 0.4-0.5); softness and resistance 20 %: soil moisture and compaction vary more than friction does.
   Per terrain class, a factor U[1 - j, 1 + j] on its friction (``friction_jitter``, the earlier "raked between
   runs" jitter; the same draw from the same key, so zero other ranges reproduce the earlier runs exactly).
-- **sensing**: pose noise 1 cm, 1 cm, 0.3 deg per step (visual-inertial odometry over a few metres; VN100-class
-  yaw), body-velocity noise 0.02 m/s and 0.01 rad/s per step with a constant bias up to 0.01 m/s and
-  0.005 rad/s per run (wheel odometry and gyro bias). The camera image is not randomised: the features come from
-  the terrain's image unchanged.
+- **sensing**: visual-inertial odometry errs by a slow drift, not by white noise: a constant pose offset per run
+  up to 1 cm, 1 cm, 0.3 deg (about 1 % of the slopes' 13.5 m path, a typical VIO drift; VN100-class yaw), plus
+  per-step jitter of 1 mm, 1 mm, 0.1 deg. White pose noise at the drift's size (1 cm per step) is not what VIO
+  gives and it breaks the position reference, which differentiates pose-derived quantities
+  (`magic_jax.reference.PositionReference`: 20x per step at 20 Hz; measured: constant Phi's RMSE 0.065 -> 5.5 m
+  on the slopes, 6 seeds). Body-velocity noise 0.02 m/s and 0.01 rad/s per step with a constant bias up to
+  0.01 m/s and 0.005 rad/s per run (wheel odometry and gyro bias). The camera image is not randomised: the
+  features come from the terrain's image unchanged.
 - **actuation**: the servos' speed gain x U[0.95, 1.05] (track tension, wear), the command reaching them up to
   20 ms late (4 physics substeps; network and driver latency), command noise 0.01 m/s and 0.01 rad/s.
 - **the fault** (where enabled): degradation factor 0.7 +- 0.1, period 3 +- 0.5 s, switching phase U[0, period)
@@ -57,7 +61,8 @@ class MjxRandomization:
     shear_field_std: float = 0.0             # ... of the friction softness (shear time constant)
     resistance_field_std: float = 0.0        # ... of the motion resistance
     field_cells: float = 8.0                 # correlation length of the fields [cells]
-    pose_noise_std: tuple = (0.0, 0.0, 0.0)  # [m, m, rad] per step
+    pose_noise_std: tuple = (0.0, 0.0, 0.0)  # [m, m, rad] per step (jitter)
+    pose_bias_max: tuple = (0.0, 0.0, 0.0)   # [m, m, rad] per run, U[-b, b] (drift)
     vel_noise_std: tuple = (0.0, 0.0)        # [m/s, rad/s] per step
     vel_bias_max: tuple = (0.0, 0.0)         # [m/s, rad/s] per run, U[-b, b]
     servo_gain_range: float = 0.0            # servo gain x U[1 - g, 1 + g]
@@ -83,7 +88,7 @@ class MjxRandomization:
         j = jnp.asarray(self.friction_jitter, jnp.float32)
         scale = 1.0 + j * jax.random.uniform(key, j.shape, minval=-1.0, maxval=1.0)
         p = params.replace(terrain_friction=params.terrain_friction * scale)
-        k = jax.random.split(jax.random.fold_in(key, 1), 9)
+        k = jax.random.split(jax.random.fold_in(key, 1), 10)
         shape = params.terrain_map.shape[-2:]
 
         def field(kk, std):
@@ -106,6 +111,8 @@ class MjxRandomization:
         u = lambda kk, n=(): jax.random.uniform(kk, n, minval=-1.0, maxval=1.0)  # noqa: E731
         if any(self.pose_noise_std):
             p = p.replace(pose_noise_std=jnp.asarray(self.pose_noise_std, jnp.float32))
+        if any(self.pose_bias_max):
+            p = p.replace(pose_bias=jnp.asarray(self.pose_bias_max, jnp.float32) * u(k[9], (3,)))
         if any(self.vel_noise_std):
             p = p.replace(vel_noise_std=jnp.asarray(self.vel_noise_std, jnp.float32))
         if any(self.vel_bias_max):
@@ -127,6 +134,7 @@ class MjxRandomization:
 
 
 DEFAULT = dict(friction_field_std=0.10, shear_field_std=0.20, resistance_field_std=0.20, field_cells=8.0,
-               pose_noise_std=(0.01, 0.01, 0.005), vel_noise_std=(0.02, 0.01), vel_bias_max=(0.01, 0.005),
+               pose_noise_std=(0.001, 0.001, 0.0017), pose_bias_max=(0.01, 0.01, 0.005),
+               vel_noise_std=(0.02, 0.01), vel_bias_max=(0.01, 0.005),
                servo_gain_range=0.05, cmd_delay_max=0.02, cmd_noise_std=(0.01, 0.01))
 FAULT = dict(fault_factor_range=0.1, fault_period_range=0.5, fault_phase=True)

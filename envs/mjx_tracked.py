@@ -75,7 +75,8 @@ class MjxTrackedParams:
     friction_field: jnp.ndarray | None = None    # (Hm, Wm) factor on the terrain friction, per cell
     shear_field: jnp.ndarray | None = None       # (Hm, Wm) factor on the friction softness time constant
     resistance_field: jnp.ndarray | None = None  # (Hm, Wm) factor on the motion resistance
-    pose_noise_std: jnp.ndarray = 0.0            # (3,) measured x, y, yaw: Gaussian noise std per step
+    pose_noise_std: jnp.ndarray = 0.0            # (3,) measured x, y, yaw: Gaussian noise std per step (jitter)
+    pose_bias: jnp.ndarray = 0.0                 # (3,) constant offset of the measured x, y, yaw (drift of a run)
     vel_noise_std: jnp.ndarray = 0.0             # (2,) measured v_x^B, omega: Gaussian noise std per step
     vel_bias: jnp.ndarray = 0.0                  # (2,) constant bias of the measured v_x^B, omega
     servo_gain: jnp.ndarray = 1.0                # () factor between commanded and servo-target track speed
@@ -214,6 +215,9 @@ class MjxTrackedWorld:
                 raise ValueError(f"{name} {f.shape} must have the terrain map's shape {tm.shape}")
             if concrete(f) and not bool(jnp.all(jnp.isfinite(f) & (f > 0))):
                 raise ValueError(f"{name} must be finite and > 0 everywhere")
+        pb = jnp.asarray(p.pose_bias)
+        if concrete(pb) and not bool(jnp.all(jnp.isfinite(pb))):
+            raise ValueError(f"pose_bias must be finite, got {np.asarray(pb)}")
         for name in ("pose_noise_std", "vel_noise_std", "cmd_noise_std"):
             x = jnp.asarray(getattr(p, name))
             if concrete(x) and not bool(jnp.all(jnp.isfinite(x) & (x >= 0))):
@@ -344,7 +348,7 @@ class MjxTrackedWorld:
         feats = features_under_robot(params.feature_map, pose, params.cell_size, params.origin,
                                      self.ids.half_track_width)   # the camera sees the ground under the true pose
         if state.obs_noise is not None:
-            pose = pose + state.obs_noise[:3]
+            pose = pose + state.obs_noise[:3] + params.pose_bias
             v = v + state.obs_noise[3:] + params.vel_bias
         return Obs(pose=pose, v=v, x=v, features=feats, terrain=params.terrain_map[r, c])
 

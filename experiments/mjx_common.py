@@ -4,6 +4,8 @@ gains, the per-seed randomisation, the trained slopes basis, and the MJX-specifi
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
 import time
 
 import jax
@@ -96,7 +98,8 @@ class RandomizationConfig(Config):
     shear_field_std: float = 0.20
     resistance_field_std: float = 0.20
     field_cells: float = 8.0
-    pose_noise_std: tuple = (0.01, 0.01, 0.005)
+    pose_noise_std: tuple = (0.001, 0.001, 0.0017)   # per-step jitter [m, m, rad]
+    pose_bias_max: tuple = (0.01, 0.01, 0.005)       # per-run drift [m, m, rad]
     vel_noise_std: tuple = (0.02, 0.01)
     vel_bias_max: tuple = (0.01, 0.005)
     servo_gain_range: float = 0.05
@@ -266,7 +269,14 @@ def slopes_basis(config: dict, print_fn=print):
 
     from experiments.train import TrainRunConfig
 
-    tcfg = TrainRunConfig(data=config["data"]["path"], results=config["train_results"], train=config["train"])
+    path = config["data"]["path"]
+    if os.path.exists(path):
+        # a log made under another data config (e.g. other randomisation ranges) must not train this basis
+        logged = dataset.load_log(path)[1].get("data_config")
+        if logged is not None and logged != json.loads(json.dumps(config["data"].to_dict())):
+            raise ValueError(f"{path} was logged with another data config than this run's; delete it and "
+                             f"{config['checkpoint']} (trained on it), or point data.path and checkpoint elsewhere")
+    tcfg = TrainRunConfig(data=path, results=config["train_results"], train=config["train"])
     return harness.ensure_basis(config["checkpoint"], tcfg, make_log=make_log, world=world,
                                 law=tracked_velocity_law(A, B, 1.0), print_fn=print_fn)
 

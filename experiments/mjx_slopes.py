@@ -216,8 +216,8 @@ def _randomization_text(r: dict) -> str:
     if not r.get("enabled", True) or not any(v for k, v in r.items() if k not in ("field_cells", "enabled")):
         return "all ranges zero"
     return (f"friction / softness / resistance fields +-{r['friction_field_std']:g} / {r['shear_field_std']:g} / "
-            f"{r['resistance_field_std']:g} (std, {r['field_cells']:g}-cell correlation), pose noise "
-            f"{list(r['pose_noise_std'])}, velocity noise {list(r['vel_noise_std'])} and bias up to "
+            f"{r['resistance_field_std']:g} (std, {r['field_cells']:g}-cell correlation), pose offset up to "
+            f"{list(r['pose_bias_max'])} and jitter {list(r['pose_noise_std'])}, velocity noise {list(r['vel_noise_std'])} and bias up to "
             f"{list(r['vel_bias_max'])}, servo gain +-{r['servo_gain_range']:g}, command delay up to "
             f"{r['cmd_delay_max']:g} s and noise {list(r['cmd_noise_std'])}"
             + (f", fault factor +-{r['fault_factor_range']:g}, period +-{r['fault_period_range']:g} s"

@@ -43,6 +43,7 @@ def test_draws_stay_inside_their_documented_ranges(world):
         assert f.min() >= 0.5 and f.max() <= 1.5, name
     assert np.asarray(q.shear_field * p.terrain_shear.min()).min() >= 0.010 - 1e-7   # >= 2 physics steps
     assert np.all(np.abs(np.asarray(q.vel_bias)) <= np.asarray(DEFAULT["vel_bias_max"]) + 1e-7)
+    assert np.all(np.abs(np.asarray(q.pose_bias)) <= np.asarray(DEFAULT["pose_bias_max"]) + 1e-7)
     assert np.all(np.abs(np.asarray(q.servo_gain) - 1) <= 0.05 + 1e-6)
     assert np.all((np.asarray(q.cmd_delay) >= 0) & (np.asarray(q.cmd_delay) <= 0.02))
     d = q.degradation
