@@ -273,7 +273,11 @@ def slopes_basis(config: dict, print_fn=print):
     if os.path.exists(path):
         # a log made under another data config (e.g. other randomisation ranges) must not train this basis
         logged = dataset.load_log(path)[1].get("data_config")
-        if logged is not None and logged != json.loads(json.dumps(config["data"].to_dict())):
+        now = json.loads(json.dumps(config["data"].to_dict()))
+        if logged is not None and "randomization" not in logged:      # logged before drives were randomised
+            logged = dict(logged, randomization=None)
+            now = dict(now, randomization=None if not now["randomization"]["enabled"] else now["randomization"])
+        if logged is not None and logged != now:
             raise ValueError(f"{path} was logged with another data config than this run's; delete it and "
                              f"{config['checkpoint']} (trained on it), or point data.path and checkpoint elsewhere")
     tcfg = TrainRunConfig(data=path, results=config["train_results"], train=config["train"])
