@@ -104,6 +104,43 @@ def default_config() -> SlopesConfig:
     return SlopesConfig()
 
 
+def sweep_target(config, scenario: str, names, cache: dict):
+    """What `experiments.sweep` runs at one point (see `experiments.sim_study.sweep_target`); scenario "slopes".
+
+    The per-step noise levels of ``eval.randomization`` (pose jitter, velocity and command noise) are written into
+    the world's params rather than drawn by the randomiser, so sweeps can vary them (e.g. the ranking against the
+    sensor noise level); the randomised draws (fields, biases, gain, delay) stay in the randomiser."""
+    import functools
+    import json
+
+    from magic_jax.rollout import trajectory_metrics
+
+    config = SlopesConfig.coerce(config)
+    if scenario != "slopes":
+        raise ValueError(f"unknown scenario {scenario!r} for mjx_slopes; expected 'slopes'")
+    wkey = json.dumps(["world", config.scene.to_dict(), config.sysid_dir], default=str)
+    if wkey not in cache:
+        cache[wkey] = (*mjx_common.slopes_world(config["scene"]), mjx_common.nominal_model(config["sysid_dir"]))
+    world, base, (A, B, _) = cache[wkey]
+    if "basis" not in cache:
+        cache["basis"] = mjx_common.slopes_basis(config)
+    basis, info = cache["basis"]
+    e = config["eval"]
+    r = mjx_common.RandomizationConfig.coerce(e["randomization"])
+    r = r.off().replace(field_cells=r.field_cells) if not r.enabled else r
+    levels = {k: jnp.asarray(getattr(r, k), jnp.float32) for k in ("pose_noise_std", "vel_noise_std", "cmd_noise_std")}
+    randomize = mjx_common.randomization(e["friction_jitter"], r.replace(
+        **{k: tuple(0.0 for _ in getattr(r, k)) for k in levels}))
+    duration = (e["end_x"] - e["start"][0]) / e["speed"]
+    n_steps = int(round(duration / world.dt))
+    reference = PositionReference(trajectory=line_trajectory(jnp.asarray(e["start"], jnp.float32), 0.0, e["speed"]),
+                                  gains=mjx_common.position_gains(config["gains"]))
+    params = mjx_common.seed_params(base, [e["start"][0], e["start"][1], 0.0], e["init_noise"]).replace(**levels)
+    controllers = mjx_common.controllers(config, A, B, world.dt, names, basis, info)
+    return (world, params, controllers, harness.fixed_reference(reference), n_steps,
+            functools.partial(trajectory_metrics, dt=world.dt), randomize)
+
+
 def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=True) -> dict:
     seeds = [int(s) for s in seeds]
     if not seeds:

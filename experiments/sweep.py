@@ -35,7 +35,7 @@ from magic_jax.metrics import seed_statistics
 from magic_jax.report import atomic_write_text, summary_dict, write_summary
 
 TARGETS = {"sim_study": ("in_distribution", "cumulative_error"), "ackermann": ("circle", "e_perp_rms"),
-           "mjx_ackermann": ("circle", "e_perp_rms")}
+           "mjx_ackermann": ("circle", "e_perp_rms"), "mjx_slopes": ("slopes", "position_rmse")}
 
 
 @dataclasses.dataclass(frozen=True)
