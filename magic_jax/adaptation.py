@@ -142,9 +142,14 @@ def euler_step(state: AdaptationState, H_pred, y, H_track, s, dt, gains, config,
 
 
 def _forgetting_integral(lam, dt):
-    """int_0^dt exp(-2 lam t) dt, equal to dt at lam = 0."""
-    safe = jnp.where(lam > 0, lam, 1.0)
-    return jnp.where(lam > 0, -jnp.expm1(-2.0 * safe * dt) / (2.0 * safe), dt)
+    """int_0^dt exp(-2 lam t) dt, equal to dt at lam = 0.
+
+    Where 2 lam dt < 1e-20 the integral is dt to that relative accuracy, and the closed form would underflow
+    (for float32 lam ~ 1e-37 it gave 0, dropping Q from the step), so dt is used there.
+    """
+    forgets = 2.0 * lam * dt > 1e-20
+    safe = jnp.where(forgets, lam, 1.0)
+    return jnp.where(forgets, -jnp.expm1(-2.0 * safe * dt) / (2.0 * safe), dt)
 
 
 def predict_step(theta, Gamma, dt, gains: AdaptationGains, theta_prior):

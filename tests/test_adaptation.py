@@ -336,3 +336,15 @@ def test_exact_step_keeps_gamma_positive_and_theta_contracting_at_any_step_size(
         eig_e, err_e, _ = out["euler"]
         assert (eig_e <= 0) == (x >= 1.0), (x, eig_e)
         assert (err_e >= 1.0) == (x >= 2.0), (x, err_e)
+
+
+def test_forgetting_integral_does_not_underflow_for_tiny_lambda():
+    """int_0^dt exp(-2 lam t) dt in float32 for lambda from 0 to 10, including lambda ~ 1e-37 where the closed form's
+    2 lam dt underflows (it returned 0 there, dropping Q from the step)."""
+    from magic_jax.adaptation import _forgetting_integral
+
+    for dt in (1e-3, 0.05, 5.0):
+        for lam in (0.0, 1e-44, 1e-38, 1e-37, 1e-30, 1e-12, 1e-3, 0.5, 10.0):
+            want = dt if lam == 0 else -np.expm1(-2 * lam * dt) / (2 * lam)
+            got = float(_forgetting_integral(jnp.float32(lam), jnp.float32(dt)))
+            np.testing.assert_allclose(got, want, rtol=2e-6, err_msg=f"lambda {lam}, dt {dt}")
