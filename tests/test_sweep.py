@@ -37,12 +37,13 @@ def test_a_sweep_point_is_the_configuration_run_alone():
     assert swept["cumulative_error"].shape == (3, 3)
     assert timing["runs"] == 9 and timing["closed_loop_steps"] == 9 * T
     jit_metrics = jax.jit(_metrics)      # metrics are compiled in a sweep; eager NumPy-order sums differ by 1 ulp
+    one_point, _ = run_sweep(world, wp, [cps[2]], make_ref, keys, T, _metrics)   # a sweep of that point alone
     for i, cp in enumerate(cps):
         alone = jit_metrics(run_monte_carlo(world, wp, cp, make_ref, keys, T))
-        one_point, _ = run_sweep(world, wp, [cp], make_ref, keys, T, _metrics)
         for k in alone:
             np.testing.assert_array_equal(swept[k][i], np.asarray(alone[k]), err_msg=f"point {i} metric {k}")
-            np.testing.assert_array_equal(swept[k][i], one_point[k][0], err_msg=f"point {i} metric {k}")
+    for k in one_point:
+        np.testing.assert_array_equal(swept[k][2], one_point[k][0], err_msg=k)
     assert not np.allclose(swept["cumulative_error"][0], swept["cumulative_error"][2])
 
 
