@@ -305,7 +305,7 @@ def figures_for(summary: dict, out_dir: str) -> None:
             pv = cfg["paper_values"]
             if pv.get(names[0]) in a0 and pv.get(names[1]) in a1:
                 ax.plot(a1.index(pv[names[1]]), a0.index(pv[names[0]]), "s", ms=26, mfc="none", mec="r", mew=2)
-            ax.set_title(title + (f" ({rest})" if rest else "") + "; red box: the paper's values", fontsize=8)
+            ax.set_title(title + (f" ({rest})" if rest else "") + "; red box: the default (paper's gains)", fontsize=8)
             fig.colorbar(im, ax=ax, shrink=0.8)
         fig.tight_layout()
         harness.save_figure(fig, os.path.join(out_dir, "heatmaps.png"))
@@ -354,7 +354,8 @@ def report_markdown(summary: dict) -> str:
         rows.append("| " + " | ".join(cells) + " |")
     lines = [f"# Sweep `{cfg['name']}`: {cfg['target']} / {cfg['scenario']}", "",
              f"{sw['n_points']} points x {summary['n_seeds']} seeds x {len(controllers)} controllers; metric "
-             f"{metric} (median over seeds); paper's values {cfg['paper_values']}; device {summary['device']}; wall "
+             f"{metric} (median over seeds); the target's default values {cfg['paper_values']} (for gains: the paper's "
+             f"tables); device {summary['device']}; wall "
              f"{summary.get('wall_s', float('nan')):.0f} s.", "", *rows, ""]
     if has_red and ratio:
         by_ratio: dict = {}
