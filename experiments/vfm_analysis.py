@@ -32,6 +32,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments.harness import save_figure  # noqa: E402
+
 from magic_jax.vision import terrain_images as ti  # noqa: E402
 from magic_jax.vision.default_encoder import TextureEncoder  # noqa: E402
 from magic_jax.vision.dino_weights import find_dino_weights  # noqa: E402
@@ -164,8 +166,7 @@ def plot_projections(results: dict, path: Path) -> None:
             ax.set_yscale("log")
     axes[-1, 0].set_xlabel("score w.z + b (margin at -1, +1)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, str(path), dpi=110)   # atomic: temporary file, then rename
 
 
 def plot_sequence(frames: np.ndarray, results: dict, shown: list[int], path: Path) -> None:
@@ -197,8 +198,7 @@ def plot_sequence(frames: np.ndarray, results: dict, shown: list[int], path: Pat
         twin.legend(loc="lower right", fontsize=7)
         ax.set_title(f"{e}: central patch along the {len(frames)} frames (sand -> grass)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, str(path), dpi=100)   # atomic: temporary file, then rename
 
 
 def plot_terrains(day: dict, night: dict, adversarial: dict, path: Path) -> None:
@@ -210,8 +210,7 @@ def plot_terrains(day: dict, night: dict, adversarial: dict, path: Path) -> None
         ax.set_title(t, fontsize=8)
         ax.axis("off")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, str(path), dpi=100)   # atomic: temporary file, then rename
 
 
 def _public(d):
