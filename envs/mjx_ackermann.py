@@ -33,6 +33,7 @@ from flax import struct
 from mujoco import mjx
 
 from envs.base import Obs
+from envs.mjx_constants import control_substeps, name_id, wheel_pairs
 from envs.mjx_scenes import Scene, finish_scene
 from envs.mjx_tracked import _quat2mat
 from envs.terrain import cell_index
@@ -64,28 +65,13 @@ class CarIds:
     wheel_offsets: np.ndarray     # (4, 3) wheel centres in the chassis frame
 
 
-def _id(model, objtype, name: str) -> int:
-    i = mujoco.mj_name2id(model, objtype, name)
-    if i < 0:
-        raise ValueError(f"{objtype.name} {name!r} not found in the car model")
-    return int(i)
-
-
 def resolve_car(model: mujoco.MjModel) -> CarIds:
     """Names, geometry and the whole car's mass, I_z and axle distances from the compiled model."""
     obj = mujoco.mjtObj
-    geoms = np.array([_id(model, obj.mjOBJ_GEOM, n) for n in WHEELS])
+    geoms = np.array([name_id(model, obj.mjOBJ_GEOM, n) for n in WHEELS])
     bodies = np.array([int(model.geom_bodyid[g]) for g in geoms])
-    chassis = _id(model, obj.mjOBJ_BODY, "chassis")
-    to_wheel = {int(g): i for i, g in enumerate(geoms)}
-    pair_wheel = []
-    for p in range(model.npair):
-        g1, g2 = int(model.pair_geom1[p]), int(model.pair_geom2[p])
-        if (g1 in to_wheel) == (g2 in to_wheel):
-            raise ValueError(f"contact pair {p} is not a wheel-ground pair")
-        pair_wheel.append(to_wheel[g2] if g2 in to_wheel else to_wheel[g1])
-    if set(pair_wheel) != set(range(4)):
-        raise ValueError("every wheel needs at least one wheel-ground contact pair")
+    chassis = name_id(model, obj.mjOBJ_BODY, "chassis")
+    pair_wheel, _ = wheel_pairs(model, geoms)
     d = mujoco.MjData(model)
     mujoco.mj_forward(model, d)
     com = d.subtree_com[chassis]
@@ -99,9 +85,9 @@ def resolve_car(model: mujoco.MjModel) -> CarIds:
     com_x = (com - d.xpos[chassis]) @ R0[:, 0]
     return CarIds(
         chassis_body=chassis, wheel_geoms=geoms, wheel_bodies=bodies,
-        steer_actuators=np.array([_id(model, obj.mjOBJ_ACTUATOR, n) for n in STEER]),
-        drive_actuators=np.array([_id(model, obj.mjOBJ_ACTUATOR, n) for n in WHEELS]),
-        pair_wheel=np.array(pair_wheel), wheel_radius=float(model.geom_size[geoms[0], 0]),
+        steer_actuators=np.array([name_id(model, obj.mjOBJ_ACTUATOR, n) for n in STEER]),
+        drive_actuators=np.array([name_id(model, obj.mjOBJ_ACTUATOR, n) for n in WHEELS]),
+        pair_wheel=pair_wheel, wheel_radius=float(model.geom_size[geoms[0], 0]),
         track_width=float(offsets[0, 1] - offsets[1, 1]), l_f=float(offsets[0, 0] - com_x),
         l_r=float(com_x - offsets[2, 0]), mass=float(model.body_subtreemass[chassis]), I_z=float(I_z),
         wheel_offsets=np.asarray(offsets, np.float32))
@@ -169,10 +155,7 @@ class MjxCarWorld:
 
     def __init__(self, scene: Scene | None = None, dt: float = 0.05):
         scene = car_scene() if scene is None else scene
-        timestep = float(scene.model.opt.timestep)
-        substeps = int(round(dt / timestep))
-        if not dt > 0 or substeps < 1 or abs(substeps * timestep - dt) > 1e-9:
-            raise ValueError(f"dt must be a positive multiple of the physics timestep {timestep}, got {dt}")
+        substeps = control_substeps(scene.model, dt)
         self.scene, self.dt, self.substeps = scene, float(dt), substeps
         self.ids = resolve_car(scene.model)
         self.feature_dim = int(scene.feature_map.shape[-1])

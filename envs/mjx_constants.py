@@ -1,4 +1,5 @@
-"""Names in `assets/gvrbot.xml` and the ids they resolve to, resolved once per compiled model."""
+"""Names in `assets/gvrbot.xml` and the ids they resolve to, resolved once per compiled model; and the name, pair
+and timestep checks every MJX vehicle (the tracked one, the car) shares."""
 from __future__ import annotations
 
 import dataclasses
@@ -37,20 +38,18 @@ class ModelIds:
     wheel_x: np.ndarray           # (8,) longitudinal wheel positions in the chassis frame [m]
 
 
-def _id(model: mujoco.MjModel, objtype, name: str) -> int:
+def name_id(model: mujoco.MjModel, objtype, name: str) -> int:
+    """The id of a named object; ValueError if the model has none (any vehicle's model)."""
     i = mujoco.mj_name2id(model, objtype, name)
     if i < 0:
         raise ValueError(f"{objtype.name} {name!r} not found in the model")
     return int(i)
 
 
-def resolve_ids(model: mujoco.MjModel) -> ModelIds:
-    """Resolve every name once; raises ValueError if the model is not a gvrbot scene."""
-    obj = mujoco.mjtObj
-    wheel_geoms = np.array([_id(model, obj.mjOBJ_GEOM, n) for n in WHEELS])
-    wheel_bodies = np.array([int(model.geom_bodyid[g]) for g in wheel_geoms])
-    joints = [_id(model, obj.mjOBJ_JOINT, n) for n in WHEELS]
-    slide = [_id(model, obj.mjOBJ_JOINT, n) for n in SLIDE_JOINTS[:2]]
+
+def wheel_pairs(model: mujoco.MjModel, wheel_geoms) -> tuple[np.ndarray, np.ndarray]:
+    """(pair_wheel, ground_geoms): which wheel (index into ``wheel_geoms``) each contact pair belongs to, and the
+    geoms the wheels touch. ValueError unless every pair is wheel-ground and every wheel has one."""
     geom_to_wheel = {int(g): i for i, g in enumerate(wheel_geoms)}
     pair_wheel, ground = [], set()
     for p in range(model.npair):
@@ -61,19 +60,39 @@ def resolve_ids(model: mujoco.MjModel) -> ModelIds:
             pair_wheel.append(geom_to_wheel[g1]); ground.add(g2)
         else:
             raise ValueError(f"contact pair {p} is not a wheel-ground pair")
-    if model.npair == 0 or set(pair_wheel) != set(range(len(WHEELS))):
+    if model.npair == 0 or set(pair_wheel) != set(range(len(geom_to_wheel))):
         raise ValueError("every wheel needs at least one wheel-ground contact pair")
+    return np.array(pair_wheel), np.array(sorted(ground))
+
+
+def control_substeps(model: mujoco.MjModel, dt: float) -> int:
+    """Physics steps per control period dt; ValueError unless dt is a positive multiple of the model's timestep."""
+    timestep = float(model.opt.timestep)
+    substeps = int(round(dt / timestep))
+    if not dt > 0 or substeps < 1 or abs(substeps * timestep - dt) > 1e-9:
+        raise ValueError(f"dt must be a positive multiple of the physics timestep {timestep}, got {dt}")
+    return substeps
+
+
+def resolve_ids(model: mujoco.MjModel) -> ModelIds:
+    """Resolve every name once; raises ValueError if the model is not a gvrbot scene."""
+    obj = mujoco.mjtObj
+    wheel_geoms = np.array([name_id(model, obj.mjOBJ_GEOM, n) for n in WHEELS])
+    wheel_bodies = np.array([int(model.geom_bodyid[g]) for g in wheel_geoms])
+    joints = [name_id(model, obj.mjOBJ_JOINT, n) for n in WHEELS]
+    slide = [name_id(model, obj.mjOBJ_JOINT, n) for n in SLIDE_JOINTS[:2]]
+    pair_wheel, ground = wheel_pairs(model, wheel_geoms)
     radius = float(model.geom_size[wheel_geoms[0], 0])
     return ModelIds(
-        chassis_body=_id(model, obj.mjOBJ_BODY, CHASSIS_BODY),
+        chassis_body=name_id(model, obj.mjOBJ_BODY, CHASSIS_BODY),
         wheel_bodies=wheel_bodies,
         wheel_geoms=wheel_geoms,
-        wheel_actuators=np.array([_id(model, obj.mjOBJ_ACTUATOR, n) for n in WHEELS]),
+        wheel_actuators=np.array([name_id(model, obj.mjOBJ_ACTUATOR, n) for n in WHEELS]),
         wheel_is_left=np.array([n in LEFT_WHEELS for n in WHEELS]),
         wheel_qvel=np.array([int(model.jnt_dofadr[j]) for j in joints]),
         slide_xy_dofs=np.array([int(model.jnt_dofadr[j]) for j in slide]),
-        ground_geoms=np.array(sorted(ground)),
-        pair_wheel=np.array(pair_wheel),
+        ground_geoms=ground,
+        pair_wheel=pair_wheel,
         wheel_radius=radius,
         half_track_width=float(abs(model.body_pos[wheel_bodies[0], 1])),
         wheel_x=np.array(model.body_pos[wheel_bodies, 0]),

@@ -140,10 +140,7 @@ class MjxTrackedWorld:
 
     def __init__(self, scene: Scene | None = None, dt: float = 0.05):
         scene = flat_scene() if scene is None else scene
-        timestep = float(scene.model.opt.timestep)
-        substeps = int(round(dt / timestep))
-        if not dt > 0 or substeps < 1 or abs(substeps * timestep - dt) > 1e-9:
-            raise ValueError(f"dt must be a positive multiple of the physics timestep {timestep}, got {dt}")
+        substeps = C.control_substeps(scene.model, dt)
         self.scene, self.dt, self.substeps = scene, float(dt), substeps
         self.ids = C.resolve_ids(scene.model)
         self.feature_dim = int(scene.feature_map.shape[-1])
@@ -267,11 +264,6 @@ class MjxTrackedWorld:
         R = _quat2mat(qpos[3:7] / jnp.linalg.norm(qpos[3:7]))
         return qpos[0:3] + self._wheel_offsets @ R.T
 
-    def wheel_terrain(self, params: MjxTrackedParams, qpos: jnp.ndarray) -> jnp.ndarray:
-        """(8,) terrain id under each wheel centre."""
-        r, c = _cell(params, self.wheel_positions(qpos)[:, :2])
-        return params.terrain_map[r, c]
-
     def terrain_model(self, params: MjxTrackedParams, qpos: jnp.ndarray) -> mjx.Model:
         """The mjx.Model with each wheel's pair friction and friction softness, and the motion resistance,
         of the terrain under it (pair rows of a wheel get that wheel's terrain; resistance: wheel mean)."""
@@ -375,7 +367,6 @@ def native_rollout(world: MjxTrackedWorld, params: MjxTrackedParams, us: np.ndar
     st = world.reset(params, key)
     d.qpos[:] = np.asarray(st.data.qpos, np.float64)
     mujoco.mj_forward(m, d)
-    ids = world.ids
     poses, vs, qs = [], [], []
 
     def record():
