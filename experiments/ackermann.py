@@ -211,6 +211,24 @@ def circle_reference(config, speed: float):
     raise ValueError(f"reference must be 'path' or 'time', got {config.reference!r}")
 
 
+def circle_start(config, params, speed: float):
+    """The world params of a circle run: start on the circle heading along it at ``speed``, with the start noise."""
+    return params.replace(init_pose=jnp.array([config.radius_m, 0.0, jnp.pi / 2], jnp.float32),
+                          init_speed=jnp.float32(speed), init_noise=jnp.asarray(config.init_noise, jnp.float32))
+
+
+def circle_sweep_target(config, world, params, controllers: dict, names, randomize):
+    """The common tail of both cars' ``sweep_target``: the named controllers, the circle at ``config.speed``, the run
+    length, the on-device metrics and the per-seed layout."""
+    unknown = [n for n in names if n not in controllers]
+    if unknown:
+        raise ValueError(f"unknown controllers {unknown}; the car has {list(controllers)}")
+    _, ref = circle_reference(config, config.speed)
+    n_steps = int(round(config.duration_s / config.dt))
+    return (world, circle_start(config, params, config.speed), {n: controllers[n] for n in names},
+            harness.fixed_reference(ref), n_steps, sweep_metrics, randomize)
+
+
 def sweep_metrics(traj) -> dict:
     """Per-run metrics of a sweep, computed on the device: RMS distance to the reference point p_d (with the path
     reference, the RMS of e_perp: e_par is zero at the projection), RMS v_y and max distance."""
@@ -237,16 +255,8 @@ def sweep_target(config, scenario: str, names, cache: dict):
         cache["basis"] = ensure_basis(config, world, params)
     basis, info = cache["basis"]
     law = nominal_law(config, params.car)
-    controllers = make_controllers(config, law, basis, info)
-    unknown = [n for n in names if n not in controllers]
-    if unknown:
-        raise ValueError(f"unknown controllers {unknown}; the car has {list(controllers)}")
-    _, ref = circle_reference(config, config.speed)
-    p = params.replace(init_pose=jnp.array([config.radius_m, 0.0, jnp.pi / 2], jnp.float32),
-                       init_speed=jnp.float32(config.speed), init_noise=jnp.asarray(config.init_noise, jnp.float32))
-    n_steps = int(round(config.duration_s / config.dt))
-    return (world, p, {n: controllers[n] for n in names}, harness.fixed_reference(ref), n_steps, sweep_metrics,
-            BoundaryLayout(config.layout_angle_deg, config.layout_shift_m))
+    return circle_sweep_target(config, world, params, make_controllers(config, law, basis, info), names,
+                               BoundaryLayout(config.layout_angle_deg, config.layout_shift_m))
 
 
 def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=True) -> dict:
@@ -264,8 +274,7 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
 
     def evaluate(speed, run_seeds, keep):
         _, ref = circle_reference(config, speed)
-        p = params.replace(init_pose=jnp.array([config.radius_m, 0.0, jnp.pi / 2], jnp.float32),
-                           init_speed=jnp.float32(speed), init_noise=jnp.asarray(config.init_noise, jnp.float32))
+        p = circle_start(config, params, speed)
         per_run = {}
 
         def stats_fn(name, traj):

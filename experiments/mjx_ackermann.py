@@ -232,16 +232,8 @@ def sweep_target(config, scenario: str, names, cache: dict):
     if "basis" not in cache:
         cache["basis"] = ensure_basis(config, world, params, law)
     basis, info = cache["basis"]
-    controllers = analytic.make_controllers(config, law, basis, info)
-    unknown = [n for n in names if n not in controllers]
-    if unknown:
-        raise ValueError(f"unknown controllers {unknown}; the car has {list(controllers)}")
-    _, ref = analytic.circle_reference(config, config.speed)
-    p = params.replace(init_pose=jnp.array([config.radius_m, 0.0, jnp.pi / 2], jnp.float32),
-                       init_speed=jnp.float32(config.speed), init_noise=jnp.asarray(config.init_noise, jnp.float32))
-    n_steps = int(round(config.duration_s / config.dt))
-    return (world, p, {n: controllers[n] for n in names}, harness.fixed_reference(ref), n_steps,
-            analytic.sweep_metrics, MjxBoundaryLayout(config.layout_angle_deg, config.layout_shift_m))
+    return analytic.circle_sweep_target(config, world, params, analytic.make_controllers(config, law, basis, info),
+                                        names, MjxBoundaryLayout(config.layout_angle_deg, config.layout_shift_m))
 
 
 def run(seeds, config=None, out_dir="results/mjx_ackermann", figures=True, verbose=True) -> dict:
@@ -266,8 +258,7 @@ def run(seeds, config=None, out_dir="results/mjx_ackermann", figures=True, verbo
 
     def evaluate(speed, run_seeds, keep):
         _, ref = analytic.circle_reference(config, speed)
-        p = params.replace(init_pose=jnp.array([config.radius_m, 0.0, jnp.pi / 2], jnp.float32),
-                           init_speed=jnp.float32(speed), init_noise=jnp.asarray(config.init_noise, jnp.float32))
+        p = analytic.circle_start(config, params, speed)
         per_run = {}
 
         def stats_fn(name, traj):
