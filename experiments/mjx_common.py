@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from envs import mjx_randomization as R
 from envs.mjx_randomization import MjxRandomization
 from envs.mjx_scenes import slopes_scene
 from envs.mjx_tracked import MjxTrackedWorld, no_degradation
@@ -94,17 +95,18 @@ class RandomizationConfig(Config):
     ``off()`` sets every range to zero. The per-terrain friction jitter stays in each experiment's own config."""
 
     enabled: bool = True               # False: every range below counts as zero (the earlier, unrandomised runs)
-    friction_field_std: float = 0.10
-    shear_field_std: float = 0.20
-    resistance_field_std: float = 0.20
-    field_cells: float = 8.0
-    pose_noise_std: tuple = (0.001, 0.001, 0.0017)   # per-step jitter [m, m, rad]
-    pose_bias_max: tuple = (0.01, 0.01, 0.005)       # per-run drift [m, m, rad]
-    vel_noise_std: tuple = (0.02, 0.01)
-    vel_bias_max: tuple = (0.01, 0.005)
-    servo_gain_range: float = 0.05
-    cmd_delay_max: float = 0.02
-    cmd_noise_std: tuple = (0.01, 0.01)
+    # defaults: the documented ranges of envs.mjx_randomization.DEFAULT (one source); no fault ranges
+    friction_field_std: float = R.DEFAULT["friction_field_std"]
+    shear_field_std: float = R.DEFAULT["shear_field_std"]
+    resistance_field_std: float = R.DEFAULT["resistance_field_std"]
+    field_cells: float = R.DEFAULT["field_cells"]
+    pose_noise_std: tuple = R.DEFAULT["pose_noise_std"]      # per-step jitter [m, m, rad]
+    pose_bias_max: tuple = R.DEFAULT["pose_bias_max"]        # per-run drift [m, m, rad]
+    vel_noise_std: tuple = R.DEFAULT["vel_noise_std"]
+    vel_bias_max: tuple = R.DEFAULT["vel_bias_max"]
+    servo_gain_range: float = R.DEFAULT["servo_gain_range"]
+    cmd_delay_max: float = R.DEFAULT["cmd_delay_max"]
+    cmd_noise_std: tuple = R.DEFAULT["cmd_noise_std"]
     fault_factor_range: float = 0.0
     fault_period_range: float = 0.0
     fault_phase: bool = False
@@ -116,7 +118,7 @@ class RandomizationConfig(Config):
         return self.replace(**zero)
 
 
-FAULT_RANDOMIZATION = RandomizationConfig(fault_factor_range=0.1, fault_period_range=0.5, fault_phase=True)
+FAULT_RANDOMIZATION = RandomizationConfig(**R.FAULT)
 
 
 def randomization(friction_jitter, cfg) -> MjxRandomization:

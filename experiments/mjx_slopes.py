@@ -127,7 +127,7 @@ def sweep_target(config, scenario: str, names, cache: dict):
     basis, info = cache["basis"]
     e = config["eval"]
     r = mjx_common.RandomizationConfig.coerce(e["randomization"])
-    r = r.off().replace(field_cells=r.field_cells) if not r.enabled else r
+    r = r.off() if not r.enabled else r
     levels = {k: jnp.asarray(getattr(r, k), jnp.float32) for k in ("pose_noise_std", "vel_noise_std", "cmd_noise_std")}
     randomize = mjx_common.randomization(e["friction_jitter"], r.replace(
         **{k: tuple(0.0 for _ in getattr(r, k)) for k in levels}))
