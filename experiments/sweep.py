@@ -161,7 +161,7 @@ def build_points(config: SweepConfig, scenario: str, pts: list[dict], say=print)
     return world, wps, cps, make_ref, n_steps, metric_fn, randomize, base
 
 
-def _paper_values(base, axes) -> dict:
+def _default_values(base, axes) -> dict:
     out = {}
     d = base.to_dict()
     for path in axes:
@@ -242,7 +242,7 @@ def make_summary(config, scenario, metric, name, seeds, pts, per_controller, tim
     compute = sum(t["compute_s"] for t in timing.values())
     runs = sum(t["runs"] for t in timing.values()) if compute > 0 else 0
     cfg = dict(config.to_dict(), scenario=scenario, metric=metric, n_steps=n_steps, name=name,
-               paper_values=_paper_values(base, config.axes))
+               default_values=_default_values(base, config.axes))
     summary = summary_dict("sweep", seeds, cfg, scenarios)
     computed_runs = sum(t["runs"] * t["chunks_computed"] / t["chunks"] for t in timing.values())
     # after the first call of each controller (compile included) the chunks run at the steady rate
@@ -302,7 +302,7 @@ def figures_for(summary: dict, out_dir: str) -> None:
             ax.set_yticks(range(len(a0)), [_label(v) for v in a0], fontsize=7)
             ax.set_xlabel(names[1])
             ax.set_ylabel(names[0])
-            pv = cfg["paper_values"]
+            pv = cfg["default_values"]
             if pv.get(names[0]) in a0 and pv.get(names[1]) in a1:
                 ax.plot(a1.index(pv[names[1]]), a0.index(pv[names[0]]), "s", ms=26, mfc="none", mec="r", mew=2)
             ax.set_title(title + (f" ({rest})" if rest else "") + "; red box: the default (paper's gains)", fontsize=8)
@@ -323,9 +323,9 @@ def figures_for(summary: dict, out_dir: str) -> None:
             ax.set_xticks(xs, [_label(v) for v in a0], fontsize=7)
         ax.set_xlabel(axes[0])
         ax.set_ylabel(f"median {metric}")
-        pv = cfg["paper_values"].get(axes[0])
+        pv = cfg["default_values"].get(axes[0])
         if _numeric(pv):
-            ax.axvline(pv, color="r", ls="--", lw=0.8, label="paper")
+            ax.axvline(pv, color="r", ls="--", lw=0.8, label="default (paper's gains)")
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         fig.tight_layout()
@@ -354,7 +354,7 @@ def report_markdown(summary: dict) -> str:
         rows.append("| " + " | ".join(cells) + " |")
     lines = [f"# Sweep `{cfg['name']}`: {cfg['target']} / {cfg['scenario']}", "",
              f"{sw['n_points']} points x {summary['n_seeds']} seeds x {len(controllers)} controllers; metric "
-             f"{metric} (median over seeds); the target's default values {cfg['paper_values']} (for gains: the paper's "
+             f"{metric} (median over seeds); the target's default values {cfg['default_values']} (for gains: the paper's "
              f"tables); device {summary['device']}; wall "
              f"{summary.get('wall_s', float('nan')):.0f} s.", "", *rows, ""]
     if has_red and ratio:
