@@ -18,6 +18,11 @@ ACKERMANN = {"k_p": 1.0, "k_d": 1.0, "gamma0": 1.5, "Q": 1.0, "R": 0.01, "lam": 
 TABLES = {"sim": SIM, "slopes": SLOPES, "ackermann": ACKERMANN}
 
 ADAPTATION_GAINS = ("gamma0", "Q", "R", "lam")
+# The projection sets' size (docs/choices.md, "never worse than constant Phi"): constant Phi's B_hat keeps
+# sigma_min >= 5 % of B_n's; a learned basis's modelled action moves at most 95 % (RMS over its training data).
+PROJECTION_RHO = 0.95
+# Controllers that need the training statistics of the basis (`experiments.harness.basis_statistics`).
+NEVER_WORSE = ("dnn_phi_aug", "dnn_phi_aug_proj", "dnn_phi_white", "dnn_phi_white_proj")
 
 
 def table(name: str):
@@ -30,7 +35,7 @@ def table(name: str):
 
 
 def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, info=None, u_min=-jnp.inf,
-                        u_max=jnp.inf, oracle_basis=None) -> dict:
+                        u_max=jnp.inf, oracle_basis=None, stats=None, rho: float = PROJECTION_RHO) -> dict:
     """The tracked vehicle's controllers by name, all with ``gains`` (a table above) and law `eq:main_controller`.
 
     Names: ``pd`` (constant Phi, theta = 0, no adaptation), ``constant_phi`` (`eq:constant_phi`, theta_0 = 0),
@@ -38,11 +43,19 @@ def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, in
     the training set's converged theta, damped towards it), ``dnn_phi_no_adapt`` (theta held at theta_r,
     `fig:toy_model_sim_adapt_coeffs`), ``dnn_phi_fixed_converged`` (theta held at the converged theta; not in
     the paper); with an ``oracle_basis`` (true control-matrix error per terrain, theta = 1 exact):
-    ``oracle_phi_no_adapt`` and ``oracle_phi_full``. ``adaptation`` holds ``law``, ``gamma_sign`` and
+    ``oracle_phi_no_adapt``, ``oracle_phi_full``, ``oracle_phi`` (the configured law, theta_0 exact) and
+    ``oracle_phi_theta0_zero`` (theta_0 = 0: the structure is known, the values are adapted). Not in the paper
+    (docs/choices.md): ``constant_phi_proj`` (constant Phi with theta projected onto
+    `magic_jax.adaptation.constant_phi_projection`), and with the basis's training ``stats``
+    (`experiments.harness.BasisStatistics`): ``dnn_phi_aug`` (the augmented basis [Phi_dnn, Phi_const], theta_0 =
+    [theta_converged, 0]), ``dnn_phi_white`` (the whitened DNN basis, theta_0 the converged theta in whitened
+    coordinates) and their ``_proj`` forms (theta projected onto `magic_jax.adaptation.information_projection`
+    around theta_0). ``adaptation`` holds ``law``, ``gamma_sign`` and
     ``discretisation``; the suffixes ``_diag``/``_full`` fix the law. ``gains`` and ``adaptation`` are typed
     configs (`experiments.config.Gains`, `AdaptationChoice`) or mappings with the same keys.
     """
-    from magic_jax.basis import constant_phi
+    from magic_jax.adaptation import constant_phi_projection, information_projection
+    from magic_jax.basis import AugmentedBasis, WhitenedBasis, constant_phi, whitening_transform
     from magic_jax.control import make_controller
 
     common = dict(A=A, B=B, dt=dt, k_d=list(gains["k_d"]), **{k: gains[k] for k in ADAPTATION_GAINS},
@@ -54,6 +67,21 @@ def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, in
         if basis is None:
             raise ValueError("DNN controllers need a trained basis")
         return make_controller(basis=basis, theta0=jnp.asarray(theta0, jnp.float32), adapt=adapt, law=law, **common)
+
+    def never_worse(kind, project):
+        if basis is None or stats is None:
+            raise ValueError(f"{kind} controllers need a trained basis and its training statistics")
+        theta_c = jnp.asarray(info["theta_converged"], jnp.float32)
+        if kind == "aug":
+            b = AugmentedBasis(basis, constant_phi(*B.shape))
+            theta0, F = jnp.concatenate([theta_c, jnp.zeros(B.size)]), stats.F_aug
+        else:
+            # each whitened direction carries the mean information of one constant-Phi direction
+            T = whitening_transform(stats.F_dnn, scale=float(jnp.sqrt(jnp.trace(stats.F_const) / B.size)))
+            b = WhitenedBasis(basis, T)
+            theta0, F = b.to_whitened(theta_c), T.T @ stats.F_dnn @ T
+        proj = information_projection(F, theta0, stats.nominal_power, rho) if project else None
+        return make_controller(basis=b, theta0=theta0, law=law, projection=proj, **common)
 
     builders = {
         "pd": lambda: make_controller(basis=constant_phi(), adapt=False, law=law, **common),
@@ -68,6 +96,15 @@ def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, in
                                                        adapt=False, law=law, **common),
         "oracle_phi_full": lambda: make_controller(basis=oracle_basis, theta0=jnp.ones(oracle_basis.shape[-1]),
                                                    law="full", **common),
+        "oracle_phi": lambda: make_controller(basis=oracle_basis, theta0=jnp.ones(oracle_basis.shape[-1]), law=law,
+                                              **common),
+        "oracle_phi_theta0_zero": lambda: make_controller(basis=oracle_basis, law=law, **common),
+        "constant_phi_proj": lambda: make_controller(basis=constant_phi(), law=law,
+                                                     projection=constant_phi_projection(B, rho), **common),
+        "dnn_phi_aug": lambda: never_worse("aug", False),
+        "dnn_phi_aug_proj": lambda: never_worse("aug", True),
+        "dnn_phi_white": lambda: never_worse("white", False),
+        "dnn_phi_white_proj": lambda: never_worse("white", True),
     }
     unknown = [w for w in which if w not in builders]
     if unknown:

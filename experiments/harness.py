@@ -166,3 +166,88 @@ def ensure_basis(checkpoint: str, train_config, make_log=None, world=None, law=N
             make_log(cfg["data"])
         train_exp.run(cfg, print_fn=print_fn)
     return load_basis(checkpoint, world=world, law=law)
+
+
+def bootstrap_reduction(baseline, ours, stat=np.mean, n: int = 4000, seed: int = 0) -> dict:
+    """100 (stat(baseline) - stat(ours)) / stat(baseline) over per-seed values, with a 95 % percentile bootstrap
+    interval (seeds resampled with replacement, the same resample for both: the runs are paired by seed)."""
+    a, b = np.asarray(baseline, np.float64), np.asarray(ours, np.float64)
+    if a.shape != b.shape or a.ndim != 1 or a.size < 2:
+        raise ValueError(f"need two paired 1-D samples of >= 2 seeds, got {a.shape} and {b.shape}")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, a.size, (n, a.size))
+    sa, sb = stat(a[idx], axis=1), stat(b[idx], axis=1)
+    boot = 100.0 * (sa - sb) / sa
+    return {"value": float(100.0 * (stat(a) - stat(b)) / stat(a)), "ci95": [float(np.percentile(boot, 2.5)),
+                                                                            float(np.percentile(boot, 97.5))],
+            "n_boot": n}
+
+
+def reductions_with_ceiling(per_seed: dict, baseline: str = "constant_phi", ceiling: str | None = "oracle_phi",
+                            n_boot: int = 4000) -> dict:
+    """Every controller's reduction of a per-seed metric against ``baseline`` (median and mean over seeds, each with
+    its paired bootstrap 95 % interval), and, where the ``ceiling`` controller ran, the ceiling's reduction and the
+    share of it each controller reaches (reduction / ceiling's reduction, on the median and on the mean)."""
+    if baseline not in per_seed:
+        raise ValueError(f"baseline {baseline!r} did not run; ran {sorted(per_seed)}")
+    out = {}
+    for name, values in per_seed.items():
+        if name == baseline:
+            continue
+        out[name] = {stat: bootstrap_reduction(per_seed[baseline], values, fn, n_boot)
+                     for stat, fn in (("median", np.median), ("mean", np.mean))}
+    if ceiling is not None and ceiling in out:
+        for name, r in out.items():
+            for stat in ("median", "mean"):
+                top = out[ceiling][stat]["value"]
+                r[stat]["share_of_ceiling"] = float(r[stat]["value"] / top) if top > 0 else None
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class BasisStatistics:
+    """What the never-worse controllers (`experiments.gains.NEVER_WORSE`) take from a basis's training log:
+    the regressor information of the basis, of the augmented basis [Phi, Phi_const] and of constant Phi
+    (`magic_jax.basis.regressor_information`), and the nominal action P = mean ||B_n u||^2."""
+
+    F_dnn: np.ndarray
+    F_aug: np.ndarray
+    F_const: np.ndarray
+    nominal_power: float
+    rows: int
+
+
+def basis_statistics(basis, log, B_n, max_rows: int = 50_000) -> BasisStatistics:
+    """``BasisStatistics`` over the valid steps of a `magic_jax.dataset.DrivingLog` (every k-th step, at most
+    ``max_rows``; deterministic)."""
+    from magic_jax.basis import AugmentedBasis, constant_phi, regressor_information
+
+    T = log.x.shape[1]
+    valid = np.arange(T)[None, :] < np.asarray(log.lengths)[:, None]
+    x, e, u = (np.asarray(a)[valid] for a in (log.x, log.E, log.u))
+    if x.shape[0] == 0:
+        raise ValueError("the driving log has no valid steps")
+    stride = max(1, x.shape[0] // max_rows)
+    x, e, u = x[::stride], e[::stride], u[::stride]
+    n, m = np.asarray(B_n).shape
+    const = constant_phi(n, m)
+    F = lambda b: np.asarray(regressor_information(b, x, e, u), np.float64)  # noqa: E731
+    power = float(np.mean(np.sum((u @ np.asarray(B_n, np.float64).T) ** 2, axis=-1)))
+    return BasisStatistics(F_dnn=F(basis), F_aug=F(AugmentedBasis(basis, const)), F_const=F(const),
+                           nominal_power=power, rows=int(x.shape[0]))
+
+
+def training_log(info: dict, default_path: str):
+    """The driving log a checkpoint was trained on: its sidecar's path if that file still has the recorded hash,
+    else ``default_path`` (checked against the same hash); ValueError if neither matches."""
+    from magic_jax import dataset
+
+    data = info.get("sidecar", {}).get("data", {})
+    want = data.get("sha256")
+    for path in dict.fromkeys([data.get("path"), default_path]):
+        if path and os.path.exists(path):
+            log, meta = dataset.load_log(path)
+            if want is None or (meta.get("sha256") or dataset.log_hash(log)) == want:
+                return log
+    raise ValueError(f"the checkpoint's training log (sha256 {want}) is neither at {data.get('path')} nor at "
+                     f"{default_path}; rerun make train")

@@ -131,19 +131,7 @@ def randomization(friction_jitter, cfg) -> MjxRandomization:
     return MjxRandomization(friction_jitter=tuple(float(j) for j in friction_jitter), **kw)
 
 
-def bootstrap_reduction(baseline, ours, stat=np.mean, n: int = 4000, seed: int = 0) -> dict:
-    """100 (stat(baseline) - stat(ours)) / stat(baseline) over per-seed values, with a 95 % percentile bootstrap
-    interval (seeds resampled with replacement, the same resample for both: the runs are paired by seed)."""
-    a, b = np.asarray(baseline, np.float64), np.asarray(ours, np.float64)
-    if a.shape != b.shape or a.ndim != 1 or a.size < 2:
-        raise ValueError(f"need two paired 1-D samples of >= 2 seeds, got {a.shape} and {b.shape}")
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, a.size, (n, a.size))
-    sa, sb = stat(a[idx], axis=1), stat(b[idx], axis=1)
-    boot = 100.0 * (sa - sb) / sa
-    return {"value": float(100.0 * (stat(a) - stat(b)) / stat(a)), "ci95": [float(np.percentile(boot, 2.5)),
-                                                                            float(np.percentile(boot, 97.5))],
-            "n_boot": n}
+bootstrap_reduction = harness.bootstrap_reduction  # (moved to experiments.harness; kept for its callers here)
 
 
 def spread_figure(trajs: dict, dt: float, path: str, title: str, colours: dict | None = None) -> None:

@@ -1,11 +1,14 @@
 """Basis functions Phi(x, E) -> (n, m, n_theta) and the regressor H = [Phi_1 u, ..., Phi_ntheta u].
 
 A basis is any pytree with ``__call__(x, E) -> (n, m, n_theta)``; the controller and the training code
-only ever call it, so sweeps can vmap over its leaves. Two live here: the constant basis of
-`eq:constant_phi` and a generic fixed-matrix basis for tests. The MLP basis lives in `magic_jax.networks`.
+only ever call it, so sweeps can vmap over its leaves. Here: the constant basis of `eq:constant_phi`, a
+fixed-matrix basis for tests, the terrain-oracle basis, and two wrappers of a learned basis that the paper does
+not have (docs/choices.md, "never worse than constant Phi"): ``AugmentedBasis`` [Phi_a, Phi_b] and
+``WhitenedBasis`` Phi T. The MLP basis lives in `magic_jax.networks`.
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from flax import struct
 
@@ -70,3 +73,94 @@ def terrain_oracle_basis(B_n: jnp.ndarray, eta: jnp.ndarray) -> FeatureLinearBas
     n, m = B_n.shape
     units = jnp.eye(n * m).reshape(n, m, n * m) * B_n[:, :, None]
     return FeatureLinearBasis(matrices=(jnp.asarray(eta) - 1.0)[:, None, None, None] * units[None])
+
+
+@struct.dataclass
+class AugmentedBasis:
+    """Phi_aug(x, E) = [Phi_a(x, E), Phi_b(x, E)], concatenated along theta (n_theta = k_a + k_b).
+
+    With theta = [theta_a, theta_b], Phi_aug theta = Phi_a theta_a + Phi_b theta_b: the set of representable
+    control matrices is the sum of the two bases' sets. With Phi_b the constant basis of `eq:constant_phi`,
+    every B is representable (as with constant Phi), and theta = [theta_a, 0] is exactly the Phi_a controller.
+    """
+
+    first: object
+    second: object
+
+    def __call__(self, x: jnp.ndarray, features: jnp.ndarray) -> jnp.ndarray:
+        return jnp.concatenate([self.first(x, features), self.second(x, features)], axis=-1)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        n, m, ka = self.first.shape
+        return (n, m, ka + self.second.shape[-1])
+
+    @property
+    def feature_dim(self) -> int:
+        return self.first.feature_dim
+
+
+@struct.dataclass
+class WhitenedBasis:
+    """Phi_w(x, E) = Phi(x, E) T for an invertible (k, k) ``transform`` T: theta = T theta_w.
+
+    A change of theta coordinates: Phi_w theta_w = Phi (T theta_w), so the set of representable B is unchanged and
+    B_hat is the same at theta = T theta_w. With T from ``whitening_transform`` the regressor's directions carry
+    equal information over the training data, so isotropic Gamma_0 and Q treat them alike.
+    """
+
+    base: object
+    transform: jnp.ndarray  # (k, k)
+
+    def __call__(self, x: jnp.ndarray, features: jnp.ndarray) -> jnp.ndarray:
+        return jnp.einsum("nmk,kj->nmj", self.base(x, features), self.transform)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.base.shape)
+
+    @property
+    def feature_dim(self) -> int:
+        return self.base.feature_dim
+
+    def to_whitened(self, theta: jnp.ndarray) -> jnp.ndarray:
+        """theta_w = T^-1 theta: the whitened coordinates of the base basis's theta."""
+        return jnp.linalg.solve(self.transform, theta)
+
+
+def regressor_information(basis, x: jnp.ndarray, features: jnp.ndarray, u: jnp.ndarray,
+                          chunk: int = 4096) -> jnp.ndarray:
+    """F = mean_i H_i^T H_i over samples (x_i, E_i, u_i), H_i = regressor(Phi(x_i, E_i), u_i): (k, k).
+
+    (theta - theta')^T F (theta - theta') is the mean square of the change (Phi (theta - theta')) u of the
+    predicted residual over the samples. Rows are flattened: x (N, n_x), features (N, p), u (N, m).
+    """
+    x, features, u = (jnp.reshape(a, (-1, a.shape[-1])) for a in (x, features, u))
+    if not x.shape[0] == features.shape[0] == u.shape[0] or x.shape[0] == 0:
+        raise ValueError(f"x, features and u need the same number (> 0) of rows; got {x.shape[0]}, "
+                         f"{features.shape[0]}, {u.shape[0]}")
+
+    @jax.jit
+    def gram(x, e, u):
+        H = jax.vmap(lambda x, e, u: regressor(basis(x, e), u))(x, e, u)
+        return jnp.einsum("bnk,bnj->kj", H, H)
+
+    total = 0.0
+    for i in range(0, x.shape[0], chunk):
+        total = total + gram(x[i:i + chunk], features[i:i + chunk], u[i:i + chunk])
+    return total / x.shape[0]
+
+
+def whitening_transform(F: jnp.ndarray, scale: float = 1.0, ridge: float = 1e-6) -> jnp.ndarray:
+    """T = scale (F + ridge tr(F)/k I)^-1/2, symmetric: T^T F T = scale^2 I up to the ridge.
+
+    ``scale``^2 is the information each whitened direction carries; `experiments.gains` sets it to the mean
+    information of one constant-Phi direction on the same data, so gains designed for constant Phi transfer.
+    The ridge keeps T finite when F is singular (a direction the data never excites).
+    """
+    F = 0.5 * (F + F.T)
+    k = F.shape[0]
+    w, V = jnp.linalg.eigh(F + ridge * jnp.trace(F) / k * jnp.eye(k))
+    if not bool(jnp.all(w > 0)):
+        raise ValueError("the regressor information F is not positive definite; the basis or the data is degenerate")
+    return scale * (V / jnp.sqrt(w)) @ V.T

@@ -86,8 +86,11 @@ def as_matrix(x, size):
 
 def make_composite_controller(law, dt, basis, gamma0, Q, R, lam, theta0=None, theta_prior=None, *,
                               law_name="full", gamma_sign=-1, discretisation="exact", adapt=True,
-                              gamma_max=jnp.inf, u_min=-jnp.inf, u_max=jnp.inf, lpf_alpha=1.0) -> ControllerParams:
+                              gamma_max=jnp.inf, u_min=-jnp.inf, u_max=jnp.inf, lpf_alpha=1.0,
+                              projection=None) -> ControllerParams:
     """ControllerParams for any law; scalars or vectors for gamma0/Q/R mean their diagonal (R is n x n).
+
+    ``projection`` (`magic_jax.adaptation.ThetaProjection`, default none) keeps theta_hat in a convex set.
 
     Every number is cast to JAX's default float (``magic_jax.adaptation.as_float``): float32, or float64 under
     ``jax_enable_x64``. The law and the basis keep their own dtypes.
@@ -98,7 +101,8 @@ def make_composite_controller(law, dt, basis, gamma0, Q, R, lam, theta0=None, th
     return ControllerParams(
         law=law, dt=as_float(dt),
         adaptation=AdaptationGains(gamma0=as_matrix(gamma0, n_theta), Q=as_matrix(Q, n_theta), R=as_matrix(R, law.n),
-                                   lam=as_float(lam), gamma_max=as_float(gamma_max)),
+                                   lam=as_float(lam), gamma_max=as_float(gamma_max),
+                                   projection=None if projection is None else jax.tree.map(as_float, projection)),
         basis=basis, theta0=theta0, theta_prior=theta_prior,
         u_min=as_float(u_min), u_max=as_float(u_max),
         lpf_alpha=as_float(lpf_alpha),
@@ -109,13 +113,14 @@ def make_composite_controller(law, dt, basis, gamma0, Q, R, lam, theta0=None, th
 
 def make_controller(A, B, dt, basis, k_d, gamma0, Q, R, lam, theta0=None, theta_prior=None, *,
                     law="full", gamma_sign=-1, discretisation="exact", adapt=True, gamma_max=jnp.inf,
-                    u_min=-jnp.inf, u_max=jnp.inf, sigma_floor=1e-3, lpf_alpha=1.0) -> ControllerParams:
+                    u_min=-jnp.inf, u_max=jnp.inf, sigma_floor=1e-3, lpf_alpha=1.0,
+                    projection=None) -> ControllerParams:
     """The tracked vehicle's controller: `magic_jax.laws.TrackedVelocityLaw` (A_n, B_n, K) with composite
     adaptation. ``law`` names the adaptation law (``"full"`` `eq:adapt_law_new` or ``"diagonal"`` `eq:adapt_law`)."""
     return make_composite_controller(
         tracked_velocity_law(A, B, k_d, sigma_floor), dt, basis, gamma0, Q, R, lam, theta0, theta_prior,
         law_name=law, gamma_sign=gamma_sign, discretisation=discretisation, adapt=adapt, gamma_max=gamma_max,
-        u_min=u_min, u_max=u_max, lpf_alpha=lpf_alpha)
+        u_min=u_min, u_max=u_max, lpf_alpha=lpf_alpha, projection=projection)
 
 
 def init_controller(params: ControllerParams) -> ControllerState:

@@ -1,0 +1,227 @@
+"""The ceiling and the never-worse-than-constant-Phi controllers (issue 13): the terrain-oracle basis, the
+augmented and whitened bases, and the parameter projection."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from magic_jax.adaptation import (AdaptationConfig, AdaptationGains, ThetaProjection, adaptation_step,
+                                  constant_phi_projection, information_projection, init_adaptation, project_theta)
+from magic_jax.basis import (AugmentedBasis, WhitenedBasis, constant_phi, control_matrix_correction, regressor,
+                             regressor_information, terrain_oracle_basis, whitening_transform)
+from magic_jax.networks import init_mlp_basis
+
+B_N = jnp.array([[2.0, 2.0], [-3.0, 3.0]])
+
+
+def mlp(key=0, feature_dim=5):
+    return init_mlp_basis(jax.random.key(key), n=2, m=2, n_theta=6, x_dim=2, feature_dim=feature_dim, hidden=(16,))
+
+
+def samples(key, rows=400, feature_dim=5):
+    kx, ke, ku = jax.random.split(jax.random.key(key), 3)
+    return (jax.random.normal(kx, (rows, 2)), jax.random.normal(ke, (rows, feature_dim)),
+            jax.random.uniform(ku, (rows, 2), minval=-1.0, maxval=1.0))
+
+
+def random_spd(key, k, scale=1.0):
+    a = jax.random.normal(jax.random.key(key), (k, k))
+    return scale * (a @ a.T / k + 0.1 * jnp.eye(k))
+
+
+def test_oracle_basis_reproduces_the_true_control_matrix_on_every_terrain():
+    eta = jnp.array([0.7, 1.0, 0.35])
+    oracle = terrain_oracle_basis(B_N, eta)
+    for j in range(3):
+        B_hat = B_N + control_matrix_correction(oracle(jnp.zeros(2), jax.nn.one_hot(j, 3)), jnp.ones(4))
+        np.testing.assert_allclose(B_hat, eta[j] * B_N, rtol=1e-6, atol=1e-6)
+
+
+def test_oracle_world_features_are_the_terrain_one_hot_and_the_dynamics_are_unchanged():
+    from envs.terrain import TerrainMap
+    from envs.tracked_analytic import TrackedAnalyticWorld
+    from experiments.sim_study import oracle_world
+
+    ids = jnp.zeros((8, 8), jnp.int32).at[:, 4:].set(1)
+    terrain = TerrainMap(terrain_ids=ids, features=jax.random.normal(jax.random.key(0), (8, 8, 5)),
+                         eta=jnp.array([0.5, 1.0]), cell_size=jnp.asarray(1.0), origin=jnp.zeros(2))
+    world = TrackedAnalyticWorld(dt=0.05, feature_dim=5)
+    wp = world.default_params(terrain=terrain)
+    ow, owp = oracle_world(world, wp)
+    assert ow.feature_dim == 2
+    state = world.reset(wp, jax.random.key(1)).replace(q=jnp.array([1.5, 4.0, 0.0]))
+    np.testing.assert_array_equal(ow.observe(owp, state).features, jnp.array([1.0, 0.0]))
+    # the oracle's B_hat with theta = 1 is the world's true B there
+    from magic_jax.vehicle import nominal_matrices
+
+    _, B = nominal_matrices(wp.vehicle)
+    oracle = terrain_oracle_basis(B, owp.terrain.eta)
+    B_hat = B + control_matrix_correction(oracle(None, ow.observe(owp, state).features), jnp.ones(4))
+    np.testing.assert_allclose(B_hat, world.true_control_matrix(wp, state.q), rtol=1e-6)
+    u = jnp.array([0.3, -0.2])
+    np.testing.assert_array_equal(world.step(wp, state, u).q, ow.step(owp, state, u).q)
+
+
+def test_augmented_basis_at_theta0_and_zero_is_the_dnn_basis():
+    base = mlp()
+    aug = AugmentedBasis(base, constant_phi())
+    x, e, _ = samples(1, rows=5)
+    theta0 = jax.random.normal(jax.random.key(2), (6,))
+    pa, pb = jax.vmap(aug)(x, e), jax.vmap(base)(x, e)
+    np.testing.assert_array_equal(pa[..., :6], pb)
+    np.testing.assert_allclose(jnp.einsum("bnmk,k->bnm", pa, jnp.concatenate([theta0, jnp.zeros(4)])),
+                               jnp.einsum("bnmk,k->bnm", pb, theta0), rtol=1e-6, atol=1e-7)
+    assert aug.shape == (2, 2, 10) and aug.feature_dim == base.feature_dim
+
+
+@pytest.mark.slow
+def test_augmented_controller_without_adaptation_equals_the_dnn_controller_in_closed_loop():
+    from envs.terrain import TerrainMap
+    from envs.tracked_analytic import TrackedAnalyticWorld
+    from magic_jax.control import make_controller
+    from magic_jax.reference import random_velocity_reference
+    from magic_jax.rollout import run_monte_carlo
+    from magic_jax.vehicle import nominal_matrices
+
+    terrain = TerrainMap(terrain_ids=jnp.zeros((4, 4), jnp.int32),
+                         features=jax.random.normal(jax.random.key(0), (4, 4, 5)), eta=jnp.array([0.6]),
+                         cell_size=jnp.asarray(20.0), origin=jnp.full(2, -40.0))
+    world = TrackedAnalyticWorld(dt=0.05, feature_dim=5, wrap_map=True)
+    wp = world.default_params(terrain=terrain)
+    A, B = nominal_matrices(wp.vehicle)
+    base, theta0 = mlp(), 0.1 * jnp.ones(6)
+    gains = dict(k_d=[0.05, 0.1], gamma0=0.01, R=0.1, Q=1.0, lam=0.01, adapt=False)
+    dnn = make_controller(A, B, 0.05, base, theta0=theta0, **gains)
+    aug = make_controller(A, B, 0.05, AugmentedBasis(base, constant_phi()),
+                          theta0=jnp.concatenate([theta0, jnp.zeros(4)]), **gains)
+    keys = jnp.stack([jax.random.key(s) for s in range(3)])
+    ref = lambda k: random_velocity_reference(k, 40, 0.05)  # noqa: E731
+    a = run_monte_carlo(world, wp, dnn, ref, keys, 40)
+    b = run_monte_carlo(world, wp, aug, ref, keys, 40)
+    np.testing.assert_allclose(a.v, b.v, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(a.u, b.u, rtol=1e-5, atol=1e-6)
+
+
+def test_whitening_is_invertible_whitens_the_data_and_keeps_b_hat():
+    base = mlp()
+    x, e, u = samples(3)
+    F = regressor_information(base, x, e, u)
+    H = jax.vmap(lambda x, e, u: regressor(base(x, e), u))(x, e, u)
+    np.testing.assert_allclose(F, jnp.einsum("bnk,bnj->kj", H, H) / x.shape[0], rtol=1e-4, atol=1e-6)
+    T = whitening_transform(F, scale=2.0, ridge=0.0)
+    np.testing.assert_allclose(T.T @ F @ T, 4.0 * jnp.eye(6), atol=2e-3)
+    white = WhitenedBasis(base, T)
+    theta = jax.random.normal(jax.random.key(4), (6,))
+    theta_w = white.to_whitened(theta)
+    np.testing.assert_allclose(T @ theta_w, theta, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(jnp.einsum("bnmk,k->bnm", jax.vmap(white)(x, e), theta_w),
+                               jnp.einsum("bnmk,k->bnm", jax.vmap(base)(x, e), theta), rtol=1e-4, atol=1e-5)
+    # the whitened regressor's information is isotropic
+    np.testing.assert_allclose(regressor_information(white, x, e, u), 4.0 * jnp.eye(6), atol=2e-3)
+
+
+def test_regressor_information_refuses_mismatched_rows():
+    x, e, u = samples(0, rows=10)
+    with pytest.raises(ValueError, match="same number"):
+        regressor_information(constant_phi(), x, e, u[:5])
+
+
+project = jax.jit(project_theta)
+
+
+def in_set(theta, pr, tol=1e-4):
+    """theta (k,) or a batch (b, k) lies in the projection set."""
+    z = (jnp.atleast_2d(theta) - pr.center) @ pr.scale.T
+    return bool(jnp.all(jnp.linalg.norm(z, axis=-1) <= pr.radius * (1 + tol)))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_projection_lands_in_the_set_and_is_the_gamma_metric_projection(seed):
+    k = 5
+    F = random_spd(seed, k, 3.0)
+    center = jax.random.normal(jax.random.key(10 + seed), (k,))
+    pr = information_projection(F, center, nominal_power=2.0, rho=0.5)
+    Gamma = random_spd(20 + seed, k)
+    W = jnp.linalg.inv(Gamma)
+    theta = center + 4.0 * jax.random.normal(jax.random.key(30 + seed), (k,))
+    assert not in_set(theta, pr)
+    t = project(theta, Gamma, pr)
+    assert in_set(t, pr)
+    # variational inequality of the W-metric projection onto a convex set: (theta - t)^T W (q - t) <= 0 for q in it
+    qs = center + 0.3 * jax.random.normal(jax.random.key(40 + seed), (200, k))
+    inside = jnp.linalg.norm((qs - center) @ pr.scale.T, axis=-1) <= pr.radius
+    qs = jnp.concatenate([jax.vmap(lambda q: project(q, jnp.eye(k), pr))(qs[:20]), qs[inside]])
+    assert in_set(qs, pr)
+    vi = jnp.einsum("k,kj,bj->b", theta - t, W, qs - t)
+    assert float(vi.max()) <= 1e-3 * float(jnp.sqrt((theta - t) @ W @ (theta - t)))
+    # non-expansive towards every point of the set in the Gamma^-1 metric (the Lyapunov argument)
+    d0 = jnp.einsum("bk,kj,bj->b", qs - theta, W, qs - theta)
+    d1 = jnp.einsum("bk,kj,bj->b", qs - t, W, qs - t)
+    assert bool(jnp.all(d1 <= d0 * (1 + 1e-5)))
+
+
+def test_projection_leaves_theta_inside_the_set_unchanged():
+    pr = information_projection(random_spd(1, 4), jnp.zeros(4), nominal_power=1.0, rho=1.0)
+    for s in range(10):
+        theta = 0.05 * jax.random.normal(jax.random.key(s), (4,))
+        assert in_set(theta, pr)
+        np.testing.assert_array_equal(project(theta, random_spd(s, 4), pr), theta)
+
+
+def test_constant_phi_projection_keeps_b_hat_away_from_singular():
+    rho = 0.9
+    pr = constant_phi_projection(B_N, rho)
+    sigma_n = float(jnp.linalg.svd(B_N, compute_uv=False).min())
+    phi = constant_phi()(None, None)
+    for s in range(20):
+        theta = 5.0 * jax.random.normal(jax.random.key(s), (4,))
+        t = project(theta, random_spd(s, 4), pr)
+        B_hat = B_N + control_matrix_correction(phi, t)
+        assert float(jnp.linalg.svd(B_hat, compute_uv=False).min()) >= (1 - rho) * sigma_n * (1 - 1e-4)
+    with pytest.raises(ValueError, match="rho"):
+        constant_phi_projection(B_N, 1.0)
+
+
+def test_a_run_driven_towards_singular_b_hat_stays_bounded_and_recovers():
+    """Constant Phi, full law: 20 s of residuals claiming the plant has no input gain (B = 0), then 40 s of the
+    true B = 0.6 B_n. Without the projection sigma_min(B_hat) collapses; with it, it stays above (1 - rho)
+    sigma_min(B_n), and theta_hat then converges to the truth."""
+    dt, rho = 0.05, 0.9
+    phi = constant_phi()(None, None)
+    sigma_n = float(jnp.linalg.svd(B_N, compute_uv=False).min())
+    config = AdaptationConfig(law="full")
+
+    def run(projection):
+        gains = AdaptationGains(gamma0=0.5 * jnp.eye(4), Q=jnp.eye(4), R=0.1 * jnp.eye(2), lam=jnp.asarray(0.01),
+                                projection=projection)
+        us = jax.random.uniform(jax.random.key(0), (1200, 2), minval=-1.0, maxval=1.0)
+        B_true = jnp.where(jnp.arange(1200)[:, None, None] < 400, 0.0 * B_N, 0.6 * B_N)
+
+        def step(state, inp):
+            u, Bt = inp
+            H = regressor(phi, u)
+            y = (Bt - B_N) @ u
+            state = adaptation_step(state, H, y, H, jnp.zeros(2), dt, gains, config, jnp.zeros(4))
+            B_hat = B_N + control_matrix_correction(phi, state.theta)
+            return state, (jnp.linalg.svd(B_hat, compute_uv=False).min(), B_hat)
+
+        _, (smin, B_hat) = jax.lax.scan(step, init_adaptation(jnp.zeros(4), gains), (us, B_true))
+        return smin, B_hat
+
+    smin_free, _ = run(None)
+    smin, B_hat = run(constant_phi_projection(B_N, rho))
+    assert float(smin_free[:400].min()) < 0.05 * sigma_n          # the attack works without the guard
+    assert float(smin.min()) >= (1 - rho) * sigma_n * (1 - 1e-4)  # the guard holds
+    assert bool(jnp.all(jnp.isfinite(B_hat)))
+    np.testing.assert_allclose(B_hat[-1], 0.6 * B_N, atol=0.05)     # and it recovers
+
+
+def test_projection_validation_names_the_field():
+    from magic_jax.control import make_controller
+    from magic_jax.validation import validate_controller
+
+    bad = ThetaProjection(center=jnp.zeros(4), scale=jnp.eye(4), scale_inv=2.0 * jnp.eye(4), radius=jnp.asarray(1.0))
+    cp = make_controller(jnp.diag(jnp.array([-2.0, -3.0])), B_N, 0.05, constant_phi(), k_d=[0.05, 0.1], gamma0=0.01,
+                         Q=1.0, R=0.1, lam=0.01, projection=bad)
+    with pytest.raises(ValueError, match="scale_inv"):
+        validate_controller(cp)
