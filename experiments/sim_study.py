@@ -23,6 +23,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from experiments import gains as paper_gains
 from experiments import harness
@@ -38,7 +39,13 @@ SCENARIOS = {
     # deep sand looks like sand but slips far more; the changed ice looks different and slips slightly more
     "adversarial": {"images": ["sand_lookalike", "grass", "ice_changed"], "night": False, "eta": [0.4, 1.0, 0.35]},
 }
-CONTROLLERS = ("constant_phi", "dnn_phi", "dnn_phi_no_adapt", "dnn_phi_fixed_converged", "pd")
+# The paper's rows, then ours (docs/choices.md, "never worse than constant Phi"): constant Phi with projection and
+# the augmented and whitened DNN bases with and without projection.
+CONTROLLERS = ("constant_phi", "dnn_phi", "dnn_phi_no_adapt", "dnn_phi_fixed_converged", "pd", "constant_phi_proj",
+               *paper_gains.NEVER_WORSE)
+# Ceilings from the simulator's truth (run on the same seeds with one-hot terrain features, `oracle_world`):
+# the terrain-oracle basis with theta_0 exact, and with theta_0 = 0.
+ORACLES = ("oracle_phi", "oracle_phi_theta0_zero")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +61,9 @@ class SimStudyConfig(Config):
     # eq:adapt_law's diagonal Gamma with the Kalman sign (the typeset + sign escapes with these gains)
     adaptation: AdaptationChoice = AdaptationChoice(law="diagonal")
     scenarios: dict = dataclasses.field(default_factory=lambda: copy.deepcopy(SCENARIOS))
+    controllers: tuple = CONTROLLERS
+    oracles: tuple = ORACLES
+    projection_rho: float = paper_gains.PROJECTION_RHO
 
 
 def default_config() -> SimStudyConfig:
@@ -71,17 +81,68 @@ def scenario_world(config: dict, scenario: str):
     return world, params, A, B, info
 
 
-def make_controllers(config: dict, A, B, dt, basis, info) -> dict:
-    """The study's controllers (``CONTROLLERS``, `experiments.gains.tracked_controllers`): theta_0 of DNN Phi from
-    training, damped towards it (docs/choices.md, damping target); ``dnn_phi_no_adapt`` holds theta at theta_r."""
-    return paper_gains.tracked_controllers(config["gains"], A, B, dt, config["adaptation"], CONTROLLERS, basis, info)
+def make_controllers(config: dict, A, B, dt, basis, info, stats=None, names=None, oracle_basis=None) -> dict:
+    """The study's controllers (``config.controllers``, `experiments.gains.tracked_controllers`): theta_0 of DNN Phi
+    from training, damped towards it (docs/choices.md, damping target); ``dnn_phi_no_adapt`` holds theta at
+    theta_r; the never-worse rows need the basis's training ``stats``."""
+    names = tuple(config["controllers"]) if names is None else tuple(names)
+    return paper_gains.tracked_controllers(config["gains"], A, B, dt, config["adaptation"], names, basis, info,
+                                           oracle_basis=oracle_basis, stats=stats, rho=config["projection_rho"])
+
+
+def oracle_world(world, params):
+    """(world, params) with each cell's features replaced by the one-hot of its terrain id: the world a
+    terrain-oracle basis (`magic_jax.basis.terrain_oracle_basis`) reads the truth from. Same dynamics, starts and
+    noise as ``world`` (the features enter only the controller), so its runs pair with the others seed by seed.
+    At a boundary the tracks' mean mixes two one-hots while eta is read at the centre: the oracle is exact away
+    from boundaries."""
+    from envs.tracked_analytic import TrackedAnalyticWorld
+
+    t = params.terrain
+    n_terrains = int(t.eta.shape[0])
+    onehot = jax.nn.one_hot(t.terrain_ids, n_terrains, dtype=jnp.float32)
+    w = TrackedAnalyticWorld(dt=world.dt, integrator=world.integrator, substeps=world.substeps,
+                             feature_dim=n_terrains, wrap_map=world.wrap_map)
+    return w, params.replace(terrain=t.replace(features=onehot))
+
+
+def basis_statistics(config: dict, basis, info, B):
+    """`experiments.harness.BasisStatistics` of the checkpoint's basis on its training log."""
+    log = harness.training_log(info, train_exp.default_config()["data"])
+    return harness.basis_statistics(basis, log, B)
+
+
+def terrain_singular_values(names: list, controllers: dict, world_params) -> dict:
+    """Singular values of each learned basis (Phi as an (n m) x n_theta matrix) on every terrain: Phi at the
+    terrain's mean cell feature and x = 0, for the controllers whose basis reads features."""
+    t = world_params.terrain
+    ids = np.asarray(t.terrain_ids)
+    feats = np.asarray(t.features)
+    out = {}
+    for name, cp in controllers.items():
+        if name not in ("dnn_phi", "dnn_phi_aug", "dnn_phi_white"):
+            continue
+        per = {}
+        for j in range(int(t.eta.shape[0])):
+            e = jnp.asarray(feats[ids == j].mean(0))
+            phi = np.asarray(cp.basis(jnp.zeros(2), e))
+            per[names[j] if j < len(names) else str(j)] = np.linalg.svd(phi.reshape(-1, phi.shape[-1]),
+                                                                          compute_uv=False).tolist()
+        out[name] = per
+    return out
 
 
 def reference_fn(config: dict, n_steps: int, dt: float):
     return harness.velocity_reference_fn(config["reference"], n_steps, dt)
 
 
-def run_scenario(config, scenario, seeds, basis, info, verbose=True):
+def run_scenario(config, scenario, seeds, basis, info, verbose=True, stats_cache=None):
+    """Every controller of ``config.controllers`` and every ceiling of ``config.oracles`` over ``seeds`` in one
+    scenario. Returns (stats, trajectories, (world, params, info), extra) with ``extra`` the per-seed cumulative
+    errors and the singular values of the learned bases per terrain."""
+    from magic_jax.basis import terrain_oracle_basis
+    from magic_jax.rollout import trajectory_metrics
+
     world, wp, A, B, winfo = scenario_world(config, scenario)
     if basis.feature_dim != world.feature_dim or basis.shape != (A.shape[0], B.shape[1], len(info["theta_r"])):
         raise ValueError(f"checkpoint basis (feature_dim {basis.feature_dim}, shape {basis.shape}) does not match the "
@@ -89,10 +150,25 @@ def run_scenario(config, scenario, seeds, basis, info, verbose=True):
                          f"retrain with make train or pass the matching --checkpoint")
     n_steps = int(round(config["duration_s"] / world.dt))
     make_ref = reference_fn(config, n_steps, world.dt)
-    controllers = make_controllers(config, A, B, world.dt, basis, info)
-    stats, trajs = harness.evaluate(world, wp, controllers, make_ref, seeds, n_steps, label=scenario,
-                                    say=print if verbose else (lambda *a, **k: None))
-    return stats, trajs, (world, wp, winfo)
+    names = tuple(config["controllers"])
+    stats_cache = {} if stats_cache is None else stats_cache
+    if any(n in paper_gains.NEVER_WORSE for n in names) and "stats" not in stats_cache:
+        stats_cache["stats"] = basis_statistics(config, basis, info, B)
+    controllers = make_controllers(config, A, B, world.dt, basis, info, stats=stats_cache.get("stats"))
+    say = print if verbose else (lambda *a, **k: None)
+    stats, trajs = harness.evaluate(world, wp, controllers, make_ref, seeds, n_steps, label=scenario, say=say)
+    if config["oracles"]:
+        ow, owp = oracle_world(world, wp)
+        oracle = terrain_oracle_basis(B, owp.terrain.eta)
+        ocs = make_controllers(config, A, B, world.dt, basis, info, names=config["oracles"], oracle_basis=oracle)
+        ostats, otrajs = harness.evaluate(ow, owp, ocs, make_ref, seeds, n_steps, label=scenario, say=say)
+        stats.update(ostats)
+        trajs.update(otrajs)
+    per_seed = {name: np.asarray(trajectory_metrics(tr, world.dt)["cumulative_error"]) for name, tr in trajs.items()}
+    extra = {"per_seed_cumulative_error": per_seed,
+             "phi_singular_values": terrain_singular_values(list(config["scenarios"][scenario]["images"]), controllers,
+                                                            wp)}
+    return stats, trajs, (world, wp, winfo), extra
 
 
 def sweep_target(config, scenario: str, names, cache: dict):
@@ -115,8 +191,10 @@ def sweep_target(config, scenario: str, names, cache: dict):
         cache[wkey] = scenario_world(config, scenario)
     world, wp, A, B, _ = cache[wkey]
     n_steps = int(round(config["duration_s"] / world.dt))
+    if any(n in paper_gains.NEVER_WORSE for n in names) and "stats" not in cache:
+        cache["stats"] = basis_statistics(config, basis, info, B)
     controllers = paper_gains.tracked_controllers(config["gains"], A, B, world.dt, config["adaptation"], names, basis,
-                                                  info)
+                                                  info, stats=cache.get("stats"), rho=config["projection_rho"])
     return (world, wp, controllers, reference_fn(config, n_steps, world.dt), n_steps,
             functools.partial(trajectory_metrics, dt=world.dt), None)
 
@@ -148,16 +226,25 @@ def training_coverage(out_path: str, train_config: dict | None = None) -> float:
 def run(seeds, config=None, out_dir="results/sim_study", figures=True, verbose=True) -> dict:
     config = SimStudyConfig.coerce(config)
     basis, info = ensure_checkpoint(config, print_fn=print if verbose else (lambda *a: None))
-    scenarios, reductions, all_trajs, worlds = {}, {}, {}, {}
+    scenarios, reductions, all_trajs, worlds, cache = {}, {}, {}, {}, {}
     for scenario in config["scenarios"]:
-        stats, trajs, w = run_scenario(config, scenario, seeds, basis, info, verbose)
-        scenarios[scenario] = {"controllers": stats,
-                               "cumulative_error_reduction_pct_dnn_vs_constant": reduction_pct(stats)}
+        stats, trajs, w, extra = run_scenario(config, scenario, seeds, basis, info, verbose, stats_cache=cache)
+        per_seed = extra["per_seed_cumulative_error"]
+        scenarios[scenario] = {
+            "controllers": stats,
+            "cumulative_error_reduction_pct_dnn_vs_constant": reduction_pct(stats),
+            # every controller against constant Phi, with bootstrap intervals and the share of the ceiling
+            "reductions_vs_constant": (harness.reductions_with_ceiling(per_seed, "constant_phi", "oracle_phi")
+                                       if "constant_phi" in per_seed and len(seeds) > 1 else {}),
+            "per_seed_cumulative_error": {k: v.tolist() for k, v in per_seed.items()},
+            "phi_singular_values": extra["phi_singular_values"]}
         reductions[scenario] = reduction_pct(stats)
         all_trajs[scenario], worlds[scenario] = trajs, w
     cfg_out = config.to_dict()
     cfg_out["checkpoint_step"] = int(info["step"])
-    cfg_out["encoder"] = worlds["in_distribution"][2]
+    cfg_out["encoder"] = worlds["in_distribution"][2] if "in_distribution" in worlds else next(iter(worlds.values()))[2]
+    if "stats" in cache:
+        cfg_out["basis_statistics_rows"] = cache["stats"].rows
     summary = summary_dict("sim_study", seeds, cfg_out, scenarios)
     write_summary(out_dir, summary)
     if figures:
@@ -166,7 +253,8 @@ def run(seeds, config=None, out_dir="results/sim_study", figures=True, verbose=T
         write_summary(out_dir, summary)
         for scenario in config["scenarios"]:
             world, wp, _ = worlds[scenario]
-            sim_figures.scenario_figure(all_trajs[scenario], wp, world.dt, f"{out_dir}/{scenario}.png",
+            shown = {k: v for k, v in all_trajs[scenario].items() if k in ("constant_phi", "dnn_phi")}
+            sim_figures.scenario_figure(shown, wp, world.dt, f"{out_dir}/{scenario}.png",
                                         title=f"{scenario}: constant Phi vs DNN Phi ({len(seeds)} seeds)")
             sim_figures.adaptation_figure(all_trajs[scenario], world.dt, f"{out_dir}/{scenario}_adaptation.png",
                                           title=f"{scenario}: DNN Phi with vs without adaptation")
@@ -175,15 +263,37 @@ def run(seeds, config=None, out_dir="results/sim_study", figures=True, verbose=T
         for scenario in config["scenarios"]:
             print(f"\n### {scenario}  (cumulative-error reduction DNN vs constant Phi: {reductions[scenario]:.1f}%)")
             print(metrics_table(scenarios[scenario]["controllers"]))
+            print(reductions_table(scenarios[scenario]["reductions_vs_constant"]))
     return summary
+
+
+def reductions_table(red: dict) -> str:
+    """Markdown table of ``harness.reductions_with_ceiling``: reduction vs constant Phi (median, mean) with the
+    bootstrap interval, and the share of the ceiling's reduction."""
+    if not red:
+        return ""
+
+    def cell(r):
+        share = r.get("share_of_ceiling")
+        return (f"{r['value']:+.1f}% [{r['ci95'][0]:+.1f}, {r['ci95'][1]:+.1f}]"
+                + ("" if share is None else f" ({100 * share:.0f}% of ceiling)"))
+
+    lines = ["| controller | reduction vs constant Phi, median [95% CI] | reduction, mean [95% CI] |", "|---|---|---|"]
+    for name, r in red.items():
+        lines.append(f"| {name} | {cell(r['median'])} | {cell(r['mean'])} |")
+    return "\n".join(lines)
 
 
 def report_markdown(summary: dict, reductions: dict) -> str:
     cfg = summary["config"]
+    seeds = summary.get("seeds", [])
+    seed_text = (f"seeds {seeds[0]}-{seeds[-1]}" if seeds and list(seeds) == list(range(seeds[0], seeds[-1] + 1))
+                 else f"seeds {list(seeds)}")
     lines = ["# Simulation study (sec:simulation), ours beside the paper", "",
-             f"{summary['n_seeds']} seeds, {cfg['duration_s']} s per run, device {summary['device']}, encoder "
-             f"{cfg['encoder']['encoder']} (feature_dim {cfg['encoder']['feature_dim']}), checkpoint step "
-             f"{cfg['checkpoint_step']}. Gains of tab:control_coeffs_sim; adaptation {cfg['adaptation']}.", "",
+             f"{summary['n_seeds']} runs ({seed_text}; rerun with `make eval SEED_LIST=...`), {cfg['duration_s']} s "
+             f"per run, device {summary['device']}, encoder {cfg['encoder']['encoder']} (feature_dim "
+             f"{cfg['encoder']['feature_dim']}), checkpoint step {cfg['checkpoint_step']}. Gains of "
+             f"tab:control_coeffs_sim; adaptation {cfg['adaptation']}.", "",
              "| scenario | cumulative-error reduction, DNN Phi vs constant Phi (median over seeds) | paper |",
              "|---|---|---|"]
     paper = {"in_distribution": f"{PAPER_REDUCTION_PCT}%", "night": "DNN stays ahead (no number)",
@@ -193,7 +303,30 @@ def report_markdown(summary: dict, reductions: dict) -> str:
     lines.append("")
     for s, body in summary["scenarios"].items():
         lines += [f"## {s}", "", metrics_table(body["controllers"]), ""]
-    lines += ["## What differs from the paper and why", "",
+        if body.get("reductions_vs_constant"):
+            lines += ["Cumulative-error reduction against constant Phi, with paired bootstrap 95% intervals over "
+                      "seeds (4,000 resamples); the ceiling is `oracle_phi` (the true eta per terrain, theta_0 "
+                      "exact):", "", reductions_table(body["reductions_vs_constant"]), ""]
+        sv = body.get("phi_singular_values", {})
+        if sv:
+            lines += ["Singular values of each learned basis on every terrain (Phi as an (n m) x n_theta matrix at "
+                      "the terrain's mean feature, x = 0):", ""]
+            for name, per in sv.items():
+                lines.append(f"- {name}: " + "; ".join(f"{t} {', '.join(f'{x:.3g}' for x in v)}"
+                                                        for t, v in per.items()))
+            lines.append("")
+    lines += ["## Controllers that are not in the paper", "",
+              "- `oracle_phi`, `oracle_phi_theta0_zero`: the ceiling. The terrain-oracle basis (true eta per terrain, "
+              "read from one-hot terrain features), with theta_0 exact and with theta_0 = 0, same law and gains.",
+              "- `constant_phi_proj`: constant Phi with theta projected onto ||B_n^-1 Phi theta||_F <= rho "
+              "(B_hat never singular).",
+              "- `dnn_phi_aug`: the augmented basis [Phi_dnn, Phi_const], theta_0 = [theta_converged, 0].",
+              "- `dnn_phi_white`: the DNN basis in whitened theta coordinates (the regressor's directions carry equal "
+              "information over the training log).",
+              "- `_proj`: theta projected, in the metric of Gamma^-1, onto the set where the modelled action moves at "
+              f"most rho = {cfg.get('projection_rho')} (RMS over the training log) from theta_0's (docs/choices.md).",
+              "",
+              "## What differs from the paper and why", "",
               "- Terrain images are procedural (no photographs can be shipped); features come from the "
               "weight-free texture encoder unless DINO weights are on disk.",
               "- The paper does not give eta per terrain, vehicle constants, map scale, reference statistics or "

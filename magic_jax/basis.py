@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 
@@ -164,3 +165,27 @@ def whitening_transform(F: jnp.ndarray, scale: float = 1.0, ridge: float = 1e-6)
     if not bool(jnp.all(w > 0)):
         raise ValueError("the regressor information F is not positive definite; the basis or the data is degenerate")
     return scale * (V / jnp.sqrt(w)) @ V.T
+
+
+def feature_linear_from_matrices(C: jnp.ndarray) -> FeatureLinearBasis:
+    """FeatureLinearBasis with Phi(E) 1 = sum_j E_j C_j for per-feature control-matrix errors C (p, n, m): entry
+    (a, b) of C_j goes to component a m + b of theta, so theta = 1 gives the C's and theta = 0 gives B_n."""
+    C = jnp.asarray(C)
+    p, n, m = C.shape
+    units = jnp.eye(n * m).reshape(n, m, n * m)
+    return FeatureLinearBasis(matrices=C[..., None] * units[None])
+
+
+def fit_feature_control_matrices(E, u, y) -> jnp.ndarray:
+    """Least-squares C (p, n, m) of y_i = sum_j E_ij C_j u_i over samples (E (N, p), u (N, m), y (N, n)).
+
+    With one-hot terrain features E this is one control-matrix error per terrain, fitted from logged runs: the
+    ceiling of `experiments.mjx_slopes` (a basis that knows which terrain it is on and its best constant B there).
+    """
+    E, u, y = (np.asarray(a, np.float64).reshape(-1, np.shape(a)[-1]) for a in (E, u, y))
+    if not E.shape[0] == u.shape[0] == y.shape[0]:
+        raise ValueError(f"E, u and y need the same number of rows; got {E.shape[0]}, {u.shape[0]}, {y.shape[0]}")
+    p, m, n = E.shape[1], u.shape[1], y.shape[1]
+    Z = (E[:, :, None] * u[:, None, :]).reshape(-1, p * m)      # row i: kron(E_i, u_i)
+    sol, *_ = np.linalg.lstsq(Z, y, rcond=None)                   # (p m, n)
+    return jnp.asarray(sol.reshape(p, m, n).transpose(0, 2, 1), jnp.float32)

@@ -225,3 +225,22 @@ def test_projection_validation_names_the_field():
                          Q=1.0, R=0.1, lam=0.01, projection=bad)
     with pytest.raises(ValueError, match="scale_inv"):
         validate_controller(cp)
+
+
+def test_fitted_oracle_recovers_per_terrain_control_matrices():
+    from magic_jax.basis import feature_linear_from_matrices, fit_feature_control_matrices
+
+    rng = np.random.default_rng(0)
+    C = rng.normal(size=(3, 2, 2))
+    ids = rng.integers(0, 3, 600)
+    E = np.eye(3)[ids]
+    u = rng.uniform(-1, 1, (600, 2))
+    y = np.einsum("bp,pnm,bm->bn", E, C, u)
+    fit = fit_feature_control_matrices(E, u, y + 1e-3 * rng.normal(size=y.shape))
+    np.testing.assert_allclose(fit, C, atol=5e-3)
+    basis = feature_linear_from_matrices(fit)
+    for j in range(3):
+        np.testing.assert_allclose(control_matrix_correction(basis(None, jnp.eye(3)[j]), jnp.ones(4)), fit[j],
+                                   rtol=1e-6)
+        np.testing.assert_array_equal(control_matrix_correction(basis(None, jnp.eye(3)[j]), jnp.zeros(4)),
+                                      jnp.zeros((2, 2)))
