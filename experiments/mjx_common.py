@@ -45,6 +45,47 @@ def slopes_world(scene_cfg: dict):
     return world, world.default_params()
 
 
+def oracle_world(world):
+    """The same MJX world with each cell's features replaced by the one-hot of its terrain id (the features enter
+    only the controller, so its runs pair with ``world``'s seed by seed); returns (world, default params)."""
+    scene = world.scene
+    k = len(scene.terrain_names)
+    onehot = np.eye(k, dtype=np.float32)
+    oscene = dataclasses.replace(scene, feature_images=onehot.reshape(k, 1, 1, k),
+                                 feature_map=onehot[np.asarray(scene.terrain_map)])
+    ow = MjxTrackedWorld(oscene, dt=world.dt)
+    return ow, ow.default_params()
+
+
+def fitted_oracle_basis(config: dict, world, A, B, print_fn=print):
+    """The ceiling's basis (`magic_jax.basis.feature_linear_from_matrices`) from logged runs: the training drives of
+    ``config.data`` repeated on the one-hot ``oracle_world`` (same keys, so the same drives), then one control-matrix
+    error per terrain fitted by least squares (`magic_jax.basis.fit_feature_control_matrices`). The log is kept
+    beside the training log (``*_oracle.npz``). Returns (oracle world, its params, basis, fitted dB per terrain)."""
+    from magic_jax.basis import feature_linear_from_matrices, fit_feature_control_matrices
+
+    ow, oparams = oracle_world(world)
+    d = config["data"]
+    path = os.path.splitext(d["path"])[0] + "_oracle.npz"
+    want = json.loads(json.dumps(d.to_dict() if hasattr(d, "to_dict") else dict(d)))
+    log = None
+    if os.path.exists(path):
+        log, meta = dataset.load_log(path)
+        if meta.get("data_config") != want:
+            log = None
+    if log is None:
+        t0 = time.time()
+        log = waypoint_drives(ow, oparams, A, B, d,
+                              randomize=randomization(config["eval"]["friction_jitter"], d["randomization"]))
+        dataset.save_log(path, log, {"kind": "oracle drives (one-hot terrain features)", "data_config": want,
+                                     "command": "python -m experiments.mjx_slopes (oracle collector)"})
+        print_fn(f"logged the oracle drives in {time.time() - t0:.1f} s -> {path}")
+    T = log.x.shape[1]
+    valid = np.arange(T)[None, :] < np.asarray(log.lengths)[:, None]
+    C = fit_feature_control_matrices(np.asarray(log.E)[valid], np.asarray(log.u)[valid], np.asarray(log.y)[valid])
+    return ow, oparams, feature_linear_from_matrices(C), C
+
+
 def input_limits(u_limits):
     """(u_min, u_max), shape (2,) each, from ``None`` (no controller-side clip) or ``[u_min, u_max]``, where each
     bound is a number (both inputs) or ``[u_v, u_omega]``."""
@@ -66,11 +107,19 @@ def position_gains(gains: dict) -> PositionGains:
     return PositionGains(k_p=jnp.asarray(gains["k_p"], jnp.float32), k_psi=jnp.float32(gains["k_psi"]))
 
 
-def controllers(config: dict, A, B, dt, which, basis=None, info=None, u_limits="config") -> dict:
-    """`experiments.gains.tracked_controllers` with the config's gains, adaptation and input limits."""
+def controllers(config: dict, A, B, dt, which, basis=None, info=None, u_limits="config", stats=None,
+                oracle_basis=None) -> dict:
+    """`experiments.gains.tracked_controllers` with the config's gains, adaptation and input limits; ``stats``
+    (`experiments.harness.BasisStatistics`) for the never-worse rows, ``oracle_basis`` for the ceiling."""
     lo, hi = input_limits(config["u_limits"] if u_limits == "config" else u_limits)
     return paper_gains.tracked_controllers(config["gains"], A, B, dt, config["adaptation"], which, basis, info,
-                                           u_min=lo, u_max=hi)
+                                           u_min=lo, u_max=hi, stats=stats, oracle_basis=oracle_basis,
+                                           rho=config.get("projection_rho", paper_gains.PROJECTION_RHO))
+
+
+def basis_statistics(config: dict, basis, info, B):
+    """`experiments.harness.BasisStatistics` of a slopes-trained basis on its training log (``config.data.path``)."""
+    return harness.basis_statistics(basis, harness.training_log(info, config["data"]["path"]), B)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -37,7 +37,45 @@ from magic_jax.report import atomic_write_text, metrics_table, summary_dict, wri
 
 PAPER_RMSE = {"pd": 0.102, "constant_phi": 0.079, "dnn_phi": 0.070}   # tab:tracking_error_fault
 PAPER_IMPROVEMENT_PCT = {"constant_phi": 23.0, "dnn_phi": 31.0}
-CONTROLLERS = ("pd", "constant_phi", "dnn_phi")
+CONTROLLERS = ("pd", "constant_phi", "dnn_phi")   # the paper's rows
+# ours (docs/choices.md, "never worse than constant Phi"), run beside the paper's in the faulted runs
+EXTRA_CONTROLLERS = ("constant_phi_proj", *paper_gains.NEVER_WORSE)
+# the ceiling: a basis that knows the fault state, with dB fitted per state from the PD runs (theta_0 exact, and 0)
+ORACLES = ("oracle_phi", "oracle_phi_theta0_zero")
+
+
+class FaultOracleWorld:
+    """The MJX world whose observed features are the one-hot fault state [off, on] of the run's own fault clock
+    (``params.degradation``, per-seed randomised phase and period included): what a basis that knows the fault
+    reads. Everything else (dynamics, noise, starts) is the wrapped world's, so its runs pair with it seed by seed."""
+
+    feature_dim = 2
+
+    def __init__(self, world):
+        self.world = world
+
+    def __getattr__(self, name):
+        return getattr(self.world, name)
+
+    def observe(self, params, state):
+        obs = self.world.observe(params, state)
+        on = self.world.degradation_active(params.degradation, state.t)
+        return obs.replace(features=jnp.stack([1.0 - on, on]).astype(obs.features.dtype))
+
+
+def fault_masks(world, params, randomize, seeds, n_steps: int) -> np.ndarray:
+    """(runs, n_steps) bool: the fault is on at each control step's start, on each run's own (randomised) clock."""
+    import jax
+
+    from magic_jax.rollout import RANDOMIZE_STREAM
+
+    keys = harness.seed_keys(seeds)
+    times = world.control_times(n_steps)
+    if randomize is None:
+        degs = jax.vmap(lambda k: params.degradation)(keys)
+    else:
+        degs = jax.vmap(lambda k: randomize(params, jax.random.fold_in(k, RANDOMIZE_STREAM)).degradation)(keys)
+    return np.asarray(jax.vmap(lambda d: world.degradation_active(d, times))(degs)) > 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,6 +117,9 @@ class DegradationConfig(Config):
     adaptation: AdaptationChoice = AdaptationChoice(law="diagonal")
     sysid_dir: str = "results/sysid"
     with_nominal: bool = True         # also run every controller without the fault
+    controllers: tuple = EXTRA_CONTROLLERS   # run beside the paper's CONTROLLERS in the faulted runs
+    oracles: tuple = ORACLES
+    projection_rho: float = paper_gains.PROJECTION_RHO
 
 
 def default_config() -> DegradationConfig:
@@ -135,17 +176,21 @@ def figures(trajs: dict, dt: float, deg: dict, out_dir: str, n_runs: int):
     harness.save_figure(fig, os.path.join(out_dir, "paths.png"))
 
 
-def fault_plant_fit(world, traj, deg) -> dict:
+def fault_plant_fit(world, traj, deg, on=None) -> dict:
     """Least-squares control-matrix error dB (y = dB u) over a non-adaptive run, for fault-on and fault-off intervals.
 
     y[k] is the residual of interval [k-1, k], driven by u[k-1] (`magic_jax.residual`); an interval counts as
-    fault-on when the fault is on at its start (the fault switches on control-step boundaries). Returns
+    fault-on when the fault is on at its start (the fault switches on control-step boundaries): by ``on`` (runs,
+    steps) when given (each run's own clock, `fault_masks`), else by ``deg``'s clock. Returns
     ``{"on": dB, "off": dB}`` as nested lists (n, m), each with its B_n + dB singular values.
     """
     y = np.asarray(traj.y)[:, 1:].reshape(-1, np.shape(traj.y)[-1])
     u = np.asarray(traj.u)[:, :-1]
-    on_at = np.asarray(world.degradation_active(deg, world.control_times(u.shape[1]))) > 0   # the world's clock
-    on = np.broadcast_to(on_at, u.shape[:2]).reshape(-1)
+    if on is None:
+        on_at = np.asarray(world.degradation_active(deg, world.control_times(u.shape[1]))) > 0   # the world's clock
+        on = np.broadcast_to(on_at, u.shape[:2]).reshape(-1)
+    else:
+        on = np.asarray(on)[:, :u.shape[1]].reshape(-1)
     u = u.reshape(-1, u.shape[-1])
     out = {}
     for label, mask in (("on", on), ("off", ~on)):
@@ -232,21 +277,39 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
     randomize = mjx_common.randomization(e["friction_jitter"], e["randomization"])
     params = mjx_common.seed_params(base, [f8["center"][0], f8["center"][1], psi0], e["init_noise"])
     scenarios, fault_trajs, box_trajs, plant = {}, {}, {}, {}
+    extra = tuple(config.get("controllers", ()))
+    stats_b = (mjx_common.basis_statistics(config["slopes_config"], basis, info, B)
+               if any(n in paper_gains.NEVER_WORSE for n in extra) else None)
+    on_masks = fault_masks(world, params.replace(degradation=fault), randomize, seeds, n_steps)
     for scen, deg, limits in runs:
-        controllers = mjx_common.controllers(config, A, B, world.dt, CONTROLLERS, basis, info, u_limits=limits)
+        names = CONTROLLERS + (extra if scen == "degraded" else ())
+        controllers = mjx_common.controllers(config, A, B, world.dt, names, basis, info, u_limits=limits,
+                                             stats=stats_b)
 
         def stats_fn(name, traj, scen=scen, deg=deg, controllers=controllers):
             out = mjx_common.mjx_statistics(traj, world.dt, B=B, world=world, degradation=deg,
                                             box=config.get("box_u_limits"))
             if scen == "degraded" and name == "pd":
-                plant.update(fault_plant_fit(world, traj, deg))
-            if scen == "degraded" and name != "pd" and "on" in plant:
+                plant.update(fault_plant_fit(world, traj, deg, on=on_masks))
+            if scen == "degraded" and name != "pd" and "on" in plant and name in controllers:
                 out["theta_to_faulted_plant"] = theta_needed(traj, plant["on"]["dB"], controllers[name].theta0)
             return out
 
         stats, trajs = harness.evaluate(world, params.replace(degradation=deg), controllers, make_ref, seeds, n_steps,
                                         randomize=randomize, stats_fn=stats_fn, label=scen, say=say,
                                         metric="position_rmse")
+        if scen == "degraded" and config.get("oracles") and {"on", "off"} <= set(plant):
+            from magic_jax.basis import feature_linear_from_matrices
+
+            ow = FaultOracleWorld(world)
+            oracle = feature_linear_from_matrices(jnp.asarray([plant["off"]["dB"], plant["on"]["dB"]], jnp.float32))
+            ocs = mjx_common.controllers(config, A, B, world.dt, tuple(config["oracles"]), u_limits=limits,
+                                         oracle_basis=oracle)
+            ostats, otrajs = harness.evaluate(ow, params.replace(degradation=deg), ocs, make_ref, seeds, n_steps,
+                                              randomize=randomize, stats_fn=stats_fn, label=f"{scen} (ceiling)",
+                                              say=say, metric="position_rmse")
+            stats.update(ostats)
+            trajs.update(otrajs)
         if scen == "degraded":
             fault_trajs = trajs
         elif scen == "degraded_box_limits":
@@ -261,6 +324,11 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
                                k: 100.0 * (pd - stats[k]["position_rmse"]["mean"]) / pd
                                for k in ("constant_phi", "dnn_phi")},
                            "improvement_vs_pd_bootstrap_95": boot}
+        if len(seeds) > 1:
+            per_run = {k: v["position_rmse_per_run"] for k, v in stats.items()}
+            scenarios[scen]["reductions_vs_pd"] = harness.reductions_with_ceiling(per_run, "pd", "oracle_phi")
+            scenarios[scen]["reductions_vs_constant"] = harness.reductions_with_ceiling(per_run, "constant_phi",
+                                                                                        "oracle_phi")
     for fit in plant.values():
         fit["B_singular_values"] = np.linalg.svd(np.asarray(B) + np.asarray(fit["dB"]), compute_uv=False).tolist()
     scenarios["degraded"]["plant_fit_from_pd"] = plant
@@ -273,7 +341,8 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
     write_summary(out_dir, summary)
     if figures_on:
         figures(fault_trajs, world.dt, d, out_dir, len(seeds))
-        mjx_common.spread_figure(fault_trajs, world.dt, os.path.join(out_dir, "spread.png"),
+        mjx_common.spread_figure({k: v for k, v in fault_trajs.items() if k in CONTROLLERS}, world.dt,
+                                 os.path.join(out_dir, "spread.png"),
                                  f"MJX track degradation: every run ({len(seeds)} per controller) and per-run RMSE")
         if box_trajs:
             sigma_figure({_limits_text(config["u_limits"], short=True): fault_trajs,
@@ -399,6 +468,7 @@ def report_markdown(summary: dict) -> str:
         f"DNN Phi from the slopes experiment (checkpoint step {cfg['checkpoint_step']}), not retrained. Device "
         f"{summary['device']}, wall {summary['wall_s']:.0f} s.", "",
         *rows, "",
+        *_never_worse_text(summary),
         "## Input limits and diagnostics", "",
         *diag, "",
         *notes, *([""] if notes else []),
@@ -414,6 +484,28 @@ def report_markdown(summary: dict) -> str:
         f"({mjx_slopes._randomization_text(cfg['eval']['randomization'])}). The RMSE is of the measured pose, as on "
         "hardware.",
         ""])
+
+
+def _never_worse_text(summary: dict) -> list:
+    """The rows that are not in the paper: reductions against PD and constant Phi, intervals and the ceiling."""
+    from experiments.sim_study import reductions_table
+
+    deg = summary["scenarios"]["degraded"]
+    if not deg.get("reductions_vs_pd"):
+        return []
+    st = deg["controllers"]
+    worst = {k: max(v["position_rmse_per_run"]) for k, v in st.items()}
+    return ["## Ceiling and the controllers that are not in the paper (with the fault)", "",
+            "`oracle_phi` is the ceiling: a basis that knows the fault state (one-hot [off, on] of each run's own "
+            "fault clock) with dB per state fitted by least squares from the PD runs, theta_0 exact "
+            "(`oracle_phi_theta0_zero`: theta_0 = 0). `constant_phi_proj`, `dnn_phi_aug`, `dnn_phi_white` and the "
+            "`_proj` rows are ours (docs/choices.md). Position-RMSE reductions over the runs with paired bootstrap "
+            "95 % intervals.", "", "Against PD:", "", reductions_table(deg["reductions_vs_pd"]), "",
+            "Against constant Phi:", "", reductions_table(deg["reductions_vs_constant"]), "",
+            "Worst run's position RMSE: " + ", ".join(f"{k} {v:.3f} m" for k, v in worst.items()), "",
+            "Phi's singular values (as an (n m) x n_theta matrix, median over runs and steps): " + "; ".join(
+                f"{k} {', '.join(f'{x:.3g}' for x in v['phi_singular_values_median'])}" for k, v in st.items()
+                if k.startswith("dnn_phi")), ""]
 
 
 def main(argv=None):

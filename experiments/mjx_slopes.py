@@ -37,7 +37,11 @@ from magic_jax.vision.encoders import default_encoder
 
 PAPER_RMSE = {"constant_phi": (0.130, 0.038), "dnn_phi": (0.061, 0.022)}   # tab:tracking_error_mars_yard
 PAPER_IMPROVEMENT_PCT = 53.0
-CONTROLLERS = ("constant_phi", "dnn_phi")
+CONTROLLERS = ("constant_phi", "dnn_phi")   # the paper's rows
+# ours (docs/choices.md, "never worse than constant Phi"), run beside the paper's by default
+EXTRA_CONTROLLERS = ("constant_phi_proj", *paper_gains.NEVER_WORSE)
+# the ceiling: a basis that knows the terrain, with B fitted per terrain from logged runs (theta_0 exact, and 0)
+ORACLES = ("oracle_phi", "oracle_phi_theta0_zero")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,6 +102,9 @@ class SlopesConfig(Config):
     # A box here, e.g. [[-1, -3], [1, 3]], is a user choice; `experiments.mjx_degradation` reports it too.
     u_limits: tuple | None = None
     adaptation: AdaptationChoice = AdaptationChoice(law="diagonal")
+    controllers: tuple = CONTROLLERS + EXTRA_CONTROLLERS
+    oracles: tuple = ORACLES
+    projection_rho: float = paper_gains.PROJECTION_RHO
 
 
 def default_config() -> SlopesConfig:
@@ -136,7 +143,9 @@ def sweep_target(config, scenario: str, names, cache: dict):
     reference = PositionReference(trajectory=line_trajectory(jnp.asarray(e["start"], jnp.float32), 0.0, e["speed"]),
                                   gains=mjx_common.position_gains(config["gains"]))
     params = mjx_common.seed_params(base, [e["start"][0], e["start"][1], 0.0], e["init_noise"]).replace(**levels)
-    controllers = mjx_common.controllers(config, A, B, world.dt, names, basis, info)
+    if any(n in paper_gains.NEVER_WORSE for n in names) and "stats" not in cache:
+        cache["stats"] = mjx_common.basis_statistics(config, basis, info, B)
+    controllers = mjx_common.controllers(config, A, B, world.dt, names, basis, info, stats=cache.get("stats"))
     return (world, params, controllers, harness.fixed_reference(reference), n_steps,
             functools.partial(trajectory_metrics, dt=world.dt), randomize)
 
@@ -158,7 +167,12 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
     reference = PositionReference(trajectory=line_trajectory(jnp.asarray(e["start"], jnp.float32), 0.0, e["speed"]),
                                   gains=mjx_common.position_gains(config["gains"]))
     params = mjx_common.seed_params(base, [e["start"][0], e["start"][1], 0.0], e["init_noise"])
-    controllers = mjx_common.controllers(config, A, B, world.dt, CONTROLLERS, basis, info)
+    names = tuple(config["controllers"])
+    if not set(CONTROLLERS) <= set(names):
+        raise ValueError(f"controllers must include the paper's {list(CONTROLLERS)}; got {list(names)}")
+    stats_b = (mjx_common.basis_statistics(config, basis, info, B)
+               if any(n in paper_gains.NEVER_WORSE for n in names) else None)
+    controllers = mjx_common.controllers(config, A, B, world.dt, names, basis, info, stats=stats_b)
     t_cross = (config["scene"]["lengths"][0] - e["start"][0]) / e["speed"]
     k_cross, k5 = int(round(t_cross / world.dt)), int(round(5.0 / world.dt))
     segments = {"flagstone": slice(0, k_cross), "gravel_first_5s": slice(k_cross, k_cross + k5),
@@ -170,31 +184,54 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
         out["segment_rmse"] = {k: float(np.sqrt(err2[:, sl].mean(1)).mean()) for k, sl in segments.items()}
         return out
 
+    randomize = mjx_common.randomization(e["friction_jitter"], e["randomization"])
     stats, trajs = harness.evaluate(world, params, controllers, harness.fixed_reference(reference), seeds, n_steps,
-                                    randomize=mjx_common.randomization(e["friction_jitter"], e["randomization"]),
-                                    stats_fn=stats_fn, label="slopes", say=say, metric="position_rmse")
+                                    randomize=randomize, stats_fn=stats_fn, label="slopes", say=say,
+                                    metric="position_rmse")
+    oracle_fit = None
+    if config["oracles"]:
+        ow, obase, oracle, C = mjx_common.fitted_oracle_basis(config, world, A, B, print_fn=lambda s: say(s, flush=True))
+        oparams = mjx_common.seed_params(obase, [e["start"][0], e["start"][1], 0.0], e["init_noise"])
+        ocs = mjx_common.controllers(config, A, B, world.dt, tuple(config["oracles"]), oracle_basis=oracle)
+        ostats, otrajs = harness.evaluate(ow, oparams, ocs, harness.fixed_reference(reference), seeds, n_steps,
+                                          randomize=randomize, stats_fn=stats_fn, label="slopes (ceiling)", say=say,
+                                          metric="position_rmse")
+        stats.update(ostats)
+        trajs.update(otrajs)
+        names_t = list(config["scene"]["terrain_names"])
+        oracle_fit = {names_t[j]: {"dB": np.asarray(C[j]).tolist(),
+                                   "B_singular_values": np.linalg.svd(np.asarray(B) + np.asarray(C[j]),
+                                                                      compute_uv=False).tolist()}
+                      for j in range(len(names_t))}
     c, d = (stats[k]["position_rmse"]["mean"] for k in ("constant_phi", "dnn_phi"))
     improvement = 100.0 * (c - d) / c
     cfg_out = dict(config.to_dict(), sysid={"k1": vp.k1, "tau_v": vp.tau_v, "k2": vp.k2, "tau_omega": vp.tau_omega},
                    checkpoint_step=int(info["step"]), duration_s=duration, n_steps=n_steps,
                    theta_converged=np.asarray(info["theta_converged"]).tolist(),
                    encoder={"encoder": type(default_encoder()).__name__, "feature_dim": int(world.feature_dim)})
-    per_run = {k: stats[k]["position_rmse_per_run"] for k in CONTROLLERS}
+    per_run = {k: stats[k]["position_rmse_per_run"] for k in stats}
     boot = {stat: mjx_common.bootstrap_reduction(per_run["constant_phi"], per_run["dnn_phi"], fn)
             for stat, fn in (("mean", np.mean), ("median", np.median))} if len(seeds) > 1 else {}
+    reductions = harness.reductions_with_ceiling(per_run, "constant_phi", "oracle_phi") if len(seeds) > 1 else {}
     scenarios = {"slopes": {"controllers": stats, "position_rmse_improvement_pct_dnn_vs_constant": improvement,
                             "improvement_bootstrap_95": boot,
+                            "reductions_vs_constant": reductions, "oracle_fit": oracle_fit,
                             "paper": {"position_rmse_mean_std": PAPER_RMSE, "improvement_pct": PAPER_IMPROVEMENT_PCT}}}
     summary = summary_dict("mjx_slopes", seeds, cfg_out, scenarios)
     summary["wall_s"] = time.time() - t0
     write_summary(out_dir, summary)
     if figures:
-        harness.tracking_error_figure(trajs, world.dt, os.path.join(out_dir, "tracking_error.png"),
+        shown = {k: v for k, v in trajs.items() if k in CONTROLLERS}
+        harness.tracking_error_figure(shown, world.dt, os.path.join(out_dir, "tracking_error.png"),
                               f"MJX slopes: {len(seeds)} runs per controller", marks={"flagstone -> gravel": t_cross})
-        mjx_common.spread_figure(trajs, world.dt, os.path.join(out_dir, "spread.png"),
+        mjx_common.spread_figure(shown, world.dt, os.path.join(out_dir, "spread.png"),
                                  f"MJX slopes: every run ({len(seeds)} per controller) and per-run RMSE")
     atomic_write_text(os.path.join(out_dir, "report.md"), report_markdown(summary, improvement))
     say(metrics_table(stats, metrics=("position_rmse", "velocity_rmse")))
+    if reductions:
+        from experiments.sim_study import reductions_table
+
+        say(reductions_table(reductions))
     return summary
 
 
@@ -225,6 +262,7 @@ def report_markdown(summary: dict, improvement: float) -> str:
         *rows, "",
         "![tracking error](tracking_error.png) ![spread](spread.png)", "",
         metrics_table(st, metrics=("position_rmse", "velocity_rmse")), "",
+        *_never_worse_text(summary), 
         "## What differs from the paper", "",
         "- Slip emerges from the MuJoCo contact: " + "; ".join(
             f"{n} mu {TERRAINS[n].friction}, shear {TERRAINS[n].shear} s, resistance {TERRAINS[n].resistance} N s/m"
@@ -247,6 +285,34 @@ def report_markdown(summary: dict, improvement: float) -> str:
         f"- Features come from the project's default encoder ({cfg['encoder']['encoder']}, feature_dim "
         f"{cfg['encoder']['feature_dim']}) on procedural images.",
         "- The training log is a random-waypoint driver, not tele-operation; the training step count is ours.", ""])
+
+
+def _never_worse_text(summary: dict) -> list:
+    """The report's section on the rows that are not in the paper: reductions with intervals and the ceiling."""
+    from experiments.sim_study import reductions_table
+
+    body = summary["scenarios"]["slopes"]
+    red = body.get("reductions_vs_constant") or {}
+    if not red:
+        return []
+    st = body["controllers"]
+    lines = ["## Ceiling and the controllers that are not in the paper", "",
+             "Position-RMSE reduction against constant Phi over the runs, paired bootstrap 95 % intervals (4,000 "
+             "resamples of the runs). `oracle_phi` is the ceiling: a basis that knows the terrain under the robot "
+             "(one-hot features), with one control-matrix error per terrain fitted by least squares on the training "
+             "drives repeated on that world, theta_0 exact (`oracle_phi_theta0_zero`: theta_0 = 0). "
+             "`constant_phi_proj`, `dnn_phi_aug` ([Phi_dnn, Phi_const]), `dnn_phi_white` (whitened theta "
+             "coordinates) and the `_proj` rows (theta projected onto a set around theta_0) are ours "
+             "(docs/choices.md).", "", reductions_table(red), ""]
+    fit = body.get("oracle_fit") or {}
+    for t, f in fit.items():
+        lines.append(f"- fitted B_n + dB on {t}: singular values {', '.join(f'{x:.3f}' for x in f['B_singular_values'])}")
+    worst = {k: max(v["position_rmse_per_run"]) for k, v in st.items()}
+    lines += ["", "Worst run's position RMSE per controller: " + ", ".join(f"{k} {v:.3f} m" for k, v in worst.items()),
+              "", "Phi's singular values (as an (n m) x n_theta matrix, median over runs and steps): " + "; ".join(
+                  f"{k} {', '.join(f'{x:.3g}' for x in v['phi_singular_values_median'])}" for k, v in st.items()
+                  if k.startswith("dnn_phi")), ""]
+    return lines
 
 
 def _randomization_text(r: dict) -> str:
