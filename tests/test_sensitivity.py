@@ -1,0 +1,32 @@
+"""experiments.sensitivity's analysis: the paper's point, the region reaching the headline, its cost."""
+from experiments import gains
+from experiments.sensitivity import SensitivityConfig, analyse, report_markdown
+
+
+def row(dt, Q, R, const, dnn):
+    return {"dt": dt, "Q": Q, "R": R, "R_over_Q": R / Q, "constant_phi": const, "dnn_phi": dnn,
+            "reduction_pct": 100.0 * (const - dnn) / const}
+
+
+def test_analysis_marks_the_paper_point_and_the_region_reaching_the_headline():
+    cfg = SensitivityConfig()
+    rows = [row(0.05, 1.0, 0.1, 1.0, 0.5), row(0.05, 0.01, 1.0, 4.0, 0.3), row(0.1, 1.0, 0.1, 1.2, 0.7)]
+    an = analyse(rows, gains.table("sim"), cfg)
+    assert [r["paper_point"] for r in rows] == [True, False, False]
+    assert an["paper_point"] is rows[0]
+    assert an["points_reaching_headline"] == [rows[1]]          # 92.5 % >= 90.1 %
+    assert rows[1]["constant_phi_vs_paper_point"] == 4.0        # what the region costs the baseline
+    summary = {"n_seeds": 3, "config": dict(cfg.to_dict(), paper_gains=gains.table("sim").to_dict()),
+               "scenarios": {"points": {"rows": rows, "analysis": an}}}
+    text = report_markdown(summary)
+    assert "| 0.05 * | 1 | 0.1 |" in text and "4.0x its error at the paper's point" in text
+
+
+def test_analysis_without_a_point_reaching_the_headline_names_the_best():
+    cfg = SensitivityConfig()
+    rows = [row(0.05, 1.0, 0.1, 1.0, 0.5), row(0.05, 0.1, 1.0, 1.0, 0.4)]
+    an = analyse(rows, gains.table("sim"), cfg)
+    assert an["points_reaching_headline"] == [] and an["best"] is rows[1]
+    summary = {"n_seeds": 3, "config": dict(cfg.to_dict(), paper_gains=gains.table("sim").to_dict()),
+               "scenarios": {"points": {"rows": rows, "analysis": an}}}
+    assert "No point reaches" in report_markdown(summary)
