@@ -8,7 +8,7 @@ SEED_LIST ?=
 PYTEST_ARGS ?=
 SWEEP_ARGS ?=
 
-.PHONY: test test-fast eval eval-mjx train sweep bench clean venv
+.PHONY: test test-fast eval eval-mjx train sweep sensitivity bench clean venv
 
 $(STAMP): pyproject.toml
 	@test -x $(VPY) || $(PY) -m venv $(VENV)
@@ -35,6 +35,10 @@ eval-mjx: $(STAMP)
 #   make sweep SWEEP_ARGS="--set 'axes={\"gains.gamma0\": [0.5, 1, 2]}'"
 sweep: $(STAMP)
 	$(VPY) -m experiments sweep --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),) $(SWEEP_ARGS)
+
+# The sim study's reduction against R/Q and the control period (experiments/sensitivity.py); the sim study's report links it.
+sensitivity: $(STAMP)
+	$(VPY) -m experiments sensitivity --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
 
 train: $(STAMP)
 	$(VPY) -m experiments train

@@ -18,8 +18,8 @@ ACKERMANN = {"k_p": 1.0, "k_d": 1.0, "gamma0": 1.5, "Q": 1.0, "R": 0.01, "lam": 
 TABLES = {"sim": SIM, "slopes": SLOPES, "ackermann": ACKERMANN}
 
 ADAPTATION_GAINS = ("gamma0", "Q", "R", "lam")
-# The projection sets' size (docs/choices.md, "never worse than constant Phi"): constant Phi's B_hat keeps
-# sigma_min >= 5 % of B_n's; a learned basis's modelled action moves at most 95 % (RMS over its training data).
+# The control-matrix projection's size (docs/choices.md, "never worse than constant Phi"): at every step
+# ||B_n^-1 Phi theta||_F <= 0.95, so B_hat keeps sigma_min >= 5 % of B_n's.
 PROJECTION_RHO = 0.95
 # Controllers that need the training statistics of the basis (`experiments.harness.basis_statistics`).
 NEVER_WORSE = ("dnn_phi_aug", "dnn_phi_aug_proj", "dnn_phi_white", "dnn_phi_white_proj")
@@ -45,16 +45,15 @@ def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, in
     the paper); with an ``oracle_basis`` (true control-matrix error per terrain, theta = 1 exact):
     ``oracle_phi_no_adapt``, ``oracle_phi_full``, ``oracle_phi`` (the configured law, theta_0 exact) and
     ``oracle_phi_theta0_zero`` (theta_0 = 0: the structure is known, the values are adapted). Not in the paper
-    (docs/choices.md): ``constant_phi_proj`` (constant Phi with theta projected onto
-    `magic_jax.adaptation.constant_phi_projection`), and with the basis's training ``stats``
+    (docs/choices.md): ``constant_phi_proj`` (constant Phi with the control-matrix projection of
+    `magic_jax.control.project_control_matrix`, rho = ``rho``), and with the basis's training ``stats``
     (`experiments.harness.BasisStatistics`): ``dnn_phi_aug`` (the augmented basis [Phi_dnn, Phi_const], theta_0 =
     [theta_converged, 0]), ``dnn_phi_white`` (the whitened DNN basis, theta_0 the converged theta in whitened
-    coordinates) and their ``_proj`` forms (theta projected onto `magic_jax.adaptation.information_projection`
-    around theta_0). ``adaptation`` holds ``law``, ``gamma_sign`` and
+    coordinates) and their ``_proj`` forms (with the control-matrix projection). ``adaptation`` holds ``law``,
+    ``gamma_sign`` and
     ``discretisation``; the suffixes ``_diag``/``_full`` fix the law. ``gains`` and ``adaptation`` are typed
     configs (`experiments.config.Gains`, `AdaptationChoice`) or mappings with the same keys.
     """
-    from magic_jax.adaptation import constant_phi_projection, information_projection
     from magic_jax.basis import AugmentedBasis, WhitenedBasis, constant_phi, whitening_transform
     from magic_jax.control import make_controller
 
@@ -74,14 +73,13 @@ def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, in
         theta_c = jnp.asarray(info["theta_converged"], jnp.float32)
         if kind == "aug":
             b = AugmentedBasis(basis, constant_phi(*B.shape))
-            theta0, F = jnp.concatenate([theta_c, jnp.zeros(B.size)]), stats.F_aug
+            theta0 = jnp.concatenate([theta_c, jnp.zeros(B.size)])
         else:
             # each whitened direction carries the mean information of one constant-Phi direction
             T = whitening_transform(stats.F_dnn, scale=float(jnp.sqrt(jnp.trace(stats.F_const) / B.size)))
             b = WhitenedBasis(basis, T)
-            theta0, F = b.to_whitened(theta_c), T.T @ stats.F_dnn @ T
-        proj = information_projection(F, theta0, stats.nominal_power, rho) if project else None
-        return make_controller(basis=b, theta0=theta0, law=law, projection=proj, **common)
+            theta0 = b.to_whitened(theta_c)
+        return make_controller(basis=b, theta0=theta0, law=law, projection_rho=rho if project else jnp.inf, **common)
 
     builders = {
         "pd": lambda: make_controller(basis=constant_phi(), adapt=False, law=law, **common),
@@ -99,8 +97,7 @@ def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, in
         "oracle_phi": lambda: make_controller(basis=oracle_basis, theta0=jnp.ones(oracle_basis.shape[-1]), law=law,
                                               **common),
         "oracle_phi_theta0_zero": lambda: make_controller(basis=oracle_basis, law=law, **common),
-        "constant_phi_proj": lambda: make_controller(basis=constant_phi(), law=law,
-                                                     projection=constant_phi_projection(B, rho), **common),
+        "constant_phi_proj": lambda: make_controller(basis=constant_phi(), law=law, projection_rho=rho, **common),
         "dnn_phi_aug": lambda: never_worse("aug", False),
         "dnn_phi_aug_proj": lambda: never_worse("aug", True),
         "dnn_phi_white": lambda: never_worse("white", False),

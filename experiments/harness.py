@@ -206,9 +206,9 @@ def reductions_with_ceiling(per_seed: dict, baseline: str = "constant_phi", ceil
 
 @dataclasses.dataclass(frozen=True)
 class BasisStatistics:
-    """What the never-worse controllers (`experiments.gains.NEVER_WORSE`) take from a basis's training log:
-    the regressor information of the basis, of the augmented basis [Phi, Phi_const] and of constant Phi
-    (`magic_jax.basis.regressor_information`), and the nominal action P = mean ||B_n u||^2."""
+    """What the whitened controllers (`experiments.gains.NEVER_WORSE`) take from a basis's training log: the
+    regressor information of the basis, of the augmented basis [Phi, Phi_const] (reported) and of constant Phi
+    (`magic_jax.basis.regressor_information`), and the nominal action P = mean ||B_n u||^2 (reported)."""
 
     F_dnn: np.ndarray
     F_aug: np.ndarray

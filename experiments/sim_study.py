@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
 import sys
 
 import jax
@@ -246,6 +247,9 @@ def run(seeds, config=None, out_dir="results/sim_study", figures=True, verbose=T
     if "stats" in cache:
         cfg_out["basis_statistics_rows"] = cache["stats"].rows
     summary = summary_dict("sim_study", seeds, cfg_out, scenarios)
+    sens = sensitivity_digest(os.path.join(os.path.dirname(os.path.abspath(out_dir)), "sensitivity", "summary.json"))
+    if sens:
+        summary["sensitivity"] = sens
     write_summary(out_dir, summary)
     if figures:
         from experiments import sim_figures
@@ -265,6 +269,28 @@ def run(seeds, config=None, out_dir="results/sim_study", figures=True, verbose=T
             print(metrics_table(scenarios[scenario]["controllers"]))
             print(reductions_table(scenarios[scenario]["reductions_vs_constant"]))
     return summary
+
+
+def sensitivity_digest(path: str) -> dict | None:
+    """What the report says of `experiments.sensitivity`'s results, read from its summary.json (None if absent)."""
+    import json
+
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        s = json.load(f)
+    an = s["scenarios"]["points"]["analysis"]
+    ref, reached, best = an["paper_point"], an["points_reaching_headline"], an["best"]
+    text = f"at the paper's point {ref['reduction_pct']:.1f} %; " if ref else ""
+    if reached:
+        text += (f"{an['headline_pct']} % is reached at {len(reached)} point(s), e.g. dt {reached[0]['dt']:g} s, "
+                 f"R/Q {reached[0]['R_over_Q']:.3g}, where constant Phi's median error is "
+                 f"{reached[0]['constant_phi']:.3g}" + (f" ({reached[0]['constant_phi_vs_paper_point']:.1f}x its "
+                                                          f"error at the paper's point)." if ref else "."))
+    else:
+        text += (f"no point reaches {an['headline_pct']} %; the largest is {best['reduction_pct']:.1f} % at dt "
+                 f"{best['dt']:g} s, R/Q {best['R_over_Q']:.3g}.")
+    return {"path": path, "n_seeds": s["n_seeds"], "seeds": s["seeds"], "text": text}
 
 
 def reductions_table(red: dict) -> str:
@@ -315,6 +341,12 @@ def report_markdown(summary: dict, reductions: dict) -> str:
                 lines.append(f"- {name}: " + "; ".join(f"{t} {', '.join(f'{x:.3g}' for x in v)}"
                                                         for t, v in per.items()))
             lines.append("")
+    sens = summary.get("sensitivity")
+    lines += ["## Sensitivity", "",
+              "The reduction against R/Q and the control period, with the paper's gains marked: "
+              "[../sensitivity/report.md](../sensitivity/report.md) (`make sensitivity`)."
+              + (f" From its summary.json ({sens['n_seeds']} seeds): {sens['text']}" if sens else
+                 " Not run for this report."), ""]
     lines += ["## Controllers that are not in the paper", "",
               "- `oracle_phi`, `oracle_phi_theta0_zero`: the ceiling. The terrain-oracle basis (true eta per terrain, "
               "read from one-hot terrain features), with theta_0 exact and with theta_0 = 0, same law and gains.",

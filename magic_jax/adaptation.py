@@ -55,6 +55,8 @@ class AdaptationConfig:
     gamma_sign: int = struct.field(pytree_node=False, default=-1)
     discretisation: str = struct.field(pytree_node=False, default="exact")
     enabled: bool = struct.field(pytree_node=False, default=True)
+    # the control-matrix projection (`magic_jax.control.project_control_matrix`) with AdaptationGains.projection_rho
+    project: bool = struct.field(pytree_node=False, default=False)
 
 
 @struct.dataclass
@@ -66,21 +68,8 @@ class AdaptationGains:
     R: jnp.ndarray       # (n, n) symmetric positive definite
     lam: jnp.ndarray     # () damping lambda >= 0
     gamma_max: jnp.ndarray = jnp.inf  # () bound on Gamma's eigenvalues (inf: unbounded)
-    projection: "ThetaProjection | None" = None  # the set theta_hat is projected onto (None: no projection)
-
-
-@struct.dataclass
-class ThetaProjection:
-    """The closed convex set Theta = {theta : ||S (theta - center)|| <= radius} that theta_hat is kept in.
-
-    ``scale`` S is invertible (``scale_inv`` = S^-1). `experiments.gains` builds S and the radius so that inside
-    Theta the correction Phi (theta - theta_0) stays a bounded fraction of the nominal input gain (docs/choices.md).
-    """
-
-    center: jnp.ndarray     # (k,)
-    scale: jnp.ndarray      # (k, k) S
-    scale_inv: jnp.ndarray  # (k, k) S^-1
-    radius: jnp.ndarray     # () > 0
+    # rho of the control-matrix projection (used when AdaptationConfig.project; `project_theta`)
+    projection_rho: jnp.ndarray = jnp.inf
 
 
 @struct.dataclass
@@ -211,87 +200,55 @@ def exact_step(state: AdaptationState, H_pred, y, H_track, s, dt, gains, config,
     return AdaptationState(theta=theta_p, Gamma=Gamma_p, bounded=bounded | escaped)
 
 
-def _sqrt_and_inverse(F):
-    w, V = jnp.linalg.eigh(0.5 * (F + F.T))
-    if not bool(jnp.all(w > 0)):
-        raise ValueError("the matrix defining the projection set is not positive definite")
-    return (V * jnp.sqrt(w)) @ V.T, (V / jnp.sqrt(w)) @ V.T
-
-
-def constant_phi_projection(B_n, rho: float) -> ThetaProjection:
-    """Theta = {theta : ||B_n^-1 (Phi theta)||_F <= rho} for the constant basis of `eq:constant_phi` (Phi theta =
-    theta reshaped row-major to (n, m)), 0 < rho < 1.
-
-    Inside it B_hat = B_n (I + B_n^-1 Phi theta) has sigma_min(B_hat) >= (1 - rho) sigma_min(B_n) (Weyl, with
-    ||.||_2 <= ||.||_F), so B_hat can never become singular; every B = eta B_n with |eta - 1| <= rho / sqrt(n)
-    lies inside. Needs a square, invertible B_n.
-    """
-    B_n = jnp.asarray(B_n)
-    n, m = B_n.shape
-    if n != m:
-        raise ValueError(f"constant_phi_projection needs a square B_n; got {B_n.shape}")
-    if not 0.0 < rho < 1.0:
-        raise ValueError(f"rho must lie in (0, 1); got {rho}")
-    B_inv = jnp.linalg.inv(B_n)
-    S = jnp.kron(B_inv, jnp.eye(m))  # vec_row(B_n^-1 X) = (B_n^-1 kron I) vec_row(X)
-    return ThetaProjection(center=jnp.zeros(n * m), scale=S, scale_inv=jnp.kron(B_n, jnp.eye(m)),
-                           radius=jnp.asarray(rho))
-
-
-def information_projection(F, center, nominal_power, rho: float) -> ThetaProjection:
-    """Theta = {theta : (theta - c)^T F (theta - c) <= rho^2 P} for a learned basis, from its training data.
-
-    F = mean H^T H is the basis's regressor information over the training log (`magic_jax.basis.
-    regressor_information`) and P = mean ||B_n u||^2 the nominal input action there, so inside Theta the change
-    Phi (theta - c) u of the modelled action stays, in RMS over the training distribution, within rho of the
-    nominal action: theta cannot wander to control matrices the data never supported.
-    """
-    if not rho > 0.0:
-        raise ValueError(f"rho must be > 0; got {rho}")
-    root, root_inv = _sqrt_and_inverse(jnp.asarray(F))
-    a = jnp.sqrt(jnp.asarray(nominal_power))
-    return ThetaProjection(center=jnp.asarray(center), scale=root / a, scale_inv=root_inv * a,
-                           radius=jnp.asarray(rho))
-
-
-def project_theta(theta, Gamma, projection: ThetaProjection, iterations: int = 60):
-    """Projection of theta onto Theta in the metric of Gamma^-1: argmin_{t in Theta} (t - theta)^T Gamma^-1 (t - theta).
+def project_theta(theta, Gamma, S, radius, iterations: int = 60):
+    """Projection of theta onto Theta = {t : ||S t|| <= radius} in the metric of Gamma^-1:
+    argmin_{t in Theta} (t - theta)^T Gamma^-1 (t - theta), for any (r, k) matrix S (Theta is a convex cylinder
+    when S has a null space).
 
     The discrete form of the parameter projection of adaptive control (e.g. Ioannou & Sun, Robust Adaptive
-    Control, the gradient algorithm with projection): for any
-    theta* in Theta, ||t - theta*||_{Gamma^-1} <= ||theta - theta*||_{Gamma^-1} (projection onto a convex set is
-    non-expansive in its own metric), so the Lyapunov function theta_tilde^T Gamma^-1 theta_tilde of the
-    unprojected step is never increased when the truth lies in Theta, and inside Theta nothing changes.
+    Control, the gradient algorithm with projection): for any theta* in Theta, ||t - theta*||_{Gamma^-1} <=
+    ||theta - theta*||_{Gamma^-1} (projection onto a convex set is non-expansive in its own metric), so the
+    Lyapunov function theta_tilde^T Gamma^-1 theta_tilde is never increased by it when the truth lies in Theta,
+    and inside Theta nothing changes.
 
-    In z = S (t - c) the set is the ball ||z|| <= r and the metric is (S Gamma S^T)^-1 = V diag(1/g) V^T. The
-    minimiser is z_i = z0_i / (1 + mu g_i) in V's coordinates, with mu >= 0 the root of ||z(mu)|| = r, found by
-    bisection (``iterations`` halvings of [0, mu_max]; ||z(mu)|| falls monotonically in mu).
+    KKT: t = (I + mu Gamma S^T S)^-1 theta with mu >= 0. With S Gamma S^T = V diag(g) V^T and q = V^T S theta,
+    S t = V (q / (1 + mu g)) and t = theta - mu Gamma S^T V (q / (1 + mu g)); mu is the root of ||S t(mu)|| =
+    radius, found by bisection (``iterations`` halvings of [0, mu_max]; ||S t(mu)|| falls monotonically in mu).
     """
-    z0 = projection.scale @ (theta - projection.center)
-    r = projection.radius
-    outside = jnp.sum(z0**2) > r**2
+    z0 = S @ theta
+    outside = jnp.sum(z0**2) > radius**2
 
-    def project(z0):
-        G = projection.scale @ Gamma @ projection.scale.T
+    def project(theta):
+        G = S @ Gamma @ S.T
         g, V = jnp.linalg.eigh(0.5 * (G + G.T))
-        g = jnp.maximum(g, 1e-30 * jnp.max(g))
+        g = jnp.maximum(g, 1e-30 * jnp.maximum(jnp.max(g), 1e-30))
         q = V.T @ z0
         norm2 = lambda mu: jnp.sum((q / (1.0 + mu * g)) ** 2)  # noqa: E731
-        # ||z(mu)|| <= ||q|| / (1 + mu g_min) = r at mu_max.
-        hi0 = (jnp.linalg.norm(q) / r - 1.0) / g[0]
+        # ||S t(mu)|| <= ||q|| / (1 + mu g_min), which is the radius at mu_max.
+        hi0 = jnp.maximum((jnp.linalg.norm(q) / radius - 1.0) / g[0], 0.0)
 
         def halve(_, bounds):
             lo, hi = bounds
             mid = 0.5 * (lo + hi)
-            big = norm2(mid) > r**2
+            big = norm2(mid) > radius**2
             return jnp.where(big, mid, lo), jnp.where(big, hi, mid)
 
-        _, mu = jax.lax.fori_loop(0, iterations, halve, (jnp.zeros_like(hi0), jnp.maximum(hi0, 0.0)))
-        z = V @ (q / (1.0 + mu * g))
-        z = z * jnp.minimum(1.0, r / jnp.maximum(jnp.linalg.norm(z), 1e-30))  # exactly on the boundary
-        return projection.center + projection.scale_inv @ z
+        _, mu = jax.lax.fori_loop(0, iterations, halve, (jnp.zeros_like(hi0), hi0))
+        return theta - mu * (Gamma @ (S.T @ (V @ (q / (1.0 + mu * g)))))
 
-    return jax.lax.cond(outside, project, lambda z0: theta, z0)
+    return jax.lax.cond(outside, project, lambda theta: theta, theta)
+
+
+def control_matrix_projection_scale(B_n, phi):
+    """S with S theta = vec(B_n^-1 Phi theta) (row-major), shape (n m, k): the set ||S theta|| <= rho of
+    `project_theta` is {theta : ||B_n^-1 Phi(x, E) theta||_F <= rho}.
+
+    Inside it B_hat = B_n (I + B_n^-1 Phi theta) has sigma_min(B_hat) >= (1 - rho) sigma_min(B_n) (Weyl, with
+    ||.||_2 <= ||.||_F): for rho < 1 the estimated control matrix of that step cannot be singular, whatever the
+    basis; every B = eta B_n with |eta - 1| <= rho / sqrt(n) lies inside. Needs a square, invertible B_n.
+    """
+    n, m = B_n.shape
+    return jnp.kron(jnp.linalg.inv(B_n), jnp.eye(m)) @ phi.reshape(n * m, phi.shape[-1])
 
 
 def adaptation_step(state: AdaptationState, H_pred, y, H_track, s, dt, gains: AdaptationGains,
@@ -305,7 +262,4 @@ def adaptation_step(state: AdaptationState, H_pred, y, H_track, s, dt, gains: Ad
     if not config.enabled:
         return state
     step = exact_step if config.discretisation == "exact" else euler_step
-    new = step(state, H_pred, y, H_track, s, dt, gains, config, theta_prior)
-    if gains.projection is not None:
-        new = new.replace(theta=project_theta(new.theta, new.Gamma, gains.projection))
-    return new
+    return step(state, H_pred, y, H_track, s, dt, gains, config, theta_prior)

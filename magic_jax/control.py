@@ -22,10 +22,11 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from magic_jax.adaptation import (AdaptationConfig, AdaptationGains, AdaptationState, adaptation_step,
-                                  as_float, init_adaptation)
+                                  as_float, control_matrix_projection_scale, init_adaptation, project_theta)
 from magic_jax.basis import control_matrix_correction, regressor
 from magic_jax.interfaces import Obs
 from magic_jax.laws import tracked_velocity_law
@@ -87,10 +88,11 @@ def as_matrix(x, size):
 def make_composite_controller(law, dt, basis, gamma0, Q, R, lam, theta0=None, theta_prior=None, *,
                               law_name="full", gamma_sign=-1, discretisation="exact", adapt=True,
                               gamma_max=jnp.inf, u_min=-jnp.inf, u_max=jnp.inf, lpf_alpha=1.0,
-                              projection=None) -> ControllerParams:
+                              projection_rho=jnp.inf) -> ControllerParams:
     """ControllerParams for any law; scalars or vectors for gamma0/Q/R mean their diagonal (R is n x n).
 
-    ``projection`` (`magic_jax.adaptation.ThetaProjection`, default none) keeps theta_hat in a convex set.
+    ``projection_rho`` < 1 turns on the control-matrix projection (`control`): at every step theta_hat is kept in
+    {theta : ||B_n^-1 Phi(x, E) theta||_F <= rho}, so B_hat never becomes singular; inf (default) turns it off.
 
     Every number is cast to JAX's default float (``magic_jax.adaptation.as_float``): float32, or float64 under
     ``jax_enable_x64``. The law and the basis keep their own dtypes.
@@ -102,25 +104,25 @@ def make_composite_controller(law, dt, basis, gamma0, Q, R, lam, theta0=None, th
         law=law, dt=as_float(dt),
         adaptation=AdaptationGains(gamma0=as_matrix(gamma0, n_theta), Q=as_matrix(Q, n_theta), R=as_matrix(R, law.n),
                                    lam=as_float(lam), gamma_max=as_float(gamma_max),
-                                   projection=None if projection is None else jax.tree.map(as_float, projection)),
+                                   projection_rho=as_float(projection_rho)),
         basis=basis, theta0=theta0, theta_prior=theta_prior,
         u_min=as_float(u_min), u_max=as_float(u_max),
         lpf_alpha=as_float(lpf_alpha),
         config=AdaptationConfig(law=law_name, gamma_sign=int(gamma_sign), discretisation=discretisation,
-                                enabled=adapt),
+                                enabled=adapt, project=bool(np.isfinite(projection_rho))),
     )
 
 
 def make_controller(A, B, dt, basis, k_d, gamma0, Q, R, lam, theta0=None, theta_prior=None, *,
                     law="full", gamma_sign=-1, discretisation="exact", adapt=True, gamma_max=jnp.inf,
                     u_min=-jnp.inf, u_max=jnp.inf, sigma_floor=1e-3, lpf_alpha=1.0,
-                    projection=None) -> ControllerParams:
+                    projection_rho=jnp.inf) -> ControllerParams:
     """The tracked vehicle's controller: `magic_jax.laws.TrackedVelocityLaw` (A_n, B_n, K) with composite
     adaptation. ``law`` names the adaptation law (``"full"`` `eq:adapt_law_new` or ``"diagonal"`` `eq:adapt_law`)."""
     return make_composite_controller(
         tracked_velocity_law(A, B, k_d, sigma_floor), dt, basis, gamma0, Q, R, lam, theta0, theta_prior,
         law_name=law, gamma_sign=gamma_sign, discretisation=discretisation, adapt=adapt, gamma_max=gamma_max,
-        u_min=u_min, u_max=u_max, lpf_alpha=lpf_alpha, projection=projection)
+        u_min=u_min, u_max=u_max, lpf_alpha=lpf_alpha, projection_rho=projection_rho)
 
 
 def init_controller(params: ControllerParams) -> ControllerState:
@@ -131,6 +133,20 @@ def init_controller(params: ControllerParams) -> ControllerState:
                            B_prev=jnp.zeros((n, m)), H_prev=jnp.zeros((n, k)),
                            H_filt=jnp.zeros((n, k)), y_filt=jnp.zeros(n), started=jnp.asarray(False),
                            filter_ready=jnp.asarray(False))
+
+
+def project_control_matrix(params: ControllerParams, state: ControllerState, phi, B_n) -> ControllerState:
+    """The control-matrix projection (docs/choices.md, "never worse than constant Phi"): before B_hat is used,
+    theta_hat is projected (`magic_jax.adaptation.project_theta`, metric Gamma^-1) onto this step's convex set
+    {theta : ||B_n^-1 Phi(x_k, E_k) theta||_F <= rho}, so sigma_min(B_hat) >= (1 - rho) sigma_min(B_n) at every
+    step. Static: off (nothing traced) unless the controller was made with a finite ``projection_rho``
+    (``config.project``); the value of rho is a leaf, so sweeps can vary it."""
+    if not (params.config.enabled and params.config.project):
+        return state
+    a = state.adaptation
+    S = control_matrix_projection_scale(B_n, phi)
+    theta = project_theta(a.theta, a.Gamma, S, params.adaptation.projection_rho)
+    return state.replace(adaptation=a.replace(theta=theta.astype(a.theta.dtype)))
 
 
 def control(params: ControllerParams, state: ControllerState, obs: Obs, ref):
@@ -151,8 +167,9 @@ def control(params: ControllerParams, state: ControllerState, obs: Obs, ref):
     y_filt, H_filt = measured * y_filt, measured * H_filt
     H_pred, y = H_filt, y_filt
 
-    theta = state.adaptation.theta
     A_n, B_n = law.nominal(obs)
+    state = project_control_matrix(params, state, phi, B_n)
+    theta = state.adaptation.theta
     B_hat = B_n + control_matrix_correction(phi, theta)
     u, s, singular = law.control(obs, ref, B_hat)
     u_clipped = jnp.clip(u, params.u_min, params.u_max)

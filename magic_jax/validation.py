@@ -102,14 +102,11 @@ def validate_controller(params) -> None:
     check_nonnegative("adaptation.lam", check_scalar("adaptation.lam", g.lam))
     check_positive("adaptation.gamma_max", check_scalar("adaptation.gamma_max", g.gamma_max, allow_inf=True),
                    allow_inf=True)
-    if g.projection is not None:
-        pr = g.projection
-        check_shape("adaptation.projection.center", pr.center, (k,))
-        S = check_shape("adaptation.projection.scale", pr.scale, (k, k))
-        S_inv = check_shape("adaptation.projection.scale_inv", pr.scale_inv, (k, k))
-        check_positive("adaptation.projection.radius", check_scalar("adaptation.projection.radius", pr.radius))
-        if not np.allclose(np.asarray(S, np.float64) @ np.asarray(S_inv, np.float64), np.eye(k), atol=1e-3):
-            raise ValueError("adaptation.projection.scale_inv must be the inverse of adaptation.projection.scale")
+    rho = check_scalar("adaptation.projection_rho", g.projection_rho, allow_inf=True)
+    if params.config.project and not 0 < rho < 1:
+        raise ValueError(f"adaptation.projection_rho must be in (0, 1) when the projection is on, got {rho}")
+    if params.config.project and n != m:
+        raise ValueError(f"the control-matrix projection needs a square B_n; the law's B_n is {(n, m)}")
     c = params.config
     if c.law not in LAWS:
         raise ValueError(f"config.law must be one of {LAWS}, got {c.law!r}")

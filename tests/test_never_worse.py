@@ -5,8 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from magic_jax.adaptation import (AdaptationConfig, AdaptationGains, ThetaProjection, adaptation_step,
-                                  constant_phi_projection, information_projection, init_adaptation, project_theta)
+from magic_jax.adaptation import project_theta
 from magic_jax.basis import (AugmentedBasis, WhitenedBasis, constant_phi, control_matrix_correction, regressor,
                              regressor_information, terrain_oracle_basis, whitening_transform)
 from magic_jax.networks import init_mlp_basis
@@ -129,29 +128,28 @@ def test_regressor_information_refuses_mismatched_rows():
 project = jax.jit(project_theta)
 
 
-def in_set(theta, pr, tol=1e-4):
-    """theta (k,) or a batch (b, k) lies in the projection set."""
-    z = (jnp.atleast_2d(theta) - pr.center) @ pr.scale.T
-    return bool(jnp.all(jnp.linalg.norm(z, axis=-1) <= pr.radius * (1 + tol)))
+def in_set(theta, S, r, tol=1e-4):
+    """theta (k,) or a batch (b, k) lies in {t : ||S t|| <= r}."""
+    return bool(jnp.all(jnp.linalg.norm(jnp.atleast_2d(theta) @ S.T, axis=-1) <= r * (1 + tol)))
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_projection_lands_in_the_set_and_is_the_gamma_metric_projection(seed):
-    k = 5
-    F = random_spd(seed, k, 3.0)
-    center = jax.random.normal(jax.random.key(10 + seed), (k,))
-    pr = information_projection(F, center, nominal_power=2.0, rho=0.5)
+@pytest.mark.parametrize("seed,rows", [(0, 5), (1, 5), (2, 3), (3, 3), (4, 1)])
+def test_projection_lands_in_the_set_and_is_the_gamma_metric_projection(seed, rows):
+    k, r = 5, 0.7
+    S = jax.random.normal(jax.random.key(seed), (rows, k))   # rows < k: a cylinder
     Gamma = random_spd(20 + seed, k)
     W = jnp.linalg.inv(Gamma)
-    theta = center + 4.0 * jax.random.normal(jax.random.key(30 + seed), (k,))
-    assert not in_set(theta, pr)
-    t = project(theta, Gamma, pr)
-    assert in_set(t, pr)
+    theta = 4.0 * jax.random.normal(jax.random.key(30 + seed), (k,))
+    assert not in_set(theta, S, r)
+    t = project(theta, Gamma, S, r)
+    assert in_set(t, S, r)
+    np.testing.assert_allclose(jnp.linalg.norm(S @ t), r, rtol=1e-3)   # on the boundary
+    # feasible points: the projections of random points with the Euclidean metric, and random points inside
+    qs = 0.5 * jax.random.normal(jax.random.key(40 + seed), (200, k))
+    inside = jnp.linalg.norm(qs @ S.T, axis=-1) <= r
+    qs = jnp.concatenate([jax.vmap(lambda q: project(q, jnp.eye(k), S, r))(qs[:20]), qs[inside]])
+    assert in_set(qs, S, r)
     # variational inequality of the W-metric projection onto a convex set: (theta - t)^T W (q - t) <= 0 for q in it
-    qs = center + 0.3 * jax.random.normal(jax.random.key(40 + seed), (200, k))
-    inside = jnp.linalg.norm((qs - center) @ pr.scale.T, axis=-1) <= pr.radius
-    qs = jnp.concatenate([jax.vmap(lambda q: project(q, jnp.eye(k), pr))(qs[:20]), qs[inside]])
-    assert in_set(qs, pr)
     vi = jnp.einsum("k,kj,bj->b", theta - t, W, qs - t)
     assert float(vi.max()) <= 1e-3 * float(jnp.sqrt((theta - t) @ W @ (theta - t)))
     # non-expansive towards every point of the set in the Gamma^-1 metric (the Lyapunov argument)
@@ -161,69 +159,80 @@ def test_projection_lands_in_the_set_and_is_the_gamma_metric_projection(seed):
 
 
 def test_projection_leaves_theta_inside_the_set_unchanged():
-    pr = information_projection(random_spd(1, 4), jnp.zeros(4), nominal_power=1.0, rho=1.0)
+    S = jax.random.normal(jax.random.key(1), (4, 6))
     for s in range(10):
-        theta = 0.05 * jax.random.normal(jax.random.key(s), (4,))
-        assert in_set(theta, pr)
-        np.testing.assert_array_equal(project(theta, random_spd(s, 4), pr), theta)
+        theta = 0.05 * jax.random.normal(jax.random.key(s), (6,))
+        assert in_set(theta, S, 1.0)
+        np.testing.assert_array_equal(project(theta, random_spd(s, 6), S, 1.0), theta)
 
 
-def test_constant_phi_projection_keeps_b_hat_away_from_singular():
+@pytest.mark.parametrize("basis", ["constant", "random"])
+def test_control_matrix_projection_keeps_b_hat_away_from_singular(basis):
+    from magic_jax.adaptation import control_matrix_projection_scale
+
     rho = 0.9
-    pr = constant_phi_projection(B_N, rho)
     sigma_n = float(jnp.linalg.svd(B_N, compute_uv=False).min())
-    phi = constant_phi()(None, None)
-    for s in range(20):
-        theta = 5.0 * jax.random.normal(jax.random.key(s), (4,))
-        t = project(theta, random_spd(s, 4), pr)
+    for s in range(12):
+        phi = (constant_phi()(None, None) if basis == "constant"
+               else jax.random.normal(jax.random.key(100 + s), (2, 2, 7)))
+        theta = 5.0 * jax.random.normal(jax.random.key(s), (phi.shape[-1],))
+        t = project(theta, random_spd(s, phi.shape[-1]), control_matrix_projection_scale(B_N, phi), rho)
         B_hat = B_N + control_matrix_correction(phi, t)
         assert float(jnp.linalg.svd(B_hat, compute_uv=False).min()) >= (1 - rho) * sigma_n * (1 - 1e-4)
-    with pytest.raises(ValueError, match="rho"):
-        constant_phi_projection(B_N, 1.0)
+    # every B = eta B_n with |eta - 1| <= rho / sqrt(n) is inside, so the truth is never cut off
+    S = control_matrix_projection_scale(B_N, constant_phi()(None, None))
+    assert in_set((0.4 - 1.0) * B_N.reshape(-1), S, rho)
 
 
-def test_a_run_driven_towards_singular_b_hat_stays_bounded_and_recovers():
-    """Constant Phi, full law: 20 s of residuals claiming the plant has no input gain (B = 0), then 40 s of the
-    true B = 0.6 B_n. Without the projection sigma_min(B_hat) collapses; with it, it stays above (1 - rho)
-    sigma_min(B_n), and theta_hat then converges to the truth."""
-    dt, rho = 0.05, 0.9
-    phi = constant_phi()(None, None)
-    sigma_n = float(jnp.linalg.svd(B_N, compute_uv=False).min())
-    config = AdaptationConfig(law="full")
+def test_a_closed_loop_driven_towards_singular_b_hat_stays_bounded_and_recovers():
+    """Constant Phi, full law, on a plant that loses its input gain for 20 s (eta 0.02: the adaptation drives
+    B_hat towards singular) and then has eta 0.6 for 40 s. With the control-matrix projection sigma_min(B_hat)
+    stays above (1 - rho) sigma_min(B_n) at every step, everything stays finite, and B_hat then converges to
+    the truth and the velocity tracks again."""
+    from envs.tracked_analytic import TrackedAnalyticWorld, uniform_terrain
+    from magic_jax.control import control, init_controller, make_controller
+    from magic_jax.reference import random_velocity_reference
+    from magic_jax.vehicle import nominal_matrices
 
-    def run(projection):
-        gains = AdaptationGains(gamma0=0.5 * jnp.eye(4), Q=jnp.eye(4), R=0.1 * jnp.eye(2), lam=jnp.asarray(0.01),
-                                projection=projection)
-        us = jax.random.uniform(jax.random.key(0), (1200, 2), minval=-1.0, maxval=1.0)
-        B_true = jnp.where(jnp.arange(1200)[:, None, None] < 400, 0.0 * B_N, 0.6 * B_N)
+    dt, rho, n_steps, switch = 0.05, 0.9, 1200, 400
+    world = TrackedAnalyticWorld(dt=dt)
+    wp_lost, wp_back = (world.default_params(terrain=uniform_terrain(eta=e)) for e in (0.02, 0.6))
+    A, B = nominal_matrices(wp_lost.vehicle)
+    sigma_n = float(jnp.linalg.svd(B, compute_uv=False).min())
+    ref = random_velocity_reference(jax.random.key(3), n_steps, dt)
 
-        def step(state, inp):
-            u, Bt = inp
-            H = regressor(phi, u)
-            y = (Bt - B_N) @ u
-            state = adaptation_step(state, H, y, H, jnp.zeros(2), dt, gains, config, jnp.zeros(4))
-            B_hat = B_N + control_matrix_correction(phi, state.theta)
-            return state, (jnp.linalg.svd(B_hat, compute_uv=False).min(), B_hat)
+    def run(projection_rho):
+        cp = make_controller(A, B, dt, constant_phi(), k_d=[0.05, 0.1], gamma0=0.5, Q=1.0, R=0.1, lam=0.01,
+                             projection_rho=projection_rho)
 
-        _, (smin, B_hat) = jax.lax.scan(step, init_adaptation(jnp.zeros(4), gains), (us, B_true))
-        return smin, B_hat
+        def step(carry, k):
+            ws, cs = carry
+            wp = jax.tree.map(lambda a, b: jnp.where(k < switch, a, b), wp_lost, wp_back)
+            sample = jax.tree.map(lambda a: a[k], ref)
+            u, cs, info = control(cp, cs, world.observe(wp, ws), sample)
+            ws = world.step(wp, ws, u)
+            smin = jnp.linalg.svd(B + info.phi_theta, compute_uv=False).min()
+            return (ws, cs), (smin, info.phi_theta, jnp.linalg.norm(world.observe(wp, ws).x - sample.v))
 
-    smin_free, _ = run(None)
-    smin, B_hat = run(constant_phi_projection(B_N, rho))
-    assert float(smin_free[:400].min()) < 0.05 * sigma_n          # the attack works without the guard
-    assert float(smin.min()) >= (1 - rho) * sigma_n * (1 - 1e-4)  # the guard holds
-    assert bool(jnp.all(jnp.isfinite(B_hat)))
-    np.testing.assert_allclose(B_hat[-1], 0.6 * B_N, atol=0.05)     # and it recovers
+        init = (world.reset(wp_lost, jax.random.key(0)), init_controller(cp))
+        return jax.jit(lambda: jax.lax.scan(step, init, jnp.arange(n_steps))[1])()
+
+    smin_free, _, _ = run(jnp.inf)
+    smin, dB, err = run(rho)
+    assert float(smin_free[:switch].min()) < 0.1 * sigma_n           # the plant drives B_hat towards singular
+    assert float(smin.min()) >= (1 - rho) * sigma_n * (1 - 1e-4)      # the projection holds at every step
+    assert bool(jnp.all(jnp.isfinite(dB))) and bool(jnp.all(jnp.isfinite(err)))
+    np.testing.assert_allclose(B + dB[-1], 0.6 * B, atol=0.1 * float(jnp.abs(B).max()))   # recovers the truth
+    assert float(err[-200:].mean()) < 0.1 * float(err[switch:switch + 100].max())          # and tracks again
 
 
 def test_projection_validation_names_the_field():
     from magic_jax.control import make_controller
     from magic_jax.validation import validate_controller
 
-    bad = ThetaProjection(center=jnp.zeros(4), scale=jnp.eye(4), scale_inv=2.0 * jnp.eye(4), radius=jnp.asarray(1.0))
     cp = make_controller(jnp.diag(jnp.array([-2.0, -3.0])), B_N, 0.05, constant_phi(), k_d=[0.05, 0.1], gamma0=0.01,
-                         Q=1.0, R=0.1, lam=0.01, projection=bad)
-    with pytest.raises(ValueError, match="scale_inv"):
+                         Q=1.0, R=0.1, lam=0.01, projection_rho=1.5)
+    with pytest.raises(ValueError, match="projection_rho"):
         validate_controller(cp)
 
 
