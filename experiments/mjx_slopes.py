@@ -302,7 +302,7 @@ def _never_worse_text(summary: dict) -> list:
              "(one-hot features), with one control-matrix error per terrain fitted by least squares on the training "
              "drives repeated on that world, theta_0 exact (`oracle_phi_theta0_zero`: theta_0 = 0). "
              "`constant_phi_proj`, `dnn_phi_aug` ([Phi_dnn, Phi_const]), `dnn_phi_white` (whitened theta "
-             "coordinates) and the `_proj` rows (theta projected onto a set around theta_0) are ours "
+             "coordinates) and the `_proj` rows (the control-matrix projection: B_hat kept away from singular at every step) are ours "
              "(docs/choices.md).", "", reductions_table(red), ""]
     fit = body.get("oracle_fit") or {}
     for t, f in fit.items():

@@ -350,13 +350,13 @@ def report_markdown(summary: dict, reductions: dict) -> str:
     lines += ["## Controllers that are not in the paper", "",
               "- `oracle_phi`, `oracle_phi_theta0_zero`: the ceiling. The terrain-oracle basis (true eta per terrain, "
               "read from one-hot terrain features), with theta_0 exact and with theta_0 = 0, same law and gains.",
-              "- `constant_phi_proj`: constant Phi with theta projected onto ||B_n^-1 Phi theta||_F <= rho "
-              "(B_hat never singular).",
+              "- `constant_phi_proj`: constant Phi with the control-matrix projection (below).",
               "- `dnn_phi_aug`: the augmented basis [Phi_dnn, Phi_const], theta_0 = [theta_converged, 0].",
               "- `dnn_phi_white`: the DNN basis in whitened theta coordinates (the regressor's directions carry equal "
               "information over the training log).",
-              "- `_proj`: theta projected, in the metric of Gamma^-1, onto the set where the modelled action moves at "
-              f"most rho = {cfg.get('projection_rho')} (RMS over the training log) from theta_0's (docs/choices.md).",
+              "- `_proj`: the control-matrix projection: at every step theta_hat is projected, in the metric of "
+              f"Gamma^-1, onto ||B_n^-1 Phi(x, E) theta||_F <= rho = {cfg.get('projection_rho')}, so sigma_min(B_hat) "
+              ">= (1 - rho) sigma_min(B_n) (docs/choices.md).",
               "",
               "## What differs from the paper and why", "",
               "- Terrain images are procedural (no photographs can be shipped); features come from the "
