@@ -320,12 +320,23 @@ def report_markdown(summary: dict, reductions: dict) -> str:
              f"per run, device {summary['device']}, encoder {cfg['encoder']['encoder']} (feature_dim "
              f"{cfg['encoder']['feature_dim']}), checkpoint step {cfg['checkpoint_step']}. Gains of "
              f"tab:control_coeffs_sim; adaptation {cfg['adaptation']}.", "",
-             "| scenario | cumulative-error reduction, DNN Phi vs constant Phi (median over seeds) | paper |",
-             "|---|---|---|"]
+             "Cumulative-error reduction against constant Phi, median over seeds, with its paired bootstrap 95% "
+             "interval; the ceiling is the terrain oracle (`oracle_phi`).", "",
+             "| scenario | DNN Phi (paper's) | DNN Phi augmented + projection | DNN Phi whitened + projection "
+             "| ceiling | paper |",
+             "|---|---|---|---|---|---|"]
     paper = {"in_distribution": f"{PAPER_REDUCTION_PCT}%", "night": "DNN stays ahead (no number)",
              "adversarial": "DNN stays ahead (no number)"}
+
+    def cell(red, name):
+        r = red.get(name, {}).get("median")
+        return "-" if r is None else f"{r['value']:.1f}% [{r['ci95'][0]:.1f}, {r['ci95'][1]:.1f}]"
+
     for s, r in reductions.items():
-        lines.append(f"| {s} | {r:.1f}% | {paper.get(s, '')} |")
+        red = summary["scenarios"][s].get("reductions_vs_constant") or {}
+        first = cell(red, "dnn_phi") if red else f"{r:.1f}%"
+        lines.append(f"| {s} | {first} | {cell(red, 'dnn_phi_aug_proj')} | {cell(red, 'dnn_phi_white_proj')} | "
+                     f"{cell(red, 'oracle_phi')} | {paper.get(s, '')} |")
     lines.append("")
     for s, body in summary["scenarios"].items():
         lines += [f"## {s}", "", metrics_table(body["controllers"]), ""]
