@@ -385,7 +385,8 @@ def report_markdown(summary: dict) -> str:
                           + "".join(f" | {u_v[speed][n]['median']:.2f}" for n in names if u_v) + " |")
     return "\n".join([
         "# Ackermann car (sec:experiments_traxxas) on the analytic dynamic bicycle, ours beside the paper", "",
-        f"{summary['n_seeds']} runs per controller: a {cfg['radius_m']} m circle at {cfg['speed']} m/s for "
+        f"{summary['n_seeds']} runs per controller ({harness.seed_text(summary['seeds'])}; rerun with `make eval "
+        f"SEED_LIST=...`): a {cfg['radius_m']} m circle at {cfg['speed']} m/s for "
         f"{cfg['duration_s']} s crossing {cfg['terrains'][0]} (mu {cfg['mu'][0]}) and {cfg['terrains'][1]} "
         f"(mu {cfg['mu'][1]}); nominal C_y {cfg['C_y_nominal']:.0f} N/rad (mu {cfg['mu_nominal']}); gains of "
         f"tab:control_coeffs_ackermann; DNN Phi checkpoint step {cfg['checkpoint_step']}; device "

@@ -251,3 +251,12 @@ def training_log(info: dict, default_path: str):
                 return log
     raise ValueError(f"the checkpoint's training log (sha256 {want}) is neither at {data.get('path')} nor at "
                      f"{default_path}; rerun make train")
+
+
+def seed_text(seeds) -> str:
+    """How a report names its seed set, so a reader can rerun it (``make eval SEED_LIST=...``): a range as
+    "seeds a-b", anything else listed."""
+    seeds = [int(s) for s in seeds]
+    if seeds and seeds == list(range(seeds[0], seeds[-1] + 1)) and len(seeds) > 2:
+        return f"seeds {seeds[0]}-{seeds[-1]}"
+    return "seeds " + ",".join(str(s) for s in seeds)

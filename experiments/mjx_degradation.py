@@ -461,7 +461,8 @@ def report_markdown(summary: dict) -> str:
     f8 = cfg["figure8"]
     return "\n".join([
         "# Track degradation (tab:tracking_error_fault) in MuJoCo/MJX, ours beside the paper", "",
-        f"{summary['n_seeds']} runs per controller; figure 8 of {2 * f8['size']} m x {f8['size']} m, period "
+        f"{summary['n_seeds']} runs per controller ({harness.seed_text(summary['seeds'])}; rerun with `make eval-mjx "
+        f"SEED_LIST=...`); figure 8 of {2 * f8['size']} m x {f8['size']} m, period "
         f"{f8['period_s']} s, {f8['laps']} laps on flat concrete; right track's commanded speed -"
         f"{cfg['degradation']['factor'] * 100:.0f} % on a {period} s step function, "
         f"downstream of the controller; gains of tab:control_coeffs_slopes; {_limits_text(cfg['u_limits'])}; "

@@ -254,7 +254,8 @@ def report_markdown(summary: dict, improvement: float) -> str:
     sy = cfg["sysid"]
     return "\n".join([
         "# Slopes (sec:experiments_mars_slopes_JPL) in MuJoCo/MJX, ours beside the paper", "",
-        f"{summary['n_seeds']} runs per controller (paper: 5), straight line across flagstone then gravel, "
+        f"{summary['n_seeds']} runs per controller ({harness.seed_text(summary['seeds'])}; rerun with `make eval-mjx "
+        f"SEED_LIST=...`; paper: 5), straight line across flagstone then gravel, "
         f"{cfg['duration_s']:.1f} s at {cfg['eval']['speed']} m/s; gains of tab:control_coeffs_slopes; "
         f"A_n, B_n from system identification on flat concrete (k1 {sy['k1']:.3f}, tau_v {sy['tau_v']:.3f} s, "
         f"k2 {sy['k2']:.3f}, tau_omega {sy['tau_omega']:.3f} s); DNN Phi trained on 20 min of logged slope driving "

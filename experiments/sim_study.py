@@ -312,11 +312,8 @@ def reductions_table(red: dict) -> str:
 
 def report_markdown(summary: dict, reductions: dict) -> str:
     cfg = summary["config"]
-    seeds = summary.get("seeds", [])
-    seed_text = (f"seeds {seeds[0]}-{seeds[-1]}" if seeds and list(seeds) == list(range(seeds[0], seeds[-1] + 1))
-                 else f"seeds {list(seeds)}")
     lines = ["# Simulation study (sec:simulation), ours beside the paper", "",
-             f"{summary['n_seeds']} runs ({seed_text}; rerun with `make eval SEED_LIST=...`), {cfg['duration_s']} s "
+             f"{summary['n_seeds']} runs ({harness.seed_text(summary['seeds'])}; rerun with `make eval SEED_LIST=...`), {cfg['duration_s']} s "
              f"per run, device {summary['device']}, encoder {cfg['encoder']['encoder']} (feature_dim "
              f"{cfg['encoder']['feature_dim']}), checkpoint step {cfg['checkpoint_step']}. Gains of "
              f"tab:control_coeffs_sim; adaptation {cfg['adaptation']}.", "",

@@ -30,3 +30,21 @@ def test_analysis_without_a_point_reaching_the_headline_names_the_best():
     summary = {"n_seeds": 3, "config": dict(cfg.to_dict(), paper_gains=gains.table("sim").to_dict()),
                "scenarios": {"points": {"rows": rows, "analysis": an}}}
     assert "No point reaches" in report_markdown(summary)
+
+
+def test_reductions_with_ceiling_and_seed_text():
+    import numpy as np
+
+    from experiments.harness import reductions_with_ceiling, seed_text
+
+    rng = np.random.default_rng(0)
+    base = 1.0 + rng.random(40)
+    per_seed = {"constant_phi": base, "dnn_phi": 0.6 * base, "oracle_phi": 0.5 * base}
+    red = reductions_with_ceiling(per_seed, "constant_phi", "oracle_phi")
+    assert set(red) == {"dnn_phi", "oracle_phi"}
+    np.testing.assert_allclose(red["dnn_phi"]["median"]["value"], 40.0)
+    np.testing.assert_allclose(red["oracle_phi"]["mean"]["share_of_ceiling"], 1.0)
+    np.testing.assert_allclose(red["dnn_phi"]["mean"]["share_of_ceiling"], 0.8)
+    lo, hi = red["dnn_phi"]["median"]["ci95"]
+    assert lo <= 40.0 + 1e-9 and hi >= 40.0 - 1e-9     # a constant ratio: the interval collapses onto the value
+    assert seed_text(range(40)) == "seeds 0-39" and seed_text([3, 5]) == "seeds 3,5"
