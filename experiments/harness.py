@@ -206,21 +206,18 @@ def reductions_with_ceiling(per_seed: dict, baseline: str = "constant_phi", ceil
 
 @dataclasses.dataclass(frozen=True)
 class BasisStatistics:
-    """What the whitened controllers (`experiments.gains.NEVER_WORSE`) take from a basis's training log: the
-    regressor information of the basis, of the augmented basis [Phi, Phi_const] (reported) and of constant Phi
-    (`magic_jax.basis.regressor_information`), and the nominal action P = mean ||B_n u||^2 (reported)."""
+    """What the whitened controllers (``dnn_phi_white*``, `experiments.gains`) take from a basis's training log:
+    the regressor information of the basis and of constant Phi (`magic_jax.basis.regressor_information`)."""
 
     F_dnn: np.ndarray
-    F_aug: np.ndarray
     F_const: np.ndarray
-    nominal_power: float
     rows: int
 
 
 def basis_statistics(basis, log, B_n, max_rows: int = 50_000) -> BasisStatistics:
     """``BasisStatistics`` over the valid steps of a `magic_jax.dataset.DrivingLog` (every k-th step, at most
-    ``max_rows``; deterministic)."""
-    from magic_jax.basis import AugmentedBasis, constant_phi, regressor_information
+    ``max_rows``; deterministic); ``B_n`` gives constant Phi's shape (n, m)."""
+    from magic_jax.basis import constant_phi, regressor_information
 
     T = log.x.shape[1]
     valid = np.arange(T)[None, :] < np.asarray(log.lengths)[:, None]
@@ -229,12 +226,8 @@ def basis_statistics(basis, log, B_n, max_rows: int = 50_000) -> BasisStatistics
         raise ValueError("the driving log has no valid steps")
     stride = max(1, x.shape[0] // max_rows)
     x, e, u = x[::stride], e[::stride], u[::stride]
-    n, m = np.asarray(B_n).shape
-    const = constant_phi(n, m)
     F = lambda b: np.asarray(regressor_information(b, x, e, u), np.float64)  # noqa: E731
-    power = float(np.mean(np.sum((u @ np.asarray(B_n, np.float64).T) ** 2, axis=-1)))
-    return BasisStatistics(F_dnn=F(basis), F_aug=F(AugmentedBasis(basis, const)), F_const=F(const),
-                           nominal_power=power, rows=int(x.shape[0]))
+    return BasisStatistics(F_dnn=F(basis), F_const=F(constant_phi(*np.shape(B_n))), rows=int(x.shape[0]))
 
 
 def training_log(info: dict, default_path: str):

@@ -253,3 +253,18 @@ def test_fitted_oracle_recovers_per_terrain_control_matrices():
                                    rtol=1e-6)
         np.testing.assert_array_equal(control_matrix_correction(basis(None, jnp.eye(3)[j]), jnp.zeros(4)),
                                       jnp.zeros((2, 2)))
+
+
+def test_basis_statistics_use_only_the_valid_steps_of_the_log():
+    from experiments.harness import basis_statistics
+    from magic_jax.dataset import DrivingLog
+
+    x, e, u = samples(5, rows=60)
+    log = DrivingLog(x=x.reshape(2, 30, 2), u=u.reshape(2, 30, 2), E=e.reshape(2, 30, 5), y=jnp.zeros((2, 30, 2)),
+                     lengths=jnp.array([30, 10]))
+    st = basis_statistics(constant_phi(), log, B_N)
+    assert st.rows == 40
+    keep = np.r_[np.arange(30), 30 + np.arange(10)]
+    np.testing.assert_allclose(st.F_const, regressor_information(constant_phi(), x[keep], e[keep], u[keep]),
+                               rtol=1e-5)
+    np.testing.assert_allclose(st.F_dnn, st.F_const, rtol=1e-6)
