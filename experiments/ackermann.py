@@ -41,12 +41,16 @@ from experiments.config import Config, Gains
 from magic_jax.ackermann import CarParams, PathReference, lateral_law, path_errors
 from magic_jax.basis import constant_phi
 from magic_jax.control import make_composite_controller
+from magic_jax.interfaces import Obs
 from magic_jax.meta_learning import TrainConfig
 from magic_jax.metrics import seed_statistics
 from magic_jax.reference import PositionGains, PositionReference, circle_trajectory
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
 
 CONTROLLERS = ("pd", "constant_phi", "dnn_phi")
+# the ceiling (not in the paper, docs/choices.md): a basis that knows the terrain under the car, B = (mu / mu_nominal)
+# B_n per terrain (exact for the linear tyre: C_y is proportional to mu), read from one-hot terrain features
+ORACLES = ("oracle_phi", "oracle_phi_theta0_zero")
 PAPER_CLAIM = ("the adaptive controllers converge in e_perp and v_y where nonlinear PD keeps an error when the car "
                "crosses concrete and grass (fig:trajectories_traxxas; no numbers given)")
 
@@ -78,6 +82,7 @@ class AckermannConfig(Config):
     collect_u_low: tuple = (1.0, -0.25)
     collect_u_high: tuple = (3.0, 0.25)
     train: TrainConfig = TrainConfig(steps=1000)   # tab:hyperparameters except steps (CPU budget)
+    oracles: tuple = ORACLES           # ceiling rows at the circle's speed (() to skip)
 
 
 def default_config() -> AckermannConfig:
@@ -122,6 +127,35 @@ class BoundaryLayout:
         xy = cell_centres(params.terrain)
         ids = (xy[..., 0] * jnp.cos(a) + xy[..., 1] * jnp.sin(a) >= shift).astype(jnp.int32)
         return params.replace(terrain=relayout(params.terrain, ids, params.tiles))
+
+
+def oracle_world(world, params):
+    """(world, params) with one-hot terrain features (and one-hot tiles, so the per-seed ``BoundaryLayout`` keeps them
+    one-hot): the same car, starts and noise, so its runs pair with ``world``'s seed by seed."""
+    k = int(params.mu.shape[0])
+    onehot = jnp.eye(k, dtype=jnp.float32)
+    t = params.terrain
+    ow = AckermannAnalyticWorld(dt=world.dt, feature_dim=k, wrap_map=world.wrap_map)
+    return ow, params.replace(terrain=t.replace(features=onehot[t.terrain_ids]), tiles=onehot.reshape(k, 1, 1, k))
+
+
+def oracle_controllers(config: AckermannConfig, law, names) -> dict:
+    """The ceiling rows: the terrain-oracle basis with eta = mu / mu_nominal (theta_0 exact, and 0), same gains."""
+    from magic_jax.basis import terrain_oracle_basis
+
+    g = config.gains
+    common = dict(gamma0=g.gamma0, Q=g.Q, R=g.R, lam=g.lam, law_name="diagonal", u_min=-law.delta_max,
+                  u_max=law.delta_max)
+    B = law.nominal(Obs(pose=jnp.zeros(3), v=jnp.array([config.speed, 0.0]), x=jnp.zeros(2), features=jnp.zeros(1),
+                        terrain=jnp.asarray(0)))[1]
+    oracle = terrain_oracle_basis(B, jnp.asarray(config.mu, jnp.float32) / config.mu_nominal)
+    k = oracle.shape[-1]
+    builders = {"oracle_phi": lambda: make_composite_controller(law, config.dt, oracle, theta0=jnp.ones(k), **common),
+                "oracle_phi_theta0_zero": lambda: make_composite_controller(law, config.dt, oracle, **common)}
+    unknown = [n for n in names if n not in builders]
+    if unknown:
+        raise ValueError(f"unknown oracle controllers {unknown}; expected some of {sorted(builders)}")
+    return {n: builders[n]() for n in names}
 
 
 def nominal_law(config: AckermannConfig, car: CarParams):
@@ -272,7 +306,7 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
     controllers = make_controllers(config, law, basis, info)
     n_steps = int(round(config.duration_s / config.dt))
 
-    def evaluate(speed, run_seeds, keep):
+    def evaluate(speed, run_seeds, keep, world=world, params=params, controllers=controllers, label=""):
         _, ref = circle_reference(config, speed)
         p = circle_start(config, params, speed)
         per_run = {}
@@ -284,11 +318,19 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
 
         stats, trajs = harness.evaluate(world, p, controllers, harness.fixed_reference(ref), run_seeds, n_steps,
                                         randomize=BoundaryLayout(config.layout_angle_deg, config.layout_shift_m),
-                                        stats_fn=stats_fn, label=f"circle {speed} m/s", say=say,
+                                        stats_fn=stats_fn, label=f"circle {speed} m/s{label}", say=say,
                                         metric="e_perp_rms", keep=keep)
         return stats, trajs, per_run
 
     stats, trajs, per_run = evaluate(config.speed, seeds, keep=figures)
+    if config.oracles:
+        ow, op = oracle_world(world, params)
+        ostats, otrajs, oper = evaluate(config.speed, seeds, keep=figures, world=ow, params=op,
+                                        controllers=oracle_controllers(config, law, config.oracles),
+                                        label=" (ceiling)")
+        stats.update(ostats)
+        trajs.update(otrajs)
+        per_run.update(oper)
     sweep, sweep_u_v = {}, {}
     for speed in config.speed_sweep:
         st, _, _ = evaluate(float(speed), seeds[:config.sweep_seeds], keep=False)
@@ -296,7 +338,13 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
         sweep_u_v[f"{float(speed):g}"] = {k: v["u_v_max"] for k, v in st.items()}
     pd = stats["pd"]["e_perp_rms"]["median"]
     reductions = {k: harness.reduction_pct(pd, stats[k]["e_perp_rms"]["median"]) for k in controllers if k != "pd"}
+    e_runs = {k: np.asarray(v[0]["e_perp_rms"]) for k, v in per_run.items()}
     scenarios = {"circle": {"controllers": stats, "e_perp_rms_reduction_pct_vs_pd": reductions,
+                            "reductions_vs_pd": (harness.reductions_with_ceiling(e_runs, "pd", "oracle_phi")
+                                                 if len(seeds) > 1 else {}),
+                            "reductions_vs_constant": (harness.reductions_with_ceiling(e_runs, "constant_phi",
+                                                                                       "oracle_phi")
+                                                       if len(seeds) > 1 else {}),
                             "paper": PAPER_CLAIM},
                  "speed_sweep": {"seeds": seeds[:config.sweep_seeds], "e_perp_rms_by_speed": sweep,
                                  "u_v_max_by_speed": sweep_u_v}}
@@ -394,6 +442,7 @@ def report_markdown(summary: dict) -> str:
         metrics_table(st, metrics=metrics), "",
         "Median RMS e_perp reduction vs nonlinear PD: " + ", ".join(f"{k} {v:.0f} %" for k, v in red.items()) + ".",
         "", f"Paper: {body['circle']['paper']}.", "",
+        *_ceiling_text(body["circle"]),
         f"## Speed sweep ({len(body['speed_sweep']['seeds'])} runs per point)", "", *sweep_rows, "",
         "![e_perp and v_y](trajectories.png) ![adaptation](adaptation.png)", "",
         "## What differs from the paper", "",
@@ -408,6 +457,20 @@ def report_markdown(summary: dict) -> str:
          "(docs/ackermann.md)." if cfg.get("reference", "time") == "path" else
          "- The car tracks the time-parametrised p_d(t); the speed law u_v = |v_d| - k_s e_par (correction clipped "
          "to +-1.5 m/s) is ours: the paper's speed controller is not given."), ""])
+
+
+def _ceiling_text(circle: dict) -> list:
+    """The ceiling's section: RMS e_perp reductions vs PD and vs constant Phi, bootstrap intervals, shares."""
+    from experiments.sim_study import reductions_table
+
+    if not circle.get("reductions_vs_pd"):
+        return []
+    return ["## Ceiling (not in the paper)", "",
+            "`oracle_phi`: a basis that knows the terrain under the car (one-hot features), B = (mu / mu_nominal) B_n "
+            "per terrain (exact for the linear tyre, C_y proportional to mu), theta_0 exact; `oracle_phi_theta0_zero`: "
+            "theta_0 = 0. Same gains and seeds. RMS e_perp reductions, paired bootstrap 95 % intervals over the runs.",
+            "", "Against PD:", "", reductions_table(circle["reductions_vs_pd"]), "", "Against constant Phi:", "",
+            reductions_table(circle["reductions_vs_constant"]), ""]
 
 
 def main(argv=None):
