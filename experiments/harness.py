@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from magic_jax.metrics import seed_statistics
-from magic_jax.rollout import run_monte_carlo, trajectory_metrics
+from magic_jax.rollout import divergence_record, first_nonfinite_steps, run_monte_carlo, trajectory_metrics
 
 
 def seed_keys(seeds) -> jax.Array:
@@ -34,12 +34,19 @@ def step_counts(traj) -> dict:
             "gamma_bound_steps": int(np.asarray(traj.gamma_bounded).sum())}
 
 
-def controller_statistics(traj, dt: float, metrics: dict | None = None) -> dict:
+def controller_statistics(traj, dt: float, metrics: dict | None = None, seeds=None) -> dict:
     """Per-controller statistics over seeds: every metric of ``trajectory_metrics`` (median, p25, p75, mean,
-    std; pass ``metrics`` when the per-run values are already computed) and the ``step_counts``."""
+    std and ``n``; pass ``metrics`` when the per-run values are already computed), the ``step_counts`` and the
+    ``divergence_record`` (``seeds`` names the runs). Seeds that went non-finite are left out of every
+    metric's statistics (each says how many seeds it covers in ``n``) and listed with their first
+    non-finite step in ``diverged_seeds``."""
     m = trajectory_metrics(traj, dt) if metrics is None else metrics
-    out = {k: seed_statistics(np.asarray(v)) for k, v in m.items()}
+    diverged = first_nonfinite_steps(traj) >= 0
+    out = {k: seed_statistics(np.where(diverged.reshape((-1,) + (1,) * (np.ndim(v) - 1)), np.nan,
+                                       np.asarray(v, np.float64)))
+           for k, v in m.items()}
     out.update(step_counts(traj))
+    out.update(divergence_record(traj, seeds))
     return out
 
 
@@ -54,11 +61,15 @@ def evaluate(world, world_params, controllers: dict, make_reference, seeds, n_st
     """Run every controller over ``seeds`` (one jitted Monte-Carlo per controller) and summarise it.
 
     ``stats_fn(name, traj) -> dict`` replaces ``controller_statistics``; ``keep`` returns the trajectories
-    (as NumPy) for figures. Returns (stats by controller, trajectories by controller or {}).
+    (as NumPy) for figures. A seed that goes NaN/inf does not stop the run or touch the other seeds (they are
+    independent under vmap): every controller's stats carry the ``divergence_record`` (``n_seeds``,
+    ``n_finite``, ``diverged_seeds`` with each seed's first non-finite step) and each metric's ``n``.
+    Returns (stats by controller, trajectories by controller or {}).
     """
     from tqdm import tqdm
 
     keys = seed_keys(seeds)
+    seeds = [int(s) for s in seeds]
     stats, trajs = {}, {}
     bar = tqdm(controllers.items(), total=len(controllers), desc=label or "evaluate", unit="controller",
                leave=False, disable=None)   # shown on a terminal only; logs keep the lines below
@@ -66,11 +77,17 @@ def evaluate(world, world_params, controllers: dict, make_reference, seeds, n_st
         bar.set_postfix_str(name)
         t0 = time.time()
         traj = jax.tree.map(np.asarray, run_monte_carlo(world, world_params, cp, make_reference, keys, n_steps,
-                                                        randomize=randomize))
-        stats[name] = controller_statistics(traj, world.dt) if stats_fn is None else stats_fn(name, traj)
+                                                        randomize=randomize, check=False))
+        if stats_fn is None:
+            stats[name] = controller_statistics(traj, world.dt, seeds=seeds)
+        else:
+            stats[name] = {**stats_fn(name, traj), **divergence_record(traj, seeds)}
         if keep:
             trajs[name] = traj
-        say(f"  {label:16s} {name:24s} {time.time() - t0:6.1f} s  {metric} median {stats[name][metric]['median']:.4g}",
+        rec = stats[name]
+        gone = (f"  ({rec['n_seeds'] - rec['n_finite']} of {rec['n_seeds']} seeds went non-finite: "
+                f"{', '.join(str(d['seed']) for d in rec['diverged_seeds'][:5])})" if rec["diverged_seeds"] else "")
+        say(f"  {label:16s} {name:24s} {time.time() - t0:6.1f} s  {metric} median {rec[metric]['median']:.4g}{gone}",
             flush=True)
     return stats, trajs
 
@@ -103,7 +120,7 @@ def velocity_reference_fn(r, n_steps: int, dt: float) -> VelocityReferenceFn:
 
 
 def reduction_pct(baseline: float, ours: float) -> float:
-    """(baseline - ours) / baseline in percent."""
+    """(baseline - ours) / baseline in percent (NaN when either is NaN, e.g. every seed diverged)."""
     return 100.0 * (baseline - ours) / baseline
 
 

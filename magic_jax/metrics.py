@@ -46,7 +46,16 @@ def cumulative_error(v, v_ref, dt):
 
 
 def seed_statistics(values) -> dict:
-    """median, p25, p75, mean, std over seeds (axis 0) of a per-seed metric."""
+    """median, p25, p75, mean, std over seeds (axis 0) of a per-seed metric, over its finite values only, and
+    ``n``: how many seeds those statistics cover (the others went NaN/inf; every statistic is NaN when none is
+    finite). With every value finite the statistics are those of all of them."""
     x = np.asarray(values, dtype=np.float64)
+    x = x.reshape(x.shape[0], -1) if x.ndim > 1 else x.reshape(-1)
+    ok = np.isfinite(x) if x.ndim == 1 else np.isfinite(x).all(axis=1)
+    x = x[ok]
+    if x.shape[0] == 0:
+        nan = float("nan")
+        return {"median": nan, "p25": nan, "p75": nan, "mean": nan, "std": nan, "n": 0}
     return {"median": float(np.median(x)), "p25": float(np.percentile(x, 25)),
-            "p75": float(np.percentile(x, 75)), "mean": float(np.mean(x)), "std": float(np.std(x))}
+            "p75": float(np.percentile(x, 75)), "mean": float(np.mean(x)), "std": float(np.std(x)),
+            "n": int(x.shape[0])}

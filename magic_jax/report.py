@@ -65,14 +65,26 @@ METRIC_UNITS = {"position_rmse": "m", "velocity_rmse_linear": "m/s", "velocity_r
 
 def metrics_table(controllers: dict, metrics=("cumulative_error", "position_rmse", "velocity_rmse_linear",
                                               "velocity_rmse_angular")) -> str:
-    """A markdown table: one row per controller, median [p25, p75] per metric (its unit in the header)."""
+    """A markdown table: one row per controller, median [p25, p75] per metric (its unit in the header).
+
+    Where some seeds went non-finite (the controller's ``n_seeds`` / ``n_finite`` / ``diverged_seeds`` of
+    `magic_jax.rollout.divergence_record`), a cell says how many seeds it covers and a line under the table
+    names the diverged seeds and their first non-finite steps."""
     def label(m):
         return f"{m} [{METRIC_UNITS[m]}]" if m in METRIC_UNITS else m
 
+    def cell(stats, st):
+        text = f"{st['median']:.4g} [{st['p25']:.4g}, {st['p75']:.4g}]"
+        n, total = st.get("n"), stats.get("n_seeds")
+        return text + (f" (n = {n} of {total})" if n is not None and total is not None and n < total else "")
+
     head = "| controller | " + " | ".join(f"{label(m)} median [p25, p75]" for m in metrics) + " |"
     rule = "|" + "---|" * (len(metrics) + 1)
-    rows = [head, rule]
+    rows, notes = [head, rule], []
     for name, stats in controllers.items():
-        cells = [f"{stats[m]['median']:.4g} [{stats[m]['p25']:.4g}, {stats[m]['p75']:.4g}]" for m in metrics]
-        rows.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(rows)
+        rows.append(f"| {name} | " + " | ".join(cell(stats, stats[m]) for m in metrics) + " |")
+        if stats.get("diverged_seeds"):
+            where = ", ".join(f"seed {d['seed']} at step {d['step']}" for d in stats["diverged_seeds"])
+            notes.append(f"{name}: {len(stats['diverged_seeds'])} of {stats['n_seeds']} seeds went non-finite "
+                         f"({where}); their statistics cover the other {stats['n_finite']}.")
+    return "\n".join(rows + ([""] + notes if notes else []))

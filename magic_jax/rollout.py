@@ -3,8 +3,8 @@
 ``rollout`` drives any world (the protocol of `envs.base`) with the controller of `magic_jax.control`
 following a reference of `magic_jax.reference`. ``monte_carlo`` vmaps it over keys (start pose, noise, a
 per-seed reference and an optional per-seed randomisation of the world, all drawn from the key), and
-``check_finite`` says which seeds went non-finite and where. ``run_monte_carlo`` is the one jitted closed
-loop every experiment uses.
+``divergence_record`` says which seeds went non-finite and where (``check_finite`` raises on it).
+``run_monte_carlo`` is the one jitted closed loop every experiment uses.
 """
 from __future__ import annotations
 
@@ -97,22 +97,44 @@ def trajectory_metrics(traj: Trajectory, dt: float) -> dict:
             "cumulative_error": cumulative_error(traj.v, traj.v_ref, dt)}
 
 
-def check_finite(traj: Trajectory, seeds=None) -> None:
-    """Raise FloatingPointError naming the seeds and first steps where any logged value is NaN or inf."""
+FINITE_FIELDS = ("pose", "v", "u", "theta", "Gamma")   # the logged values whose NaN/inf marks a run as diverged
+
+
+def first_nonfinite_steps(traj: Trajectory) -> np.ndarray:
+    """Per run, the first step where any of ``FINITE_FIELDS`` is NaN or inf, else -1; (seeds,) for a
+    (seeds, T, ...) trajectory, (1,) for a single run's (T, ...)."""
     batched = np.asarray(traj.pose).ndim == 3
     bad_any = None
-    for name in ("pose", "v", "u", "theta", "Gamma"):
+    for name in FINITE_FIELDS:
         x = np.asarray(getattr(traj, name))
         x = x if batched else x[None]
         x = x.reshape(x.shape[0], x.shape[1], -1)
         bad = ~np.isfinite(x).all(axis=-1)
         bad_any = bad if bad_any is None else bad_any | bad
-    rows = np.flatnonzero(bad_any.any(axis=1))
-    if rows.size:
-        seeds = np.arange(bad_any.shape[0]) if seeds is None else np.asarray(seeds)
-        where = ", ".join(f"seed {seeds[r]} at step {int(np.argmax(bad_any[r]))}" for r in rows[:10])
-        more = f" (and {rows.size - 10} more)" if rows.size > 10 else ""
-        raise FloatingPointError(f"rollout produced NaN/inf in {rows.size} of {bad_any.shape[0]} runs: {where}{more}")
+    return np.where(bad_any.any(axis=1), np.argmax(bad_any, axis=1), -1)
+
+
+def divergence_record(traj: Trajectory, seeds=None) -> dict:
+    """Which runs went non-finite: ``{n_seeds, n_finite, diverged_seeds: [{seed, step}]}`` with ``step`` the
+    first non-finite step of that seed (``seeds`` names the runs; default 0, 1, ...). Seeds are independent under
+    vmap, so the others' values are untouched; summaries record this beside statistics over the finite runs."""
+    first = first_nonfinite_steps(traj)
+    seeds = np.arange(first.shape[0]) if seeds is None else np.asarray(seeds)
+    if seeds.shape[0] != first.shape[0]:
+        raise ValueError(f"seeds names {seeds.shape[0]} runs but the trajectory holds {first.shape[0]}")
+    rows = np.flatnonzero(first >= 0)
+    return {"n_seeds": int(first.shape[0]), "n_finite": int(first.shape[0] - rows.size),
+            "diverged_seeds": [{"seed": int(seeds[r]), "step": int(first[r])} for r in rows]}
+
+
+def check_finite(traj: Trajectory, seeds=None) -> None:
+    """Raise FloatingPointError naming the seeds and first steps where any logged value is NaN or inf."""
+    rec = divergence_record(traj, seeds)
+    bad = rec["diverged_seeds"]
+    if bad:
+        where = ", ".join(f"seed {b['seed']} at step {b['step']}" for b in bad[:10])
+        more = f" (and {len(bad) - 10} more)" if len(bad) > 10 else ""
+        raise FloatingPointError(f"rollout produced NaN/inf in {len(bad)} of {rec['n_seeds']} runs: {where}{more}")
 
 
 def validate_rollout_inputs(world, world_params, ctrl_params: ControllerParams, reference, keys,

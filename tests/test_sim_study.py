@@ -37,7 +37,9 @@ def test_summary_json_has_the_common_shape(small_study):
     for scenario in on_disk["scenarios"].values():
         for name in ("constant_phi", "dnn_phi", "dnn_phi_no_adapt", "pd"):
             for metric in ("cumulative_error", "position_rmse"):
-                assert set(scenario["controllers"][name][metric]) == {"median", "p25", "p75", "mean", "std"}
+                assert set(scenario["controllers"][name][metric]) == {"median", "p25", "p75", "mean", "std", "n"}
+                assert scenario["controllers"][name][metric]["n"] == 6
+            assert scenario["controllers"][name]["n_finite"] == 6 and scenario["controllers"][name]["diverged_seeds"] == []
     report = open(os.path.join(out, "report.md")).read()
     assert "90.1%" in report and "in_distribution" in report
     for scenario in ("in_distribution", "night", "adversarial"):
