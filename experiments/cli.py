@@ -22,6 +22,7 @@ import copy
 import dataclasses
 import importlib
 import json
+import os
 import sys
 import time
 from typing import Callable
@@ -171,10 +172,18 @@ def run_experiment(name: str, seeds, overrides=(), out_dir: str | None = None, s
     if show_config:
         say(json.dumps(config.to_dict(), indent=2, default=str))
         return config
+    from magic_jax.report import check_writable
+
     if exp.seeded:
-        return module.run(seeds, config, out_dir=out_dir or exp.out)
+        out_dir = out_dir or exp.out
+        if out_dir is not None:
+            check_writable(out_dir, "--out")
+        return module.run(seeds, config, out_dir=out_dir)
     if out_dir is not None:
         config = config.replace(**({"results": out_dir} if "results" in config else {"out": out_dir}))
+    for key in ("results", "out"):
+        if key in config and isinstance(config[key], str):
+            check_writable(config[key], f"config entry {key}")
     return module.run(config)
 
 
@@ -211,6 +220,15 @@ def run_benchmarks(only: str | None = None) -> list:
             print(f"# {name} failed: {type(e).__name__}: {e}", flush=True)
             failed.append(name)
     return failed
+
+
+def error_line(e: BaseException) -> str:
+    """One line for an error the CLI reports instead of a traceback (an OSError as ``file: reason``)."""
+    if isinstance(e, OSError) and e.strerror:
+        text = f"{e.filename}: {e.strerror}" if e.filename is not None else e.strerror
+    else:
+        text = str(e) or type(e).__name__
+    return " ".join(text.split())
 
 
 def main(argv=None) -> int:
@@ -258,7 +276,14 @@ def main(argv=None) -> int:
         out = args.out if name not in GROUPS or args.out is None else f"{args.out}/{member}"
         if name in GROUPS:
             print(f"== {member} ({len(seeds)} seeds)" if EXPERIMENTS[member].seeded else f"== {member}", flush=True)
-        run_experiment(member, seeds, overrides[member], out, args.show_config)
+        try:
+            run_experiment(member, seeds, overrides[member], out, args.show_config)
+        except (ValueError, OSError, FloatingPointError) as e:
+            # bad input (a config, a checkpoint, a log, an image), an unwritable or full disk, a diverged training:
+            # one line naming what is wrong, no traceback (MAGIC_JAX_TRACEBACK=1 shows it)
+            if os.environ.get("MAGIC_JAX_TRACEBACK"):
+                raise
+            sys.exit(f"python -m experiments {member}: {error_line(e)}")
     if name in GROUPS:
         print(f"== done in {time.time() - t0:.1f} s", flush=True)
     return 0

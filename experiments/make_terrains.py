@@ -33,8 +33,14 @@ def asset_images(seed: int = 0) -> dict[str, np.ndarray]:
 
 
 def write_png(image: np.ndarray, path: Path) -> None:
-    """8-bit RGB PNG, maximum zlib compression, no metadata."""
-    Image.fromarray(image, "RGB").save(path, format="PNG", compress_level=9)
+    """8-bit RGB PNG, maximum zlib compression, no metadata; written atomically."""
+    import io
+
+    from magic_jax.report import atomic_write_bytes
+
+    buf = io.BytesIO()
+    Image.fromarray(image, "RGB").save(buf, format="PNG", compress_level=9)
+    atomic_write_bytes(str(path), buf.getvalue())
 
 
 def read_png(path: Path) -> np.ndarray:

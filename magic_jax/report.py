@@ -27,19 +27,61 @@ def device_description() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', '')} x{jax.device_count()} ({platform.processor() or platform.machine()})"
 
 
-def atomic_write_text(path: str, text: str) -> None:
-    """Write text to path via a temporary file in the same folder and a rename."""
+def atomic_write_bytes(path: str, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same folder, fsync and a rename, so a reader sees
+    the old file or the whole new one, never a truncated one. A folder that cannot be written (read-only, full
+    disk) raises ``OSError`` naming the path and the reason, and leaves no temporary file behind."""
     folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+    tmp = None
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)     # mkstemp makes 0600; results are for everyone to read
         os.replace(tmp, path)
+    except OSError as e:
+        if tmp is not None and os.path.exists(tmp):
+            os.remove(tmp)
+        raise OSError(e.errno, f"cannot write {path}: {e.strerror or e}") from e
     except BaseException:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def check_writable(folder: str, what: str = "results folder") -> None:
+    """``ValueError`` naming ``folder`` and the reason unless a file can be created in it (made if missing), so a
+    read-only or missing-permission results folder fails before any work rather than after hours of it."""
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".write-probe-")
+        os.close(fd)
+        os.remove(probe)
+    except OSError as e:
+        raise ValueError(f"{what} {folder!r} is not writable: {e.strerror or e}") from None
+
+
+def atomic_write_text(path: str, text: str) -> None:
+    """Write text to path via a temporary file in the same folder and a rename (`atomic_write_bytes`)."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+# Fields of a summary.json that measure time or name the machine: the only ones that may differ between two runs
+# of the same command and seeds, or between a run and its resumed twin (`without_timing` drops them).
+TIMING_KEYS = frozenset({"device", "wall_s", "wall_s_this_run", "windows_per_s"})
+
+
+def without_timing(obj, keys=TIMING_KEYS):
+    """``obj`` (a JSON-like summary) without the timing and device fields ``keys``, at every depth: what two
+    runs of the same command and seeds must agree on byte for byte."""
+    if isinstance(obj, dict):
+        return {k: without_timing(v, keys) for k, v in obj.items() if k not in keys}
+    if isinstance(obj, list):
+        return [without_timing(v, keys) for v in obj]
+    return obj
 
 
 def summary_dict(experiment: str, seeds, config: dict, scenarios: dict) -> dict:

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from magic_jax.report import atomic_write_bytes
 from magic_jax.rollout import seeded_rollout
 
 TRAJECTORY_MEMORY_FACTOR = 3.0   # live bytes per run over its trajectory's bytes (carries, gradients-free temporaries)
@@ -133,7 +134,7 @@ class SweepStore:
                 raise ValueError(f"{directory} holds chunks of another sweep (fingerprint {old}, this one "
                                  f"{fingerprint}); give the sweep another name or delete that folder")
         else:
-            _atomic_write(manifest, json.dumps({"fingerprint": fingerprint}).encode())
+            atomic_write_bytes(manifest, json.dumps({"fingerprint": fingerprint}).encode())
 
     def _path(self, i: int) -> str:
         return os.path.join(self.directory, f"chunk_{i:05d}.npz")
@@ -142,7 +143,7 @@ class SweepStore:
         path = self._path(i)
         if not os.path.exists(path):
             return None
-        with np.load(path) as z:
+        with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
 
     def save(self, i: int, metrics: dict) -> None:
@@ -150,16 +151,7 @@ class SweepStore:
 
         buf = io.BytesIO()
         np.savez(buf, **metrics)
-        _atomic_write(self._path(i), buf.getvalue())
-
-
-def _atomic_write(path: str, data: bytes) -> None:
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+        atomic_write_bytes(self._path(i), buf.getvalue())
 
 
 def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, keys, n_steps: int,

@@ -60,7 +60,10 @@ def _target(seed):
 
 MAKE_REF = velocity_reference_fn(T, DT)
 SEEDS = [0, 1, 2, 3]
-quiet = lambda *a, **k: None   # noqa: E731
+
+
+def quiet(*a, **k):
+    return None
 
 
 @pytest.fixture(scope="module")

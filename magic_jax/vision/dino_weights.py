@@ -242,10 +242,15 @@ def params_to_state_dict(params: dict, config: ViTConfig) -> dict[str, np.ndarra
 
 
 def save_npz(state: dict[str, np.ndarray], path: str | os.PathLike) -> Path:
-    """Write a state dict as an uncompressed .npz (loadable with allow_pickle=False)."""
+    """Write a state dict as an uncompressed .npz (loadable with allow_pickle=False), atomically."""
+    import io
+
+    from magic_jax.report import atomic_write_bytes
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, **{k: np.asarray(v, np.float32) for k, v in state.items()})
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v, np.float32) for k, v in state.items()})
+    atomic_write_bytes(str(path), buf.getvalue())
     return path
 
 
