@@ -69,9 +69,12 @@ def atomic_write_text(path: str, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-# Fields of a summary.json that measure time or name the machine: the only ones that may differ between two runs
-# of the same command and seeds, or between a run and its resumed twin (`without_timing` drops them).
-TIMING_KEYS = frozenset({"device", "wall_s", "wall_s_this_run", "windows_per_s"})
+# Fields of a summary.json that measure time or name the machine, at any depth: the only ones that may differ
+# between two runs of the same command and seeds, or between a run and its resumed twin (`without_timing` drops
+# them). "throughput" is the sweep's whole timing block (rates, compute and first-call seconds, chunks computed
+# this run, devices); the others are single values (train's history entries carry wall_s and windows_per_s).
+TIMING_KEYS = frozenset({"device", "wall_s", "wall_s_this_run", "wall_time_s", "windows_per_s", "throughput",
+                         "runtime_s", "ms_per_image"})
 
 
 def without_timing(obj, keys=TIMING_KEYS):
