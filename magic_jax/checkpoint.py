@@ -48,6 +48,9 @@ def write_json_atomic(path: str, obj: Any) -> None:
 def read_sidecar(directory: str) -> dict:
     """The sidecar of a checkpoint directory; FileNotFoundError / ValueError with the path if missing or bad."""
     directory = os.fspath(directory)
+    if os.path.exists(directory) and not os.path.isdir(directory):
+        raise ValueError(f"checkpoint {directory!r} is a file, not a checkpoint directory (orbax step folders "
+                         f"with a {SIDECAR}); only such directories are read, never pickles")
     if not os.path.isdir(directory):
         raise FileNotFoundError(f"checkpoint directory {directory!r} does not exist")
     path = os.path.join(directory, SIDECAR)
@@ -55,10 +58,12 @@ def read_sidecar(directory: str) -> dict:
         raise ValueError(f"checkpoint directory {directory!r} has no {SIDECAR}: not a magic-jax checkpoint "
                          f"(or its first save never completed)")
     try:
-        with open(path) as f:
+        with open(path, encoding="utf-8") as f:
             sidecar = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"checkpoint sidecar {path!r} is corrupt: {e}") from e
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"checkpoint sidecar {path!r} is corrupt (not JSON): {e}") from e
+    if not isinstance(sidecar, dict):
+        raise ValueError(f"checkpoint sidecar {path!r} is corrupt: a JSON {type(sidecar).__name__}, not an object")
     for key in ("architecture", "latest_step"):
         if key not in sidecar:
             raise ValueError(f"checkpoint sidecar {path!r} is corrupt: no {key!r} entry")

@@ -444,14 +444,17 @@ def save_log(path: str, log: DrivingLog, how: dict | None = None) -> dict:
 
 
 def load_log(path: str) -> tuple[DrivingLog, dict]:
-    """Read a log written by ``save_log``; FileNotFoundError if missing, ValueError if malformed."""
+    """Read a log written by ``save_log``; FileNotFoundError if missing, ValueError if malformed (never unpickles:
+    a pickle or an object array in its place is refused)."""
+    from magic_jax.validation import load_error_reason
+
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"driving log {path!r} does not exist")
     try:
         z = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-        raise ValueError(f"driving log {path!r} is not a readable log file: {e}") from e
+        raise ValueError(f"driving log {path!r} is not a readable log file: {load_error_reason(e)}") from e
     if not hasattr(z, "files"):
         raise ValueError(f"driving log {path!r} is not a readable log file: a bare array, not an .npz archive")
     with z:
@@ -462,7 +465,7 @@ def load_log(path: str) -> tuple[DrivingLog, dict]:
             meta = json.loads(str(z["__metadata__"]))
             arrays = {k: z[k] for k in ARRAY_FIELDS}
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-            raise ValueError(f"driving log {path!r} is not a readable log file: {e}") from e
+            raise ValueError(f"driving log {path!r} is not a readable log file: {load_error_reason(e)}") from e
     if "dt" not in meta:
         raise ValueError(f"driving log {path!r}: metadata lacks 'dt'")
     log = DrivingLog(dt=float(meta["dt"]), **arrays)

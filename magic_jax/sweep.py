@@ -143,8 +143,16 @@ class SweepStore:
         path = self._path(i)
         if not os.path.exists(path):
             return None
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+        import zipfile
+
+        try:
+            with np.load(path, allow_pickle=False) as z:    # never unpickles: a chunk is plain arrays
+                return {k: z[k] for k in z.files}
+        except (ValueError, OSError, EOFError, AttributeError, zipfile.BadZipFile) as e:
+            from magic_jax.validation import load_error_reason
+
+            raise ValueError(f"sweep chunk {path} is refused: {load_error_reason(e)}; delete it to recompute "
+                             f"that chunk") from None
 
     def save(self, i: int, metrics: dict) -> None:
         import io

@@ -144,3 +144,12 @@ def validate_vehicle(vehicle) -> None:
     x = array("vehicle.x_icr", vehicle.x_icr)
     if not np.isfinite(x).all():
         raise ValueError(f"vehicle.x_icr must be finite, got {x}")
+
+
+def load_error_reason(e: BaseException) -> str:
+    """Why ``np.load(..., allow_pickle=False)`` refused a file, in one line: pickled content is named as such
+    (it is never loaded, whatever the file claims to be), anything else is the error's own text."""
+    text = " ".join(str(e).split())
+    if "pickle" in text.lower() or "object arrays" in text.lower():
+        return "it holds pickled (object) data, which is never unpickled: only plain numeric arrays are read"
+    return text or type(e).__name__

@@ -77,7 +77,14 @@ def _read_safetensors(path: Path) -> dict[str, np.ndarray]:
     dtypes = {"F32": np.float32, "F16": np.float16, "F64": np.float64, "BF16": None}
     raw = path.read_bytes()
     n = int.from_bytes(raw[:8], "little")
-    header = json.loads(raw[8:8 + n])
+    try:
+        if not 2 <= n <= len(raw) - 8:
+            raise ValueError(f"header length {n} does not fit a {len(raw)}-byte file")
+        header = json.loads(raw[8:8 + n])
+        if not isinstance(header, dict):
+            raise ValueError("the header is not a JSON object")
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not a safetensors weights file ({e})") from None
     data = memoryview(raw)[8 + n:]
     out = {}
     for key, info in header.items():
@@ -103,7 +110,14 @@ def _read_pth(path: Path) -> dict[str, np.ndarray]:
         raise ImportError(
             f"reading {path} needs torch; install it, or convert the file to .npz on a machine that has "
             f"torch: python -m experiments.convert_dino {path.name} {path.stem}.npz") from err
-    obj = torch.load(path, map_location="cpu", weights_only=True)
+    import pickle
+
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError) as e:   # weights_only refuses objects
+        raise ValueError(f"{path}: refused as a weights file: torch.load(weights_only=True) only reads tensors "
+                         f"and plain containers, and this file holds something else or is corrupt "
+                         f"({type(e).__name__}: {' '.join(str(e).split())[:200]})") from None
     if not isinstance(obj, dict):
         raise ValueError(f"{path}: expected a state dict, got {type(obj).__name__}")
     for wrapper in ("teacher", "state_dict", "model"):  # DINO full checkpoints keep the EMA teacher
@@ -120,8 +134,18 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
         raise FileNotFoundError(f"{path} does not exist")
     suffix = path.suffix.lower()
     if suffix == ".npz":
-        with np.load(path, allow_pickle=False) as f:
-            return {k: f[k].astype(np.float32) for k in f.files}
+        import zipfile
+
+        try:
+            f = np.load(path, allow_pickle=False)
+            if not hasattr(f, "files"):
+                raise ValueError("a bare array, not an .npz archive of named arrays")
+            with f:
+                return {k: f[k].astype(np.float32) for k in f.files}
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+            from magic_jax.validation import load_error_reason
+
+            raise ValueError(f"{path}: refused as a weights file: {load_error_reason(e)}") from None
     if suffix == ".safetensors":
         return _read_safetensors(path)
     if suffix in (".pth", ".pt"):
