@@ -124,8 +124,15 @@ BENCHMARKS = ("bench_rollout", "bench_training", "bench_encoder", "bench_mjx")
 TOOLS = BENCHMARKS + ("vfm_analysis", "make_terrains", "convert_dino")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (``python -m experiments: error: ...``), exit code 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see python -m experiments --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m experiments", description=__doc__.splitlines()[0],
+    p = _Parser(prog="python -m experiments", description=__doc__.splitlines()[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="NAME: " + ", ".join([*EXPERIMENTS, *GROUPS, "bench", *TOOLS, "list"]))
     p.add_argument("name", metavar="NAME")
@@ -149,6 +156,8 @@ def configure(default, items):
 def group_overrides(name: str, items, strict: bool = True) -> list:
     """The ``items`` that apply to experiment ``name``, checked against its config (and its ``validate_config``
     when it has one); ``strict``: every item must apply."""
+    from experiments.config import check_config
+
     module = EXPERIMENTS[name].load()
     config, kept = module.default_config(), []
     for item in items:
@@ -158,6 +167,7 @@ def group_overrides(name: str, items, strict: bool = True) -> list:
         except ValueError:
             if strict:
                 raise
+    check_config(config)
     if hasattr(module, "validate_config"):
         module.validate_config(config)
     return kept

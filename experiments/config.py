@@ -9,6 +9,7 @@ frozen, so a run cannot change its own config; ``cfg.replace(...)`` makes a chan
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 
@@ -74,6 +75,47 @@ def _convert(name: str, tp, value):
     raise ValueError(f"config entry {name} must be {' or '.join(errors)}, got {value!r}")
 
 
+def _number(name: str, v, low: float | None = None, *, strict: bool = False):
+    """ValueError naming ``name`` unless ``v`` is a finite number >= ``low`` (> with ``strict``)."""
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    if ok and low is not None:
+        ok = v > low if strict else v >= low
+    if not ok:
+        bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
+        raise ValueError(f"config entry {name} must be a finite number{bound}, got {v!r}")
+
+
+def _numbers(name: str, v, length: int | None = None, low: float | None = None, *, strict: bool = False):
+    """A scalar or a tuple of ``_number``s (of ``length`` when given)."""
+    items = v if isinstance(v, (list, tuple)) else (v,)
+    if length is not None and (not isinstance(v, (list, tuple)) or len(v) != length):
+        raise ValueError(f"config entry {name} must be a list of {length} numbers, got {v!r}")
+    for i, x in enumerate(items):
+        _number(f"{name}[{i}]" if isinstance(v, (list, tuple)) else name, x, low, strict=strict)
+
+
+def _range(name: str, v, low: float | None = None, *, strict: bool = False):
+    """A [lo, hi] pair of finite numbers with lo <= hi."""
+    _numbers(name, v, 2, low, strict=strict)
+    if v[0] > v[1]:
+        raise ValueError(f"config entry {name} must be [low, high] with low <= high, got {list(v)}")
+
+
+def check_config(config, prefix: str = "") -> None:
+    """Every entry's allowed range, before any work: ``check(prefix)`` of the config and of every config nested
+    in it (depth first), and ``duration_s`` > 0 wherever it is an entry. ``ValueError`` names the entry."""
+    if not (dataclasses.is_dataclass(config) and not isinstance(config, type)):
+        return
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if isinstance(v, Config):
+            check_config(v, f"{prefix}{f.name}.")
+    if "duration_s" in [f.name for f in dataclasses.fields(config)]:
+        _number(prefix + "duration_s", config.duration_s, 0.0, strict=True)
+    if hasattr(config, "check"):
+        config.check(prefix)
+
+
 class Config:
     """Mixin for ``@dataclasses.dataclass(frozen=True)`` experiment configs (see the module docstring)."""
 
@@ -132,6 +174,14 @@ class Gains(Config):
     k_p: tuple | float | None = None
     k_psi: float | None = None
 
+    def check(self, prefix: str = "") -> None:
+        """Gains are finite; gamma0 and R > 0 (Gamma and R^-1 must exist), the rest >= 0."""
+        for name in ("k_d", "Q", "lam", "k_p", "k_psi"):
+            if getattr(self, name) is not None:
+                _numbers(prefix + name, getattr(self, name), low=0.0)
+        for name in ("gamma0", "R"):
+            _number(prefix + name, getattr(self, name), 0.0, strict=True)
+
 
 @dataclasses.dataclass(frozen=True)
 class AdaptationChoice(Config):
@@ -140,6 +190,17 @@ class AdaptationChoice(Config):
     law: str = "full"
     gamma_sign: int = -1
     discretisation: str = "exact"
+
+    def check(self, prefix: str = "") -> None:
+        from magic_jax.adaptation import DISCRETISATIONS, LAWS
+
+        if self.law not in LAWS:
+            raise ValueError(f"config entry {prefix}law must be one of {LAWS}, got {self.law!r}")
+        if self.gamma_sign not in (-1, 1):
+            raise ValueError(f"config entry {prefix}gamma_sign must be -1 or 1, got {self.gamma_sign!r}")
+        if self.discretisation not in DISCRETISATIONS:
+            raise ValueError(f"config entry {prefix}discretisation must be one of {DISCRETISATIONS}, "
+                             f"got {self.discretisation!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,6 +211,12 @@ class VelocityReferenceConfig(Config):
     omega_range: tuple = (-0.5, 0.5)
     segment_range_s: tuple = (2.0, 6.0)
     tau_smooth_s: float = 0.5
+
+    def check(self, prefix: str = "") -> None:
+        _range(prefix + "v_range", self.v_range)
+        _range(prefix + "omega_range", self.omega_range)
+        _range(prefix + "segment_range_s", self.segment_range_s, 0.0, strict=True)
+        _number(prefix + "tau_smooth_s", self.tau_smooth_s, 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,3 +233,16 @@ class BlockMapConfig(Config):
     eta: tuple = (0.7, 1.0, 0.4)
     vehicle: VehicleParams = dataclasses.field(default_factory=VehicleParams)   # eq:dynamicsAB constants
     start_box: tuple = (10.0, 50.0, 5.0, 25.0)
+
+    def check(self, prefix: str = "") -> None:
+        _number(prefix + "dt", self.dt, 0.0, strict=True)
+        for name in ("map_shape", "blocks"):
+            v = getattr(self, name)
+            if not (isinstance(v, (list, tuple)) and len(v) == 2
+                    and all(isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in v)):
+                raise ValueError(f"config entry {prefix}{name} must be a list of 2 integers >= 1, got {v!r}")
+        _number(prefix + "cell_size_m", self.cell_size_m, 0.0, strict=True)
+        if not self.terrains:
+            raise ValueError(f"config entry {prefix}terrains must name at least one terrain, got {self.terrains!r}")
+        _numbers(prefix + "eta", self.eta, len(self.terrains), 0.0, strict=True)
+        _numbers(prefix + "start_box", self.start_box, 4)

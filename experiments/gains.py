@@ -29,6 +29,11 @@ def table(name: str):
     return Gains(**TABLES[name])
 
 
+# Every controller `tracked_controllers` builds (the car's experiments name a subset); checked by the sweep.
+CONTROLLER_NAMES = ("pd", "constant_phi", "constant_phi_no_adapt", "constant_phi_diag", "constant_phi_full", "dnn_phi",
+                    "dnn_phi_no_adapt", "dnn_phi_fixed_converged", "oracle_phi_no_adapt", "oracle_phi_full")
+
+
 def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, info=None, u_min=-jnp.inf,
                         u_max=jnp.inf, oracle_basis=None) -> dict:
     """The tracked vehicle's controllers by name, all with ``gains`` (a table above) and law `eq:main_controller`.
@@ -69,6 +74,7 @@ def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, in
         "oracle_phi_full": lambda: make_controller(basis=oracle_basis, theta0=jnp.ones(oracle_basis.shape[-1]),
                                                    law="full", **common),
     }
+    assert set(builders) == set(CONTROLLER_NAMES)
     unknown = [w for w in which if w not in builders]
     if unknown:
         raise ValueError(f"unknown controllers {unknown}; expected some of {sorted(builders)}")

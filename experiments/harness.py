@@ -174,8 +174,10 @@ def ensure_basis(checkpoint: str, train_config, make_log=None, world=None, law=N
     collects its own). ``world``/``law`` check the checkpoint's dimensions.
     """
     from experiments import train as train_exp
-    from magic_jax.checkpoint import load_basis
+    from magic_jax.checkpoint import load_basis, read_sidecar
 
+    if os.path.exists(checkpoint) and not os.path.isdir(checkpoint):
+        read_sidecar(checkpoint)        # ValueError: a file (a pickle, a log) is not a checkpoint; never trains over it
     if not os.path.exists(os.path.join(checkpoint, "sidecar.json")):
         print_fn(f"no checkpoint at {checkpoint}: training one first")
         cfg = train_exp.TrainRunConfig.coerce(train_config).replace(out=checkpoint)

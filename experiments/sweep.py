@@ -67,6 +67,13 @@ def validate_config(config: SweepConfig) -> None:
     """One clear ValueError for a bad sweep spec, before any work."""
     if config.target not in TARGETS:
         raise ValueError(f"target must be one of {list(TARGETS)}, got {config.target!r}")
+    from experiments.gains import CONTROLLER_NAMES
+
+    if not config.controllers:
+        raise ValueError("controllers is empty: name at least one controller")
+    unknown = [c for c in config.controllers if c not in CONTROLLER_NAMES]
+    if unknown:
+        raise ValueError(f"controllers: unknown {unknown}; expected some of {list(CONTROLLER_NAMES)}")
     if not config.axes:
         raise ValueError("axes is empty: give at least one config path with a list of values")
     for path, values in config.axes.items():

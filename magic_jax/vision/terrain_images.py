@@ -286,6 +286,9 @@ def _check_shape(shape) -> tuple[int, int]:
     return int(shape[0]), int(shape[1])
 
 
+MIN_SOURCE_PX = 16   # the smallest terrain photo accepted, per side (as the smallest tile of _check_shape)
+
+
 def is_image_file(name) -> bool:
     """Whether a terrain image name is a path to an image file (ends in .png, .jpg or .jpeg, any case)."""
     return isinstance(name, (str, os.PathLike)) and os.fspath(name).lower().endswith(IMAGE_FILE_SUFFIXES)
@@ -312,7 +315,8 @@ def load_terrain_image(path, shape: tuple[int, int] = IMAGE_SHAPE) -> np.ndarray
     machine; JPEG decoding may differ between libjpeg builds. Alpha is dropped, grey becomes RGB.
 
     Raises:
-      ValueError for a name without a .png/.jpg/.jpeg suffix, a missing file, or one that cannot be read.
+      ValueError for a name without a .png/.jpg/.jpeg suffix, a missing file, one that cannot be read, or a photo
+      smaller than ``MIN_SOURCE_PX`` pixels a side.
     """
     if not is_image_file(path):
         raise ValueError(f"terrain image file must end in one of {IMAGE_FILE_SUFFIXES}, got {path!r}")
@@ -327,6 +331,9 @@ def load_terrain_image(path, shape: tuple[int, int] = IMAGE_SHAPE) -> np.ndarray
     except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
         raise ValueError(f"cannot read terrain image file {path!r}: {e}") from e
     src_w, src_h = im.size
+    if min(src_w, src_h) < MIN_SOURCE_PX:
+        raise ValueError(f"terrain image file {path!r} is {src_w} x {src_h} pixels; a terrain photo must be at least "
+                         f"{MIN_SOURCE_PX} x {MIN_SOURCE_PX} (a texture cannot be read from fewer)")
     if src_w * h > src_h * w:           # wider than the tile: crop the sides
         crop_w, crop_h = max(1, round(src_h * w / h)), src_h
     else:                               # taller: crop top and bottom
