@@ -12,8 +12,13 @@
 Each experiment's ``default_config()`` is a typed, frozen config (`experiments.config`). ``--set a.b=value``
 replaces one of its entries (the value is JSON, else a string); the key must exist and the value must have
 the entry's type (numbers may be int or float where the entry is a float, ``null`` only where the entry may
-be absent), so a typo fails before any work. ``--show-config`` prints the
+be absent), so a typo fails before any work; every entry's range is checked too (`experiments.config.
+check_config`), and the results and checkpoint folders must be writable. ``--show-config`` prints the
 resulting config as JSON and stops.
+
+A bad input (config, seeds, checkpoint, driving log, image), an unwritable or full disk or a diverged training
+ends the program with one line on stderr naming what is wrong and exit code 1 (usage errors: 2), no traceback;
+``MAGIC_JAX_TRACEBACK=1`` shows the traceback instead.
 """
 from __future__ import annotations
 
@@ -133,8 +138,8 @@ class _Parser(argparse.ArgumentParser):
 
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m experiments", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="NAME: " + ", ".join([*EXPERIMENTS, *GROUPS, "bench", *TOOLS, "list"]))
+                formatter_class=argparse.RawDescriptionHelpFormatter,
+                epilog="NAME: " + ", ".join([*EXPERIMENTS, *GROUPS, "bench", *TOOLS, "list"]))
     p.add_argument("name", metavar="NAME")
     p.add_argument("--seeds", type=int, default=40, help="number of seeds: 0..N-1 (default 40)")
     p.add_argument("--seed-list", type=str, default=None,
