@@ -232,10 +232,20 @@ def run(seeds, config=None, out_dir=None, figures=True, verbose=True) -> dict:
     return summary
 
 
+def _divergence(metrics: dict, i: int, seeds) -> dict:
+    """Which seeds of point ``i`` have a NaN/inf metric: ``{n_seeds, n_finite, diverged_seeds: [{seed, step}]}`` as
+    `magic_jax.rollout.divergence_record`, with ``step`` None (a sweep keeps per-run metrics, not trajectories)."""
+    ok = np.all([np.isfinite(np.asarray(v[i], np.float64)).reshape(len(seeds), -1).all(axis=1)
+                 for v in metrics.values()], axis=0)
+    return {"n_seeds": len(seeds), "n_finite": int(ok.sum()),
+            "diverged_seeds": [{"seed": int(s), "step": None} for s, good in zip(seeds, ok) if not good]}
+
+
 def make_summary(config, scenario, metric, name, seeds, pts, per_controller, timing, n_steps, base) -> dict:
     scenarios = {}
     for i, point in enumerate(pts):
-        stats = {c: {k: seed_statistics(v[i]) for k, v in m.items()} for c, m in per_controller.items()}
+        stats = {c: {**{k: seed_statistics(v[i]) for k, v in m.items()}, **_divergence(m, i, seeds)}
+                 for c, m in per_controller.items()}
         entry = {"point": point, "controllers": stats}
         if "constant_phi" in stats and "dnn_phi" in stats:
             entry[f"{metric}_reduction_pct_dnn_vs_constant"] = harness.reduction_pct(
@@ -243,7 +253,9 @@ def make_summary(config, scenario, metric, name, seeds, pts, per_controller, tim
         scenarios[f"point_{i:04d}"] = entry
     best = {}
     for c in per_controller:
-        i = int(np.argmin([scenarios[f"point_{j:04d}"]["controllers"][c][metric]["median"] for j in range(len(pts))]))
+        # a point where every seed diverged (median NaN) is never the best
+        medians = np.array([scenarios[f"point_{j:04d}"]["controllers"][c][metric]["median"] for j in range(len(pts))])
+        i = int(np.nanargmin(medians)) if np.isfinite(medians).any() else 0
         best[c] = {"point": pts[i], "scenario": f"point_{i:04d}",
                    "median": scenarios[f"point_{i:04d}"]["controllers"][c][metric]["median"]}
     compute = sum(t["compute_s"] for t in timing.values())

@@ -139,3 +139,13 @@ def test_metrics_table_says_which_seeds_diverged():
     healthy = {m: seed_statistics([1.0, 2.0, 3.0]) for m in ("cumulative_error",)}
     healthy.update(n_seeds=3, n_finite=3, diverged_seeds=[])
     assert "n =" not in metrics_table({"pd": healthy}, metrics=("cumulative_error",))
+
+
+def test_a_sweep_point_records_its_diverged_seeds():
+    from experiments.sweep import _divergence
+
+    m = {"cumulative_error": np.array([[1.0, np.nan, 2.0], [1.0, 2.0, 3.0]]),
+         "position_rmse": np.array([[1.0, 1.0, np.inf], [1.0, 2.0, 3.0]])}
+    assert _divergence(m, 0, [10, 11, 12]) == {"n_seeds": 3, "n_finite": 1,
+                                               "diverged_seeds": [{"seed": 11, "step": None}, {"seed": 12, "step": None}]}
+    assert _divergence(m, 1, [10, 11, 12]) == {"n_seeds": 3, "n_finite": 3, "diverged_seeds": []}
