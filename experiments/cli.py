@@ -12,8 +12,13 @@
 Each experiment's ``default_config()`` is a typed, frozen config (`experiments.config`). ``--set a.b=value``
 replaces one of its entries (the value is JSON, else a string); the key must exist and the value must have
 the entry's type (numbers may be int or float where the entry is a float, ``null`` only where the entry may
-be absent), so a typo fails before any work. ``--show-config`` prints the
+be absent), so a typo fails before any work; every entry's range is checked too (`experiments.config.
+check_config`), and the results and checkpoint folders must be writable. ``--show-config`` prints the
 resulting config as JSON and stops.
+
+A bad input (config, seeds, checkpoint, driving log, image), an unwritable or full disk or a diverged training
+ends the program with one line on stderr naming what is wrong and exit code 1 (usage errors: 2), no traceback;
+``MAGIC_JAX_TRACEBACK=1`` shows the traceback instead.
 """
 from __future__ import annotations
 
@@ -22,6 +27,7 @@ import copy
 import dataclasses
 import importlib
 import json
+import os
 import sys
 import time
 from typing import Callable
@@ -125,10 +131,17 @@ BENCHMARKS = ("bench_rollout", "bench_training", "bench_encoder", "bench_mjx")
 TOOLS = BENCHMARKS + ("vfm_analysis", "make_terrains", "convert_dino")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (``python -m experiments: error: ...``), exit code 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see python -m experiments --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m experiments", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="NAME: " + ", ".join([*EXPERIMENTS, *GROUPS, "bench", *TOOLS, "list"]))
+    p = _Parser(prog="python -m experiments", description=__doc__.splitlines()[0],
+                formatter_class=argparse.RawDescriptionHelpFormatter,
+                epilog="NAME: " + ", ".join([*EXPERIMENTS, *GROUPS, "bench", *TOOLS, "list"]))
     p.add_argument("name", metavar="NAME")
     p.add_argument("--seeds", type=int, default=40, help="number of seeds: 0..N-1 (default 40)")
     p.add_argument("--seed-list", type=str, default=None,
@@ -150,6 +163,8 @@ def configure(default, items):
 def group_overrides(name: str, items, strict: bool = True) -> list:
     """The ``items`` that apply to experiment ``name``, checked against its config (and its ``validate_config``
     when it has one); ``strict``: every item must apply."""
+    from experiments.config import check_config
+
     module = EXPERIMENTS[name].load()
     config, kept = module.default_config(), []
     for item in items:
@@ -159,6 +174,7 @@ def group_overrides(name: str, items, strict: bool = True) -> list:
         except ValueError:
             if strict:
                 raise
+    check_config(config)
     if hasattr(module, "validate_config"):
         module.validate_config(config)
     return kept
@@ -173,10 +189,18 @@ def run_experiment(name: str, seeds, overrides=(), out_dir: str | None = None, s
     if show_config:
         say(json.dumps(config.to_dict(), indent=2, default=str))
         return config
+    from magic_jax.report import check_writable
+
     if exp.seeded:
-        return module.run(seeds, config, out_dir=out_dir or exp.out)
+        out_dir = out_dir or exp.out
+        if out_dir is not None:
+            check_writable(out_dir, "--out")
+        return module.run(seeds, config, out_dir=out_dir)
     if out_dir is not None:
         config = config.replace(**({"results": out_dir} if "results" in config else {"out": out_dir}))
+    for key in ("results", "out"):
+        if key in config and isinstance(config[key], str):
+            check_writable(config[key], f"config entry {key}")
     return module.run(config)
 
 
@@ -213,6 +237,15 @@ def run_benchmarks(only: str | None = None) -> list:
             print(f"# {name} failed: {type(e).__name__}: {e}", flush=True)
             failed.append(name)
     return failed
+
+
+def error_line(e: BaseException) -> str:
+    """One line for an error the CLI reports instead of a traceback (an OSError as ``file: reason``)."""
+    if isinstance(e, OSError) and e.strerror:
+        text = f"{e.filename}: {e.strerror}" if e.filename is not None else e.strerror
+    else:
+        text = str(e) or type(e).__name__
+    return " ".join(text.split())
 
 
 def main(argv=None) -> int:
@@ -260,7 +293,14 @@ def main(argv=None) -> int:
         out = args.out if name not in GROUPS or args.out is None else f"{args.out}/{member}"
         if name in GROUPS:
             print(f"== {member} ({len(seeds)} seeds)" if EXPERIMENTS[member].seeded else f"== {member}", flush=True)
-        run_experiment(member, seeds, overrides[member], out, args.show_config)
+        try:
+            run_experiment(member, seeds, overrides[member], out, args.show_config)
+        except (ValueError, OSError, FloatingPointError) as e:
+            # bad input (a config, a checkpoint, a log, an image), an unwritable or full disk, a diverged training:
+            # one line naming what is wrong, no traceback (MAGIC_JAX_TRACEBACK=1 shows it)
+            if os.environ.get("MAGIC_JAX_TRACEBACK"):
+                raise
+            sys.exit(f"python -m experiments {member}: {error_line(e)}")
     if name in GROUPS:
         print(f"== done in {time.time() - t0:.1f} s", flush=True)
     return 0

@@ -34,6 +34,11 @@ def table(name: str):
     return Gains(**TABLES[name])
 
 
+# Every controller `tracked_controllers` builds (the car's experiments name a subset); checked by the sweep.
+CONTROLLER_NAMES = ("pd", "constant_phi", "constant_phi_no_adapt", "constant_phi_diag", "constant_phi_full", "dnn_phi",
+                    "dnn_phi_no_adapt", "dnn_phi_fixed_converged", "oracle_phi_no_adapt", "oracle_phi_full")
+
+
 def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, info=None, u_min=-jnp.inf,
                         u_max=jnp.inf, oracle_basis=None, stats=None, rho: float = PROJECTION_RHO) -> dict:
     """The tracked vehicle's controllers by name, all with ``gains`` (a table above) and law `eq:main_controller`.
@@ -103,6 +108,7 @@ def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, in
         "dnn_phi_white": lambda: never_worse("white", False),
         "dnn_phi_white_proj": lambda: never_worse("white", True),
     }
+    assert set(builders) == set(CONTROLLER_NAMES)
     unknown = [w for w in which if w not in builders]
     if unknown:
         raise ValueError(f"unknown controllers {unknown}; expected some of {sorted(builders)}")

@@ -27,19 +27,64 @@ def device_description() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', '')} x{jax.device_count()} ({platform.processor() or platform.machine()})"
 
 
-def atomic_write_text(path: str, text: str) -> None:
-    """Write text to path via a temporary file in the same folder and a rename."""
+def atomic_write_bytes(path: str, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same folder, fsync and a rename, so a reader sees
+    the old file or the whole new one, never a truncated one. A folder that cannot be written (read-only, full
+    disk) raises ``OSError`` naming the path and the reason, and leaves no temporary file behind."""
     folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+    tmp = None
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)     # mkstemp makes 0600; results are for everyone to read
         os.replace(tmp, path)
+    except OSError as e:
+        if tmp is not None and os.path.exists(tmp):
+            os.remove(tmp)
+        raise OSError(e.errno, f"cannot write {path}: {e.strerror or e}") from e
     except BaseException:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def check_writable(folder: str, what: str = "results folder") -> None:
+    """``ValueError`` naming ``folder`` and the reason unless a file can be created in it (made if missing), so a
+    read-only or missing-permission results folder fails before any work rather than after hours of it."""
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".write-probe-")
+        os.close(fd)
+        os.remove(probe)
+    except OSError as e:
+        raise ValueError(f"{what} {folder!r} is not writable: {e.strerror or e}") from None
+
+
+def atomic_write_text(path: str, text: str) -> None:
+    """Write text to path via a temporary file in the same folder and a rename (`atomic_write_bytes`)."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+# Fields of a summary.json that measure time or name the machine, at any depth: the only ones that may differ
+# between two runs of the same command and seeds, or between a run and its resumed twin (`without_timing` drops
+# them). "throughput" is the sweep's whole timing block (rates, compute and first-call seconds, chunks computed
+# this run, devices); the others are single values (train's history entries carry wall_s and windows_per_s).
+TIMING_KEYS = frozenset({"device", "wall_s", "wall_s_this_run", "wall_time_s", "windows_per_s", "throughput",
+                         "runtime_s", "ms_per_image"})
+
+
+def without_timing(obj, keys=TIMING_KEYS):
+    """``obj`` (a JSON-like summary) without the timing and device fields ``keys``, at every depth: what two
+    runs of the same command and seeds must agree on byte for byte."""
+    if isinstance(obj, dict):
+        return {k: without_timing(v, keys) for k, v in obj.items() if k not in keys}
+    if isinstance(obj, list):
+        return [without_timing(v, keys) for v in obj]
+    return obj
 
 
 def summary_dict(experiment: str, seeds, config: dict, scenarios: dict) -> dict:
@@ -65,14 +110,26 @@ METRIC_UNITS = {"position_rmse": "m", "velocity_rmse_linear": "m/s", "velocity_r
 
 def metrics_table(controllers: dict, metrics=("cumulative_error", "position_rmse", "velocity_rmse_linear",
                                               "velocity_rmse_angular")) -> str:
-    """A markdown table: one row per controller, median [p25, p75] per metric (its unit in the header)."""
+    """A markdown table: one row per controller, median [p25, p75] per metric (its unit in the header).
+
+    Where some seeds went non-finite (the controller's ``n_seeds`` / ``n_finite`` / ``diverged_seeds`` of
+    `magic_jax.rollout.divergence_record`), a cell says how many seeds it covers and a line under the table
+    names the diverged seeds and their first non-finite steps."""
     def label(m):
         return f"{m} [{METRIC_UNITS[m]}]" if m in METRIC_UNITS else m
 
+    def cell(stats, st):
+        text = f"{st['median']:.4g} [{st['p25']:.4g}, {st['p75']:.4g}]"
+        n, total = st.get("n"), stats.get("n_seeds")
+        return text + (f" (n = {n} of {total})" if n is not None and total is not None and n < total else "")
+
     head = "| controller | " + " | ".join(f"{label(m)} median [p25, p75]" for m in metrics) + " |"
     rule = "|" + "---|" * (len(metrics) + 1)
-    rows = [head, rule]
+    rows, notes = [head, rule], []
     for name, stats in controllers.items():
-        cells = [f"{stats[m]['median']:.4g} [{stats[m]['p25']:.4g}, {stats[m]['p75']:.4g}]" for m in metrics]
-        rows.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(rows)
+        rows.append(f"| {name} | " + " | ".join(cell(stats, stats[m]) for m in metrics) + " |")
+        if stats.get("diverged_seeds"):
+            where = ", ".join(f"seed {d['seed']} at step {d['step']}" for d in stats["diverged_seeds"])
+            notes.append(f"{name}: {len(stats['diverged_seeds'])} of {stats['n_seeds']} seeds went non-finite "
+                         f"({where}); their statistics cover the other {stats['n_finite']}.")
+    return "\n".join(rows + ([""] + notes if notes else []))
