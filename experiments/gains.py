@@ -36,7 +36,8 @@ def table(name: str):
 
 # Every controller `tracked_controllers` builds (the car's experiments name a subset); checked by the sweep.
 CONTROLLER_NAMES = ("pd", "constant_phi", "constant_phi_no_adapt", "constant_phi_diag", "constant_phi_full", "dnn_phi",
-                    "dnn_phi_no_adapt", "dnn_phi_fixed_converged", "oracle_phi_no_adapt", "oracle_phi_full")
+                    "dnn_phi_no_adapt", "dnn_phi_fixed_converged", "oracle_phi_no_adapt", "oracle_phi_full",
+                    "oracle_phi", "oracle_phi_theta0_zero", "constant_phi_proj", *NEVER_WORSE)
 
 
 def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, info=None, u_min=-jnp.inf,
@@ -109,6 +110,8 @@ def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, in
         "dnn_phi_white_proj": lambda: never_worse("white", True),
     }
     assert set(builders) == set(CONTROLLER_NAMES)
+    if any(w.endswith("_proj") for w in which) and not 0.0 < float(rho) < 1.0:
+        raise ValueError(f"projection_rho must be in (0, 1) for the projected controllers, got {rho}")
     unknown = [w for w in which if w not in builders]
     if unknown:
         raise ValueError(f"unknown controllers {unknown}; expected some of {sorted(builders)}")
