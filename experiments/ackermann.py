@@ -469,8 +469,16 @@ def _ceiling_text(circle: dict) -> list:
             "`oracle_phi`: a basis that knows the terrain under the car (one-hot features), B = (mu / mu_nominal) B_n "
             "per terrain (exact for the linear tyre, C_y proportional to mu), theta_0 exact; `oracle_phi_theta0_zero`: "
             "theta_0 = 0. Same gains and seeds. RMS e_perp reductions, paired bootstrap 95 % intervals over the runs.",
-            "", "Against PD:", "", reductions_table(circle["reductions_vs_pd"]), "", "Against constant Phi:", "",
-            reductions_table(circle["reductions_vs_constant"]), ""]
+            "", "Against PD:", "", reductions_table(circle["reductions_vs_pd"], "PD"), "", "Against constant Phi:", "",
+            reductions_table(circle["reductions_vs_constant"]), "",
+            *(["The ceiling does not beat constant Phi here (median RMS e_perp "
+               f"{circle['controllers']['oracle_phi']['e_perp_rms']['median']:.4f} m against "
+               f"{circle['controllers']['constant_phi']['e_perp_rms']['median']:.4f} m). The terrain changes A(v_x) as "
+               "much as B (both scale with C_y, so with mu), and Phi(x, E) u corrects B only: knowing the true B leaves "
+               "A's error, which constant Phi's freely adapted B partly absorbs. An exact ceiling for the car would "
+               "need a correction of A too, which the paper's structure does not have.", ""]
+              if circle["controllers"]["oracle_phi"]["e_perp_rms"]["median"]
+              >= circle["controllers"]["constant_phi"]["e_perp_rms"]["median"] else [])]
 
 
 def main(argv=None):

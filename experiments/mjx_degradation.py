@@ -501,7 +501,7 @@ def _never_worse_text(summary: dict) -> list:
             "fault clock) with dB per state fitted by least squares from the PD runs, theta_0 exact "
             "(`oracle_phi_theta0_zero`: theta_0 = 0). `constant_phi_proj`, `dnn_phi_aug`, `dnn_phi_white` and the "
             "`_proj` rows are ours (docs/choices.md). Position-RMSE reductions over the runs with paired bootstrap "
-            "95 % intervals.", "", "Against PD:", "", reductions_table(deg["reductions_vs_pd"]), "",
+            "95 % intervals.", "", "Against PD:", "", reductions_table(deg["reductions_vs_pd"], "PD"), "",
             "Against constant Phi:", "", reductions_table(deg["reductions_vs_constant"]), "",
             "Worst run's position RMSE: " + ", ".join(f"{k} {v:.3f} m" for k, v in worst.items()), "",
             "Phi's singular values (as an (n m) x n_theta matrix, median over runs and steps): " + "; ".join(

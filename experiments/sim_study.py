@@ -293,8 +293,8 @@ def sensitivity_digest(path: str) -> dict | None:
     return {"path": path, "n_seeds": s["n_seeds"], "seeds": s["seeds"], "text": text}
 
 
-def reductions_table(red: dict) -> str:
-    """Markdown table of ``harness.reductions_with_ceiling``: reduction vs constant Phi (median, mean) with the
+def reductions_table(red: dict, baseline: str = "constant Phi") -> str:
+    """Markdown table of ``harness.reductions_with_ceiling``: reduction vs ``baseline`` (median, mean) with the
     bootstrap interval, and the share of the ceiling's reduction."""
     if not red:
         return ""
@@ -304,7 +304,7 @@ def reductions_table(red: dict) -> str:
         return (f"{r['value']:+.1f}% [{r['ci95'][0]:+.1f}, {r['ci95'][1]:+.1f}]"
                 + ("" if share is None else f" ({100 * share:.0f}% of ceiling)"))
 
-    lines = ["| controller | reduction vs constant Phi, median [95% CI] | reduction, mean [95% CI] |", "|---|---|---|"]
+    lines = [f"| controller | reduction vs {baseline}, median [95% CI] | reduction, mean [95% CI] |", "|---|---|---|"]
     for name, r in red.items():
         lines.append(f"| {name} | {cell(r['median'])} | {cell(r['mean'])} |")
     return "\n".join(lines)
