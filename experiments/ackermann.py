@@ -473,10 +473,11 @@ def _ceiling_text(circle: dict) -> list:
             reductions_table(circle["reductions_vs_constant"]), "",
             *(["The ceiling does not beat constant Phi here (median RMS e_perp "
                f"{circle['controllers']['oracle_phi']['e_perp_rms']['median']:.4f} m against "
-               f"{circle['controllers']['constant_phi']['e_perp_rms']['median']:.4f} m). The terrain changes A(v_x) as "
-               "much as B (both scale with C_y, so with mu), and Phi(x, E) u corrects B only: knowing the true B leaves "
-               "A's error, which constant Phi's freely adapted B partly absorbs. An exact ceiling for the car would "
-               "need a correction of A too, which the paper's structure does not have.", ""]
+               f"{circle['controllers']['constant_phi']['e_perp_rms']['median']:.4f} m). The likely reason, not tested "
+               "separately: the terrain changes A(v_x) as well as B (both scale with C_y, so with mu), and Phi(x, E) u "
+               "corrects B only, so knowing the true B leaves A's error, which a freely adapted B can partly absorb. "
+               "An exact ceiling for the car would need a correction of A too, which the paper's structure does not "
+               "have.", ""]
               if circle["controllers"]["oracle_phi"]["e_perp_rms"]["median"]
               >= circle["controllers"]["constant_phi"]["e_perp_rms"]["median"] else [])]
 
