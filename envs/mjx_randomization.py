@@ -27,10 +27,19 @@ Ranges and their sources (``DEFAULT`` below; all are ours, chosen once, before a
 - **the fault** (where enabled): degradation factor 0.7 +- 0.1, period 3 +- 0.5 s, switching phase U[0, period)
   (`tab:tracking_error_fault` gives 70 % and 3 s; how repeatable they are on hardware is not given).
 - **start pose**: `MjxTrackedParams.init_noise`, drawn by ``reset`` from the run's key (unchanged).
+- **the reference's timing**: the run's clock against the trajectory's, leaves ``delay`` and ``time_scale`` of
+  `magic_jax.reference.PositionReference` (the world does not know the reference, so these are leaves of the
+  per-seed reference, not of the world's params), drawn by ``MjxRandomization.reference`` from the seed's
+  reference key (`RandomTiming`, the Monte-Carlo's ``make_reference``). Start delay U[0, 0.5 s]: the vehicle
+  waits at rest up to 10 control periods before p_d starts (a run is started by hand, and the reference's t = 0
+  is not the first control step; ours). Time scale U[0.95, 1.05]: the trajectory's speed +-5 % per run (the
+  paper gives neither its references' speeds nor how repeatable they were; ours, and the slopes' line still ends
+  on the gravel: 13.5 m x 1.05 stays inside the 3 m margin).
 """
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -71,6 +80,8 @@ class MjxRandomization:
     fault_factor_range: float = 0.0          # degradation factor + U[-r, r] (clipped to [0, 1])
     fault_period_range: float = 0.0          # [s] period + U[-r, r]
     fault_phase: bool = False                # switching phase U[0, period)
+    ref_delay_max: float = 0.0               # [s] the reference starts U[0, max] late
+    ref_time_scale_range: float = 0.0        # the reference's clock runs x U[1 - r, 1 + r]
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -80,8 +91,27 @@ class MjxRandomization:
                 raise ValueError(f"randomisation range {f.name} must be >= 0, got {v!r}")
         if self.field_cells <= 0:
             raise ValueError(f"field_cells must be > 0, got {self.field_cells}")
-        if self.servo_gain_range >= 1 or max(self.friction_jitter) >= 1:
-            raise ValueError("servo_gain_range and friction_jitter must be < 1 (factors stay positive)")
+        if self.servo_gain_range >= 1 or max(self.friction_jitter) >= 1 or self.ref_time_scale_range >= 1:
+            raise ValueError("servo_gain_range, friction_jitter and ref_time_scale_range must be < 1 (factors stay "
+                             "positive)")
+
+    @property
+    def retimes_reference(self) -> bool:
+        return bool(self.ref_delay_max or self.ref_time_scale_range)
+
+    def reference(self, reference, key):
+        """The seed's reference: ``reference`` (a `magic_jax.reference.PositionReference`) with its start delay and
+        time scale drawn from ``key``; unchanged (the same object) when both ranges are zero."""
+        if not self.retimes_reference:
+            return reference
+        k_delay, k_scale = jax.random.split(key)
+        kw = {}
+        if self.ref_delay_max:
+            kw["delay"] = self.ref_delay_max * jax.random.uniform(k_delay, ())
+        if self.ref_time_scale_range:
+            kw["time_scale"] = 1.0 + self.ref_time_scale_range * jax.random.uniform(k_scale, (), minval=-1.0,
+                                                                                     maxval=1.0)
+        return reference.replace(**kw)
 
     def __call__(self, params, key):
         # the per-class friction jitter draws from the key itself, as the earlier FrictionJitter did
@@ -138,3 +168,17 @@ DEFAULT = dict(friction_field_std=0.10, shear_field_std=0.20, resistance_field_s
                vel_noise_std=(0.02, 0.01), vel_bias_max=(0.01, 0.005),
                servo_gain_range=0.05, cmd_delay_max=0.02, cmd_noise_std=(0.01, 0.01))
 FAULT = dict(fault_factor_range=0.1, fault_period_range=0.5, fault_phase=True)
+REFERENCE = dict(ref_delay_max=0.5, ref_time_scale_range=0.05)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RandomTiming:
+    """``make_reference`` of `magic_jax.rollout.monte_carlo`: key -> ``randomization.reference(reference, key)``,
+    pure in the key and vmapped with the closed loop. Hashed by identity (the reference holds arrays): make it
+    once per run, so every controller's runs share one compiled closed loop."""
+
+    reference: Any
+    randomization: MjxRandomization
+
+    def __call__(self, key):
+        return self.randomization.reference(self.reference, key)

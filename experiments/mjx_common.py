@@ -110,6 +110,10 @@ class RandomizationConfig(Config):
     fault_factor_range: float = 0.0
     fault_period_range: float = 0.0
     fault_phase: bool = False
+    # where the experiment's eval config turns them on (EVAL_RANDOMIZATION): the documented ranges of
+    # envs.mjx_randomization.REFERENCE; zero here, so the training drives' config (and log) stay as they were
+    ref_delay_max: float = 0.0           # [s]
+    ref_time_scale_range: float = 0.0
 
     def off(self) -> "RandomizationConfig":
         zero = {f.name: (tuple(0.0 for _ in getattr(self, f.name)) if isinstance(getattr(self, f.name), tuple)
@@ -118,7 +122,8 @@ class RandomizationConfig(Config):
         return self.replace(**zero)
 
 
-FAULT_RANDOMIZATION = RandomizationConfig(**R.FAULT)
+EVAL_RANDOMIZATION = RandomizationConfig(**R.REFERENCE)                 # the evaluations' (slopes)
+FAULT_RANDOMIZATION = EVAL_RANDOMIZATION.replace(**R.FAULT)             # ... with the fault's ranges (degradation)
 
 
 def randomization(friction_jitter, cfg) -> MjxRandomization:
@@ -129,6 +134,15 @@ def randomization(friction_jitter, cfg) -> MjxRandomization:
     kw = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "enabled"}
     kw = {k: tuple(float(x) for x in v) if isinstance(v, (list, tuple)) else v for k, v in kw.items()}
     return MjxRandomization(friction_jitter=tuple(float(j) for j in friction_jitter), **kw)
+
+
+def make_reference(reference, randomize: MjxRandomization):
+    """The Monte-Carlo's ``make_reference``: the same ``reference`` for every seed when ``randomize`` leaves its
+    timing alone (`experiments.harness.fixed_reference`, so those runs are exactly the earlier ones), else each
+    seed's reference with its own start delay and time scale (`envs.mjx_randomization.RandomTiming`)."""
+    if not randomize.retimes_reference:
+        return harness.fixed_reference(reference)
+    return R.RandomTiming(reference, randomize)
 
 
 def bootstrap_reduction(baseline, ours, stat=np.mean, n: int = 4000, seed: int = 0) -> dict:
@@ -279,6 +293,11 @@ def slopes_basis(config: dict, print_fn=print):
         if logged is not None and "randomization" not in logged:      # logged before drives were randomised
             logged = dict(logged, randomization=None)
             now = dict(now, randomization=None if not now["randomization"]["enabled"] else now["randomization"])
+        if logged is not None and isinstance(logged.get("randomization"), dict) and now["randomization"]:
+            off = json.loads(json.dumps(RandomizationConfig().off().to_dict()))
+            logged = dict(logged, randomization={**{k: v for k, v in now["randomization"].items()
+                                                    if k not in logged["randomization"] and v == off.get(k)},
+                                                 **logged["randomization"]})
         if logged is not None and logged != now:
             raise ValueError(f"{path} was logged with another data config than this run's; delete it and "
                              f"{config['checkpoint']} (trained on it), or point data.path and checkpoint elsewhere")

@@ -80,7 +80,8 @@ class SlopesEvalConfig(Config):
     speed: float = 0.4
     init_noise: tuple = (0.05, 0.05, 0.03)
     friction_jitter: tuple = (0.05, 0.10)
-    randomization: mjx_common.RandomizationConfig = dataclasses.field(default_factory=mjx_common.RandomizationConfig)
+    randomization: mjx_common.RandomizationConfig = dataclasses.field(
+        default_factory=lambda: mjx_common.EVAL_RANDOMIZATION)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,7 +138,7 @@ def sweep_target(config, scenario: str, names, cache: dict):
                                   gains=mjx_common.position_gains(config["gains"]))
     params = mjx_common.seed_params(base, [e["start"][0], e["start"][1], 0.0], e["init_noise"]).replace(**levels)
     controllers = mjx_common.controllers(config, A, B, world.dt, names, basis, info)
-    return (world, params, controllers, harness.fixed_reference(reference), n_steps,
+    return (world, params, controllers, mjx_common.make_reference(reference, randomize), n_steps,
             functools.partial(trajectory_metrics, dt=world.dt), randomize)
 
 
@@ -170,9 +171,10 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
         out["segment_rmse"] = {k: float(np.sqrt(err2[:, sl].mean(1)).mean()) for k, sl in segments.items()}
         return out
 
-    stats, trajs = harness.evaluate(world, params, controllers, harness.fixed_reference(reference), seeds, n_steps,
-                                    randomize=mjx_common.randomization(e["friction_jitter"], e["randomization"]),
-                                    stats_fn=stats_fn, label="slopes", say=say, metric="position_rmse")
+    randomize = mjx_common.randomization(e["friction_jitter"], e["randomization"])
+    stats, trajs = harness.evaluate(world, params, controllers, mjx_common.make_reference(reference, randomize), seeds,
+                                    n_steps, randomize=randomize, stats_fn=stats_fn, label="slopes", say=say,
+                                    metric="position_rmse")
     c, d = (stats[k]["position_rmse"]["mean"] for k in ("constant_phi", "dnn_phi"))
     improvement = 100.0 * (c - d) / c
     cfg_out = dict(config.to_dict(), sysid={"k1": vp.k1, "tau_v": vp.tau_v, "k2": vp.k2, "tau_omega": vp.tau_omega},

@@ -138,15 +138,32 @@ class PositionRefState:
 class PositionReference:
     trajectory: SinusoidTrajectory
     gains: PositionGains
+    # The run's clock against the trajectory's (a per-seed randomisation; None: the trajectory's own clock, t = k dt).
+    delay: jnp.ndarray | None = None        # () [s] p_d holds at p_d(0), at rest, this long before the trajectory starts
+    time_scale: jnp.ndarray | None = None   # () the trajectory runs this many times as fast (v_d x s, a_d x s^2)
+
+    def desired(self, t):
+        """p_d, v_d, a_d and psi_d at run time t, on the reference's clock.
+
+        With a ``delay`` the desired position holds at p_d(0) with v_d = a_d = 0 until t = delay, and psi_d is the
+        direction the trajectory will start in; with a ``time_scale`` s, p_d(t) = p(s (t - delay)).
+        """
+        if self.delay is None and self.time_scale is None:
+            p_d, v_d, a_d = self.trajectory.desired(t)
+            return p_d, v_d, a_d, jnp.arctan2(v_d[1], v_d[0])
+        delay = 0.0 if self.delay is None else self.delay
+        s = 1.0 if self.time_scale is None else self.time_scale
+        moving = t >= delay
+        p_d, v, a = self.trajectory.desired(s * jnp.maximum(t - delay, 0.0))
+        return (p_d, jnp.where(moving, s * v, 0.0), jnp.where(moving, s * s * a, 0.0),
+                jnp.arctan2(v[1], v[0]))
 
     def init(self, pose):
         return PositionRefState(psi_ref_prev=jnp.zeros(()), v_ref_prev=jnp.zeros(2), fast_prev=jnp.asarray(False),
                                 started=jnp.asarray(False))
 
     def step(self, state: PositionRefState, k, pose, dt):
-        t = k * dt
-        p_d, v_d, a_d = self.trajectory.desired(t)
-        psi_d = jnp.arctan2(v_d[1], v_d[0])
+        p_d, v_d, a_d, psi_d = self.desired(k * dt)
         v_ref_I = inertial_reference_velocity(pose[:2], p_d, v_d, self.gains.k_p)
         psi_ref = reference_heading(v_ref_I, psi_d, self.gains.v_eps)
         fast = heading_branch(v_ref_I, self.gains.v_eps)

@@ -132,6 +132,10 @@ def validate_reference(reference) -> None:
         check_positive("reference.gains.k_p", gains.k_p)
         check_positive("reference.gains.k_psi", gains.k_psi)
         check_nonnegative("reference.gains.v_eps", gains.v_eps)
+    if getattr(reference, "delay", None) is not None:
+        check_nonnegative("reference.delay", reference.delay)
+    if getattr(reference, "time_scale", None) is not None:
+        check_positive("reference.time_scale", reference.time_scale)
     for name in ("v", "v_dot"):
         if hasattr(reference, name):
             array(f"reference.{name}", getattr(reference, name))

@@ -108,3 +108,33 @@ def test_psi_ref_branch_switch_does_not_spike_omega_ref():
     out = jax.jit(lambda: rollout(world, wp, cp, ref, jax.random.key(0), T))()
     assert np.abs(np.asarray(out.v_ref[:, 1])).max() < 10.0
     assert np.linalg.norm(np.asarray(out.pose[-1, :2])) < 0.2
+
+
+def test_a_delayed_time_scaled_reference_holds_at_rest_then_runs_the_trajectory_late_and_faster():
+    traj = figure8_trajectory(jnp.zeros(2), 2.0, 30.0)
+    plain = PositionReference(trajectory=traj, gains=PositionGains())
+    timed = plain.replace(delay=jnp.float32(0.3), time_scale=jnp.float32(1.1))
+    p0, v0, _ = traj.desired(0.0)
+    t = jnp.array([0.0, 0.1, 0.25, 0.3, 1.0, 7.7], jnp.float32)
+    p, v, a, psi = jax.jit(jax.vmap(timed.desired))(t)
+    pe, ve, ae = jax.vmap(traj.desired)(1.1 * jnp.maximum(t - 0.3, 0.0))
+    hold = np.asarray(t) < 0.3                        # before the delay: p_d(0), at rest, heading of the start
+    np.testing.assert_allclose(p[hold], np.broadcast_to(p0, (3, 2)), atol=1e-7)
+    np.testing.assert_array_equal(v[hold], 0.0)
+    np.testing.assert_array_equal(a[hold], 0.0)
+    np.testing.assert_allclose(psi[hold], np.arctan2(v0[1], v0[0]), atol=1e-6)
+    np.testing.assert_allclose(p[~hold], pe[~hold], atol=2e-6)   # after: p(s (t - delay)), v x s, a x s^2
+    np.testing.assert_allclose(v[~hold], 1.1 * np.asarray(ve)[~hold], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(a[~hold], 1.21 * np.asarray(ae)[~hold], rtol=1e-5, atol=1e-6)
+    # a delay of 0 and a scale of 1 is the plain reference, step for step, and None is the plain code path
+    unit = plain.replace(delay=jnp.float32(0.0), time_scale=jnp.float32(1.0))
+    pose = jnp.array([0.1, -0.05, 0.7])
+
+    def run(ref):
+        return jax.lax.scan(lambda st, k: ref.step(st, k, pose, 0.05)[::-1], ref.init(pose), jnp.arange(5))[1]
+
+    for x, y in zip(jax.tree.leaves(jax.jit(run)(plain)), jax.tree.leaves(jax.jit(run)(unit))):
+        np.testing.assert_array_equal(x, y)
+    from magic_jax.validation import validate_reference
+    with pytest.raises(ValueError, match="reference.delay"):
+        validate_reference(plain.replace(delay=jnp.float32(-0.1)))

@@ -138,3 +138,24 @@ def test_experiment_randomisation_config_and_the_paired_bootstrap():
     assert lo < noisy["value"] < hi and hi - lo > 1.0
     with pytest.raises(ValueError, match="paired"):
         mjx_common.bootstrap_reduction(a, b[:-1])
+
+
+def test_the_reference_timing_is_pure_in_the_key_inside_its_ranges_and_zero_ranges_keep_the_reference():
+    from envs.mjx_randomization import REFERENCE, RandomTiming
+    from experiments import mjx_common
+    from magic_jax.reference import PositionGains, PositionReference, line_trajectory
+
+    ref = PositionReference(trajectory=line_trajectory(jnp.zeros(2), 0.0, 0.4), gains=PositionGains())
+    r = MjxRandomization(**REFERENCE)
+    make = mjx_common.make_reference(ref, r)
+    assert isinstance(make, RandomTiming)
+    a, b, c = make(jax.random.key(5)), make(jax.random.key(5)), make(jax.random.key(6))
+    assert float(a.delay) == float(b.delay) and float(a.time_scale) == float(b.time_scale)
+    assert float(a.delay) != float(c.delay) and float(a.time_scale) != float(c.time_scale)
+    q = jax.vmap(make)(jax.random.split(jax.random.key(0), 200))          # vmaps with the closed loop
+    d, s = np.asarray(q.delay), np.asarray(q.time_scale)
+    assert d.min() >= 0 and d.max() <= REFERENCE["ref_delay_max"] and d.max() > 0.8 * REFERENCE["ref_delay_max"]
+    assert np.abs(s - 1).max() <= REFERENCE["ref_time_scale_range"] + 1e-6
+    # zero ranges: the one reference of every seed, exactly the earlier runs' make_reference
+    same = mjx_common.make_reference(ref, MjxRandomization(**DEFAULT))
+    assert same(jax.random.key(1)) is ref and MjxRandomization().reference(ref, jax.random.key(1)) is ref
