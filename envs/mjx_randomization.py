@@ -14,6 +14,13 @@ Ranges and their sources (``DEFAULT`` below; all are ours, chosen once, before a
   gravel 0.4-0.5); softness and resistance 20 %: soil moisture and compaction vary more than friction does.
   Per terrain class, a factor U[1 - j, 1 + j] on its friction (``friction_jitter``, the earlier "raked between
   runs" jitter; the same draw from the same key, so zero other ranges reproduce the earlier runs exactly).
+- **slope angle** (where the scene has slopes): the ground turned rigidly about the world origin,
+  `envs.mjx_tracked.MjxTrackedParams.ground_tilt` = (U[-2, 2] deg about x: cross-slope, U[-1, 1] deg about -y:
+  grade). The slopes are graded soil, not machined: the angle a vehicle meets along its line changes with the
+  line's offset and the raking between runs (`sec:experiments_mars_slopes_JPL` gives neither angle; ours: about
+  15 % of the 12 deg cross-slope, and the crease between the slopes stays where it is, since the rotation is
+  rigid). MJX places every geom from the traced geom_pos / geom_quat each step, so this is geometry the wheels
+  drive on, not a change of gravity. The degradation's indoor floor is not tilted.
 - **sensing**: visual-inertial odometry errs by a slow drift, not by white noise: a constant pose offset per run
   up to 1 cm, 1 cm, 0.3 deg (about 1 % of the slopes' 13.5 m path, a typical VIO drift; VN100-class yaw), plus
   per-step jitter of 1 mm, 1 mm, 0.1 deg. White pose noise at the drift's size (1 cm per step) is not what VIO
@@ -80,6 +87,7 @@ class MjxRandomization:
     fault_factor_range: float = 0.0          # degradation factor + U[-r, r] (clipped to [0, 1])
     fault_period_range: float = 0.0          # [s] period + U[-r, r]
     fault_phase: bool = False                # switching phase U[0, period)
+    slope_tilt_max: tuple = (0.0, 0.0)       # [rad] ground tilt U[-m, m] (cross-slope, grade)
     ref_delay_max: float = 0.0               # [s] the reference starts U[0, max] late
     ref_time_scale_range: float = 0.0        # the reference's clock runs x U[1 - r, 1 + r]
 
@@ -153,6 +161,9 @@ class MjxRandomization:
             p = p.replace(cmd_delay=self.cmd_delay_max * jax.random.uniform(k[5], ()))
         if any(self.cmd_noise_std):
             p = p.replace(cmd_noise_std=jnp.asarray(self.cmd_noise_std, jnp.float32))
+        k2 = jax.random.split(jax.random.fold_in(key, 2), 4)     # the quantities added later: their own stream
+        if any(self.slope_tilt_max):
+            p = p.replace(ground_tilt=jnp.asarray(self.slope_tilt_max, jnp.float32) * u(k2[0], (2,)))
         d = p.degradation
         if self.fault_factor_range:
             d = d.replace(factor=jnp.clip(d.factor + self.fault_factor_range * u(k[6]), 0.0, 1.0))
@@ -169,6 +180,7 @@ DEFAULT = dict(friction_field_std=0.10, shear_field_std=0.20, resistance_field_s
                servo_gain_range=0.05, cmd_delay_max=0.02, cmd_noise_std=(0.01, 0.01))
 FAULT = dict(fault_factor_range=0.1, fault_period_range=0.5, fault_phase=True)
 REFERENCE = dict(ref_delay_max=0.5, ref_time_scale_range=0.05)
+SLOPE = dict(slope_tilt_max=(0.0349066, 0.0174533))     # 2 deg, 1 deg
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -82,6 +82,9 @@ class MjxTrackedParams:
     servo_gain: jnp.ndarray = 1.0                # () factor between commanded and servo-target track speed
     cmd_noise_std: jnp.ndarray = 0.0             # (2,) Gaussian noise on (u_v, u_omega) per step
     cmd_delay: jnp.ndarray = 0.0                 # () [s] the new command reaches the servos this late (< dt)
+    # (2,) [rad] the ground (every plane of the world body) turned rigidly about the world origin: by tilt[0]
+    # about x (cross-slope + tilt[0]: +y rises), then by tilt[1] about -y (grade + tilt[1]: +x rises). None: as built.
+    ground_tilt: jnp.ndarray | None = None
 
 
 @struct.dataclass
@@ -122,6 +125,23 @@ def _quat2mat(q: jnp.ndarray) -> jnp.ndarray:
     ])
 
 
+def _quat_mul(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """Hamilton product of (..., 4) unit quaternions (w, x, y, z): the rotation b, then a."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return jnp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def ground_rotation(tilt: jnp.ndarray) -> jnp.ndarray:
+    """(3, 3) rotation of `MjxTrackedParams.ground_tilt`: R_y(-tilt[1]) R_x(tilt[0])."""
+    cx, sx, cy, sy = jnp.cos(tilt[0]), jnp.sin(tilt[0]), jnp.cos(-tilt[1]), jnp.sin(-tilt[1])
+    one, zero = jnp.ones_like(cx), jnp.zeros_like(cx)
+    rx = jnp.stack([jnp.stack([one, zero, zero]), jnp.stack([zero, cx, -sx]), jnp.stack([zero, sx, cx])])
+    ry = jnp.stack([jnp.stack([cy, zero, sy]), jnp.stack([zero, one, zero]), jnp.stack([-sy, zero, cy])])
+    return ry @ rx
+
+
 def longitudinal_slip(v_x: jnp.ndarray, track_speed: jnp.ndarray, eps: float = 1e-6) -> jnp.ndarray:
     """kappa = -(v_x^B - Omega_tr r_tr) / v_x^B of `eq:slip`; track_speed = Omega_tr r_tr."""
     v_x = jnp.asarray(v_x)
@@ -149,6 +169,10 @@ class MjxTrackedWorld:
         self._wheel_side = jnp.asarray(np.where(self.ids.wheel_is_left, 0, 1))            # (8,) 0 left 1 right
         self._pair_wheel = jnp.asarray(self.ids.pair_wheel)
         self._planes = jnp.asarray(scene.planes, jnp.float32)
+        # the ground's geoms (planes of the world body): what ground_tilt turns (MJX's kinematics place every
+        # geom from the traced geom_pos / geom_quat each step, world-body geoms included)
+        m = scene.model
+        self._ground_geoms = np.flatnonzero((m.geom_bodyid == 0) & (m.geom_type == mujoco.mjtGeom.mjGEOM_PLANE))
         self._data0 = mjx.make_data(scene.model)
         self._wheel_offsets = jnp.asarray(scene.model.body_pos[self.ids.wheel_bodies], jnp.float32)
         self._terrain_fields = jax.jit(self._terrain_fields_from_qpos)
@@ -224,6 +248,11 @@ class MjxTrackedWorld:
         cd = jnp.asarray(p.cmd_delay)
         if concrete(cd) and not bool(jnp.all((cd >= 0) & (cd < self.dt))):
             raise ValueError(f"cmd_delay must be in [0, dt = {self.dt}) s, got {np.asarray(cd)}")
+        gt = p.ground_tilt
+        if gt is not None and jnp.shape(gt)[-1:] != (2,):
+            raise ValueError(f"ground_tilt must be (cross-slope, grade) [rad], got shape {jnp.shape(gt)}")
+        if gt is not None and concrete(gt) and not bool(jnp.all(jnp.isfinite(gt) & (jnp.abs(gt) < np.radians(20)))):
+            raise ValueError(f"ground_tilt must be finite and within +-20 deg, got {np.asarray(gt)}")
         d = p.degradation
         if concrete(d.factor) and not bool(jnp.all((d.factor >= 0) & (d.factor <= 1))):
             raise ValueError(f"degradation factor must be in [0, 1], got {d.factor}")
@@ -280,7 +309,27 @@ class MjxTrackedWorld:
         pf = self.model.pair_friction.at[:, 0].set(mu).at[:, 1].set(mu)
         srf = jnp.stack([tc, jnp.ones_like(tc)], axis=-1)                    # (timeconst, dampratio 1)
         damping = self.model.dof_damping.at[self.ids.slide_xy_dofs].set(res.mean())
-        return self.model.replace(pair_friction=pf, pair_solreffriction=srf, dof_damping=damping)
+        model = self.model.replace(pair_friction=pf, pair_solreffriction=srf, dof_damping=damping)
+        if params.ground_tilt is not None:
+            model = model.replace(**self.tilted_ground(params.ground_tilt))
+        return model
+
+    def tilted_ground(self, tilt: jnp.ndarray) -> dict:
+        """``geom_pos`` and ``geom_quat`` of the model with the ground's planes turned by ``tilt``
+        (`MjxTrackedParams.ground_tilt`) about the world origin."""
+        R = ground_rotation(tilt)
+        g = self._ground_geoms
+        pos, quat = self.model.geom_pos, self.model.geom_quat
+        q = _quat_mul(_mat2quat(R), quat[g])
+        return {"geom_pos": pos.at[g].set((pos[g] @ R.T).astype(pos.dtype)),
+                "geom_quat": quat.at[g].set(q.astype(quat.dtype))}
+
+    def ground_planes(self, params: MjxTrackedParams) -> jnp.ndarray:
+        """(P, 4) the ground planes n . p = d under ``params`` (turned by ``ground_tilt``: n -> R n, d kept)."""
+        if params.ground_tilt is None:
+            return self._planes
+        R = ground_rotation(params.ground_tilt)
+        return jnp.concatenate([self._planes[:, :3] @ R.T, self._planes[:, 3:]], axis=-1)
 
     def _terrain_fields_from_qpos(self, params: MjxTrackedParams, qpos: jnp.ndarray, t: jnp.ndarray, u: jnp.ndarray):
         m = self.terrain_model(params, qpos)
@@ -288,10 +337,11 @@ class MjxTrackedWorld:
         return m.pair_friction, m.pair_solreffriction, m.dof_damping, tracks[self._wheel_side]
 
     # ------------------------------------------------------------------------------------- World API
-    def initial_qpos(self, pose: jnp.ndarray) -> jnp.ndarray:
-        """qpos with the wheels resting on the ground (1 mm into it, about the static sinkage), heading pose[2]."""
+    def initial_qpos(self, pose: jnp.ndarray, planes: jnp.ndarray | None = None) -> jnp.ndarray:
+        """qpos with the wheels resting on the ground (1 mm into it, about the static sinkage), heading pose[2];
+        ``planes``: the ground (`ground_planes`; default the scene's)."""
         x, y, psi = pose[0], pose[1], pose[2]
-        pl = self._planes
+        pl = self._planes if planes is None else planes
         heights = (pl[:, 3] - pl[:, 0] * x - pl[:, 1] * y) / pl[:, 2]
         k = jnp.argmax(heights)
         n = pl[k, :3]
@@ -307,7 +357,7 @@ class MjxTrackedWorld:
         pose = params.init_pose + params.init_noise * jax.random.normal(key, (3,))
         # no mjx.forward here: everything step and observe read is a function of qpos and qvel, and
         # mjx.step computes the kinematics itself (this keeps reset cheap to compile)
-        d = self._data0.replace(qpos=self.initial_qpos(pose))
+        d = self._data0.replace(qpos=self.initial_qpos(pose, self.ground_planes(params)))
         return MjxTrackedState(data=d, t=jnp.zeros(()), track_cmd=jnp.zeros(2), key=jax.random.fold_in(key, 1),
                                obs_noise=jnp.zeros(5))
 
@@ -363,6 +413,9 @@ def native_rollout(world: MjxTrackedWorld, params: MjxTrackedParams, us: np.ndar
         raise ValueError(f"us must have shape (T, 2), got {us.shape}")
     key = jax.random.PRNGKey(0) if key is None else key
     m = copy.deepcopy(world.mj_model)
+    if params.ground_tilt is not None:
+        for name, v in world.tilted_ground(jnp.asarray(params.ground_tilt, jnp.float32)).items():
+            getattr(m, name)[:] = np.asarray(v, np.float64)
     d = mujoco.MjData(m)
     st = world.reset(params, key)
     d.qpos[:] = np.asarray(st.data.qpos, np.float64)

@@ -114,6 +114,7 @@ class RandomizationConfig(Config):
     # envs.mjx_randomization.REFERENCE; zero here, so the training drives' config (and log) stay as they were
     ref_delay_max: float = 0.0           # [s]
     ref_time_scale_range: float = 0.0
+    slope_tilt_max: tuple = (0.0, 0.0)   # [rad] (cross-slope, grade); envs.mjx_randomization.SLOPE
 
     def off(self) -> "RandomizationConfig":
         zero = {f.name: (tuple(0.0 for _ in getattr(self, f.name)) if isinstance(getattr(self, f.name), tuple)
@@ -122,8 +123,8 @@ class RandomizationConfig(Config):
         return self.replace(**zero)
 
 
-EVAL_RANDOMIZATION = RandomizationConfig(**R.REFERENCE)                 # the evaluations' (slopes)
-FAULT_RANDOMIZATION = EVAL_RANDOMIZATION.replace(**R.FAULT)             # ... with the fault's ranges (degradation)
+EVAL_RANDOMIZATION = RandomizationConfig(**R.REFERENCE, **R.SLOPE)     # the slopes' evaluation
+FAULT_RANDOMIZATION = RandomizationConfig(**R.REFERENCE, **R.FAULT)     # the degradation's (a level floor)
 
 
 def randomization(friction_jitter, cfg) -> MjxRandomization:

@@ -138,8 +138,8 @@ class PositionRefState:
 class PositionReference:
     trajectory: SinusoidTrajectory
     gains: PositionGains
-    # The run's clock against the trajectory's (a per-seed randomisation; None: the trajectory's own clock, t = k dt).
-    delay: jnp.ndarray | None = None        # () [s] p_d holds at p_d(0), at rest, this long before the trajectory starts
+    # The run's clock against the trajectory's (a per-seed randomisation; None: the trajectory's clock, t = k dt).
+    delay: jnp.ndarray | None = None        # () [s] p_d holds at p_d(0), at rest, this long, then starts
     time_scale: jnp.ndarray | None = None   # () the trajectory runs this many times as fast (v_d x s, a_d x s^2)
 
     def desired(self, t):

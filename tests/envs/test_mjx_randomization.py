@@ -159,3 +159,4 @@ def test_the_reference_timing_is_pure_in_the_key_inside_its_ranges_and_zero_rang
     # zero ranges: the one reference of every seed, exactly the earlier runs' make_reference
     same = mjx_common.make_reference(ref, MjxRandomization(**DEFAULT))
     assert same(jax.random.key(1)) is ref and MjxRandomization().reference(ref, jax.random.key(1)) is ref
+

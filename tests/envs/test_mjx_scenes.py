@@ -1,4 +1,5 @@
 """Scenes: slope geometry, placement on the ground, terrain images and features; slopes physics in MuJoCo C."""
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -6,7 +7,7 @@ import pytest
 
 from envs import mjx_scenes
 from envs.mjx_scenes import IMAGE_SHAPE, TERRAINS, flat_scene, slopes_scene, surface_height, terrain_image
-from envs.mjx_tracked import MjxTrackedWorld, native_rollout
+from envs.mjx_tracked import MjxTrackedWorld, _quat2mat, native_rollout
 from magic_jax.vision import encoders
 from magic_jax.vision import terrain_images as ti
 
@@ -114,3 +115,64 @@ def test_gravel_slope_slips_more_than_flagstone_slope(slopes):
     assert vs[grav, 0].mean() < vs[flag, 0].mean() - 0.005
     assert vy[grav].mean() < vy[flag].mean() - 0.005
     assert vs[flag, 0].mean() > 0.37                          # grippy flagstone: close to the 0.4 m/s command
+
+
+@jax.jit
+def _z_axes(quat):
+    return jax.vmap(lambda q: _quat2mat(q)[:, 2])(quat)
+
+
+def test_the_slope_tilt_turns_the_ground_planes_inside_its_range_and_none_leaves_the_model_as_built(slopes):
+    from envs.mjx_randomization import SLOPE, MjxRandomization
+
+    w = slopes
+    p = w.default_params()
+    qpos = jax.jit(w.initial_qpos)(p.init_pose)
+    ground = jax.jit(lambda p: {k: getattr(w.terrain_model(p, qpos), k) for k in ("geom_pos", "geom_quat")})
+    built = ground(p)
+    for name in ("geom_pos", "geom_quat"):                        # no tilt: the compiled geometry, bit for bit
+        np.testing.assert_array_equal(built[name], getattr(w.model, name))
+    r = MjxRandomization(**SLOPE)
+    keys = jnp.concatenate([jnp.stack([jax.random.key(2), jax.random.key(2), jax.random.key(3)]),
+                            jax.random.split(jax.random.key(0), 200)])
+    tilts = np.asarray(jax.jit(jax.vmap(lambda k: r(p, k).ground_tilt))(keys))
+    np.testing.assert_array_equal(tilts[0], tilts[1])             # a pure function of the key
+    assert not np.array_equal(tilts[0], tilts[2])
+    assert np.all(np.abs(tilts) <= np.asarray(SLOPE["slope_tilt_max"]) + 1e-7)
+    assert np.all(np.abs(tilts).max(0) > 0.8 * np.asarray(SLOPE["slope_tilt_max"]))
+    assert MjxRandomization()(p, jax.random.key(2)).ground_tilt is None
+    # +0.03 rad about x: the flagstone plane (no grade) has a cross-slope of 12 deg + 0.03 rad, in the model's geoms
+    # (what MJX collides with) and in the planes reset places the vehicle on; the crease stays at x = 6 m, z = 0
+    q = p.replace(ground_tilt=jnp.array([0.03, 0.0]))
+    m = ground(q)
+    g = w._ground_geoms
+    n = np.asarray(_z_axes(m["geom_quat"][g]))
+    np.testing.assert_allclose(np.arctan2(-n[0, 1], n[0, 2]), np.radians(12.0) + 0.03, atol=2e-6)
+    planes = np.asarray(w.ground_planes(q))
+    np.testing.assert_allclose(planes[:, :3], n, atol=2e-6)
+    np.testing.assert_allclose(np.einsum("pk,pk->p", planes[:, :3], np.asarray(m["geom_pos"][g])), planes[:, 3],
+                               atol=1e-5)
+    # +0.02 rad of grade: the gravel plane climbs 5 deg + 0.02 rad along x
+    n = np.asarray(_z_axes(ground(p.replace(ground_tilt=jnp.array([0.0, 0.02])))["geom_quat"][g]))
+    np.testing.assert_allclose(np.arctan2(-n[1, 0], n[1, 2]), np.radians(5.0) + 0.02, atol=2e-6)
+    with pytest.raises(ValueError, match="ground_tilt"):
+        w.validate_params(p.replace(ground_tilt=jnp.array([0.5, 0.0])))
+
+
+@pytest.mark.slow
+def test_a_vehicle_resting_on_the_tilted_slope_settles_at_the_new_angle_in_mjx(slopes):
+    w = slopes
+    base = w.default_params(init_pose=jnp.array([2.0, 0.0, 0.0]))
+
+    @jax.jit
+    def settle(tilt):
+        p = base.replace(ground_tilt=tilt)
+        st = jax.lax.fori_loop(0, 10, lambda i, s: w.step(p, s, jnp.zeros(2)), w.reset(p, jax.random.key(0)))
+        z = _quat2mat(st.data.qpos[3:7] / jnp.linalg.norm(st.data.qpos[3:7]))[:, 2]   # chassis up axis
+        return jnp.arctan2(-z[1], z[2]), st.data.qpos[2]
+
+    flat, z_flat = settle(jnp.zeros(2))
+    tilted, z_tilted = settle(jnp.array([0.035, 0.0]))
+    assert float(flat) == pytest.approx(np.radians(12.0), abs=3e-3)       # 0.5 s at rest: on the slope as built
+    assert float(tilted) == pytest.approx(np.radians(12.0) + 0.035, abs=3e-3)
+    assert float(z_tilted) == pytest.approx(float(z_flat), abs=0.01)       # at x = 2, y = 0 the ground barely moves
