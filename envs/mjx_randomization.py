@@ -27,8 +27,18 @@ Ranges and their sources (``DEFAULT`` below; all are ours, chosen once, before a
   gives and it breaks the position reference, which differentiates pose-derived quantities
   (`magic_jax.reference.PositionReference`: 20x per step at 20 Hz; measured: constant Phi's RMSE 0.065 -> 5.5 m
   on the slopes, 6 seeds). Body-velocity noise 0.02 m/s and 0.01 rad/s per step with a constant bias up to
-  0.01 m/s and 0.005 rad/s per run (wheel odometry and gyro bias). The camera image is not randomised: the
-  features come from the terrain's image unchanged.
+  0.01 m/s and 0.005 rad/s per run (wheel odometry and gyro bias).
+- **the camera image before the encoder** (`TerrainCamera`): per run, every terrain image is blurred by a Gaussian
+  of sigma U[0, 1] px, then exposed, I -> clip(g I + o, 0, 1) with g U[0.8, 1.2] and o U[-0.02, 0.02], then
+  encoded; the per-seed feature map (`MjxTrackedParams.feature_map`) is what the world reads. Exposure: the
+  downward camera's auto-exposure follows the light, which changes between outdoor runs by about a quarter stop
+  (the paper fitted neutral-density filters to keep its RealSense images consistent, footnote of
+  `sec:experiments_mars_slopes_JPL`); the offset is black level and stray light, 2 % of full scale. Blur: motion
+  blur (at 0.4 m/s the ground moves 2 mm in a 5 ms exposure, about a pixel of a downward camera) and focus; ours,
+  in pixels of the 128-px terrain image. The default texture encoder works on logs, so the gain cancels in it
+  except where the image clips (`magic_jax.vision.default_encoder`); the offset and the blur do not. Cost: one
+  encoder pass per terrain image and seed, vmapped inside the compiled Monte-Carlo (about 10-15 ms per 128-px
+  image with the texture encoder on this 2-core CPU, so 0.8-1.2 s for 40 seeds of 2 terrains).
 - **actuation**: the servos' speed gain x U[0.95, 1.05] (track tension, wear), the command reaching them up to
   20 ms late (4 physics substeps; network and driver latency), command noise 0.01 m/s and 0.01 rad/s.
 - **the fault** (where enabled): degradation factor 0.7 +- 0.1, period 3 +- 0.5 s, switching phase U[0, period)
@@ -46,10 +56,15 @@ Ranges and their sources (``DEFAULT`` below; all are ours, chosen once, before a
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from magic_jax.vision.feature_map import build_feature_map
 
 
 def smooth_field(key, shape, cells: float) -> jnp.ndarray:
@@ -65,6 +80,63 @@ def smooth_field(key, shape, cells: float) -> jnp.ndarray:
     ty, tx = (ys - y0)[:, None], (xs - x0)[None, :]
     c = lambda dy, dx: coarse[(y0 + dy)[:, None], (x0 + dx)[None, :]]  # noqa: E731
     return (c(0, 0) * (1 - ty) * (1 - tx) + c(1, 0) * ty * (1 - tx) + c(0, 1) * (1 - ty) * tx + c(1, 1) * ty * tx)
+
+
+def gaussian_blur(images: jnp.ndarray, sigma, radius: int) -> jnp.ndarray:
+    """(..., h, w, c) images blurred by a separable Gaussian of std ``sigma`` [px] (traced), truncated at
+    ``radius`` px (static), edges reflected; sigma <= 1e-3 gives the image back exactly."""
+    if radius < 1:
+        return images
+    x = jnp.arange(-radius, radius + 1, dtype=jnp.float32)
+    w = jnp.exp(-0.5 * (x / jnp.maximum(sigma, 1e-3)) ** 2)
+    w = w / w.sum()
+    lead = images.ndim - 3
+
+    def along(img, axis):
+        pad = [(0, 0)] * img.ndim
+        pad[axis] = (radius, radius)
+        p = jnp.pad(img, pad, mode="reflect")
+        n = img.shape[axis]
+        return sum(w[i] * jax.lax.slice_in_dim(p, i, i + n, axis=axis) for i in range(2 * radius + 1))
+
+    return along(along(images, lead), lead + 1)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TerrainCamera:
+    """The images a scene's features come from and the encoder that makes them (what the camera randomisation
+    needs). Equal when the images and the encoder are: runs of one scene share one compiled closed loop."""
+
+    images: np.ndarray       # (K, h, w, 3) float32 RGB in [0, 1], one per terrain id
+    encoder: Any
+
+    def __post_init__(self):
+        imgs = np.ascontiguousarray(np.asarray(self.images, np.float32))
+        if imgs.ndim != 4 or imgs.shape[-1] != 3:
+            raise ValueError(f"images must be (K, h, w, 3), got {imgs.shape}")
+        object.__setattr__(self, "images", imgs)
+        try:
+            hash(self.encoder)
+            enc = self.encoder
+        except TypeError:        # an encoder holding weights: the same object only
+            enc = id(self.encoder)
+        object.__setattr__(self, "_key", (hashlib.sha1(imgs.tobytes()).hexdigest(), imgs.shape, enc))
+
+    def __eq__(self, other):
+        return isinstance(other, TerrainCamera) and self._key == other._key
+
+    def __hash__(self):
+        return hash(self._key)
+
+    @classmethod
+    def of_scene(cls, scene) -> "TerrainCamera":
+        """The camera of an `envs.mjx_scenes.Scene`: its terrain images (terrain id order) and its encoder."""
+        return cls(np.stack([scene.images[n] for n in scene.terrain_names]), scene.encoder)
+
+    def feature_images(self, gain, offset, sigma, radius: int) -> jnp.ndarray:
+        """(K, fh, fw, p): every image blurred (std ``sigma`` px), exposed (clip(gain I + offset, 0, 1)), encoded."""
+        img = gaussian_blur(jnp.asarray(self.images), sigma, radius)
+        return self.encoder(jnp.clip(gain * img + offset, 0.0, 1.0))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,18 +162,40 @@ class MjxRandomization:
     slope_tilt_max: tuple = (0.0, 0.0)       # [rad] ground tilt U[-m, m] (cross-slope, grade)
     ref_delay_max: float = 0.0               # [s] the reference starts U[0, max] late
     ref_time_scale_range: float = 0.0        # the reference's clock runs x U[1 - r, 1 + r]
+    exposure_gain_range: float = 0.0         # camera image x U[1 - g, 1 + g]
+    exposure_offset_max: float = 0.0         # ... + U[-o, o] (full scale 1)
+    blur_sigma_max: float = 0.0              # [px] Gaussian blur std U[0, max], before the exposure
+    camera: TerrainCamera | None = None      # the scene's images and encoder (needed by the three above)
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             vals = v if isinstance(v, tuple) else (v,)
-            if f.name != "fault_phase" and not all(isinstance(x, (int, float)) and x >= 0 for x in vals):
+            if f.name in ("fault_phase", "camera"):
+                continue
+            if not all(isinstance(x, (int, float)) and x >= 0 for x in vals):
                 raise ValueError(f"randomisation range {f.name} must be >= 0, got {v!r}")
         if self.field_cells <= 0:
             raise ValueError(f"field_cells must be > 0, got {self.field_cells}")
+        if self.randomizes_camera and self.camera is None:
+            raise ValueError("the camera ranges need the scene's images and encoder: "
+                             "camera=TerrainCamera.of_scene(scene)")
+        if self.exposure_gain_range >= 1:
+            raise ValueError(f"exposure_gain_range must be < 1, got {self.exposure_gain_range}")
         if self.servo_gain_range >= 1 or max(self.friction_jitter) >= 1 or self.ref_time_scale_range >= 1:
             raise ValueError("servo_gain_range, friction_jitter and ref_time_scale_range must be < 1 (factors stay "
                              "positive)")
+
+    @property
+    def randomizes_camera(self) -> bool:
+        return bool(self.exposure_gain_range or self.exposure_offset_max or self.blur_sigma_max)
+
+    def camera_draw(self, key):
+        """(gain, offset, blur sigma [px]) of the seed whose randomisation key is ``key``."""
+        k = jax.random.split(jax.random.fold_in(key, 2), 4)
+        u = lambda kk: jax.random.uniform(kk, (), minval=-1.0, maxval=1.0)  # noqa: E731
+        return (1.0 + self.exposure_gain_range * u(k[1]), self.exposure_offset_max * u(k[2]),
+                self.blur_sigma_max * jax.random.uniform(k[3], ()))
 
     @property
     def retimes_reference(self) -> bool:
@@ -164,6 +258,10 @@ class MjxRandomization:
         k2 = jax.random.split(jax.random.fold_in(key, 2), 4)     # the quantities added later: their own stream
         if any(self.slope_tilt_max):
             p = p.replace(ground_tilt=jnp.asarray(self.slope_tilt_max, jnp.float32) * u(k2[0], (2,)))
+        if self.randomizes_camera:
+            gain, offset, sigma = self.camera_draw(key)
+            fimgs = self.camera.feature_images(gain, offset, sigma, math.ceil(3 * self.blur_sigma_max))
+            p = p.replace(feature_map=build_feature_map(fimgs, p.terrain_map, p.terrain_map.shape[-2:]))
         d = p.degradation
         if self.fault_factor_range:
             d = d.replace(factor=jnp.clip(d.factor + self.fault_factor_range * u(k[6]), 0.0, 1.0))
@@ -181,6 +279,7 @@ DEFAULT = dict(friction_field_std=0.10, shear_field_std=0.20, resistance_field_s
 FAULT = dict(fault_factor_range=0.1, fault_period_range=0.5, fault_phase=True)
 REFERENCE = dict(ref_delay_max=0.5, ref_time_scale_range=0.05)
 SLOPE = dict(slope_tilt_max=(0.0349066, 0.0174533))     # 2 deg, 1 deg
+CAMERA = dict(exposure_gain_range=0.2, exposure_offset_max=0.02, blur_sigma_max=1.0)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -73,6 +73,7 @@ class Scene:
     feature_images: np.ndarray  # (K, fh, fw, p) float32: each terrain's image through the encoder
     feature_map: np.ndarray     # (Hm, Wm, p) float32: feature_images tiled over terrain_map
     start_pose: np.ndarray      # (3,) default x, y, psi
+    encoder: object = None      # the encoder that made feature_images (what a camera randomisation re-runs)
 
     def feature_map_for(self, terrain_map) -> np.ndarray:
         """The feature map (Hm, Wm, p) of another terrain map over this scene's terrains."""
@@ -134,7 +135,7 @@ def finish_scene(name, model, terrain_names, terrain_map, cell_size, origin, pla
     return Scene(name=name, model=model, terrain_names=tuple(terrain_names), terrain_map=tm,
                  cell_size=float(cell_size), origin=np.asarray(origin, np.float64),
                  planes=np.asarray(planes, np.float64), images=images, feature_images=fimgs, feature_map=feats,
-                 start_pose=np.asarray(start_pose, np.float64))
+                 start_pose=np.asarray(start_pose, np.float64), encoder=encoder)
 
 
 def patch_map(shape: tuple[int, int], n_terrains: int, seed: int = 0, blob_cells: float = 12.0) -> np.ndarray:

@@ -115,6 +115,9 @@ class RandomizationConfig(Config):
     ref_delay_max: float = 0.0           # [s]
     ref_time_scale_range: float = 0.0
     slope_tilt_max: tuple = (0.0, 0.0)   # [rad] (cross-slope, grade); envs.mjx_randomization.SLOPE
+    exposure_gain_range: float = 0.0     # the camera image before the encoder: envs.mjx_randomization.CAMERA
+    exposure_offset_max: float = 0.0
+    blur_sigma_max: float = 0.0          # [px]
 
     def off(self) -> "RandomizationConfig":
         zero = {f.name: (tuple(0.0 for _ in getattr(self, f.name)) if isinstance(getattr(self, f.name), tuple)
@@ -123,17 +126,20 @@ class RandomizationConfig(Config):
         return self.replace(**zero)
 
 
-EVAL_RANDOMIZATION = RandomizationConfig(**R.REFERENCE, **R.SLOPE)     # the slopes' evaluation
-FAULT_RANDOMIZATION = RandomizationConfig(**R.REFERENCE, **R.FAULT)     # the degradation's (a level floor)
+EVAL_RANDOMIZATION = RandomizationConfig(**R.REFERENCE, **R.SLOPE, **R.CAMERA)    # the slopes' evaluation
+FAULT_RANDOMIZATION = RandomizationConfig(**R.REFERENCE, **R.CAMERA, **R.FAULT)    # the degradation's (level floor)
 
 
-def randomization(friction_jitter, cfg) -> MjxRandomization:
-    """The per-seed randomisation of an experiment: its per-terrain friction jitter and the ranges of ``cfg``."""
+def randomization(friction_jitter, cfg, world=None) -> MjxRandomization:
+    """The per-seed randomisation of an experiment: its per-terrain friction jitter and the ranges of ``cfg``;
+    ``world``: the MJX world whose scene's images and encoder the camera ranges re-run (needed only for those)."""
     cfg = RandomizationConfig.coerce(cfg)
     if not cfg.enabled:
         cfg = cfg.off()
     kw = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "enabled"}
     kw = {k: tuple(float(x) for x in v) if isinstance(v, (list, tuple)) else v for k, v in kw.items()}
+    if world is not None and (kw["exposure_gain_range"] or kw["exposure_offset_max"] or kw["blur_sigma_max"]):
+        kw["camera"] = R.TerrainCamera.of_scene(world.scene)
     return MjxRandomization(friction_jitter=tuple(float(j) for j in friction_jitter), **kw)
 
 
@@ -275,7 +281,7 @@ def slopes_basis(config: dict, print_fn=print):
         t0 = time.time()
         d = config["data"]
         log = waypoint_drives(world, params, A, B, d,
-                              randomize=randomization(config["eval"]["friction_jitter"], d["randomization"]))
+                              randomize=randomization(config["eval"]["friction_jitter"], d["randomization"], world))
         how = {"kind": "mjx_slopes waypoint drives", "data_config": config["data"].to_dict(),
                "scene": config["scene"].to_dict(),
                "A": np.asarray(A).tolist(), "B": np.asarray(B).tolist(),

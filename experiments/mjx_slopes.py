@@ -131,7 +131,7 @@ def sweep_target(config, scenario: str, names, cache: dict):
     r = r.off() if not r.enabled else r
     levels = {k: jnp.asarray(getattr(r, k), jnp.float32) for k in ("pose_noise_std", "vel_noise_std", "cmd_noise_std")}
     randomize = mjx_common.randomization(e["friction_jitter"], r.replace(
-        **{k: tuple(0.0 for _ in getattr(r, k)) for k in levels}))
+        **{k: tuple(0.0 for _ in getattr(r, k)) for k in levels}), world)
     duration = (e["end_x"] - e["start"][0]) / e["speed"]
     n_steps = int(round(duration / world.dt))
     reference = PositionReference(trajectory=line_trajectory(jnp.asarray(e["start"], jnp.float32), 0.0, e["speed"]),
@@ -171,7 +171,7 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
         out["segment_rmse"] = {k: float(np.sqrt(err2[:, sl].mean(1)).mean()) for k, sl in segments.items()}
         return out
 
-    randomize = mjx_common.randomization(e["friction_jitter"], e["randomization"])
+    randomize = mjx_common.randomization(e["friction_jitter"], e["randomization"], world)
     stats, trajs = harness.evaluate(world, params, controllers, mjx_common.make_reference(reference, randomize), seeds,
                                     n_steps, randomize=randomize, stats_fn=stats_fn, label="slopes", say=say,
                                     metric="position_rmse")

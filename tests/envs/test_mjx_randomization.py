@@ -160,3 +160,53 @@ def test_the_reference_timing_is_pure_in_the_key_inside_its_ranges_and_zero_rang
     same = mjx_common.make_reference(ref, MjxRandomization(**DEFAULT))
     assert same(jax.random.key(1)) is ref and MjxRandomization().reference(ref, jax.random.key(1)) is ref
 
+
+
+def test_the_camera_draws_are_pure_in_the_key_inside_their_ranges_and_zero_ranges_keep_the_features(world):
+    from envs.mjx_randomization import CAMERA, TerrainCamera, gaussian_blur
+
+    p = world.default_params()
+    cam = TerrainCamera.of_scene(world.scene)
+    assert cam == TerrainCamera.of_scene(world.scene) and hash(cam) == hash(TerrainCamera.of_scene(world.scene))
+    r = MjxRandomization(**CAMERA, camera=cam)
+    keys = jnp.concatenate([jnp.stack([jax.random.key(5), jax.random.key(5), jax.random.key(6)]),
+                            jax.random.split(jax.random.key(0), 400)])
+    gain, offset, sigma = (np.asarray(x) for x in jax.jit(jax.vmap(r.camera_draw))(keys))
+    assert gain[0] == gain[1] and offset[0] == offset[1] and sigma[0] == sigma[1]
+    assert gain[0] != gain[2] and offset[0] != offset[2] and sigma[0] != sigma[2]
+    assert np.abs(gain - 1).max() <= CAMERA["exposure_gain_range"] + 1e-6 and np.abs(gain - 1).max() > 0.15
+    assert np.abs(offset).max() <= CAMERA["exposure_offset_max"] + 1e-7
+    assert sigma.min() >= 0 and sigma.max() <= CAMERA["blur_sigma_max"] and sigma.max() > 0.8
+    img = jnp.asarray(world.scene.images["grass"])
+    blur = jax.jit(gaussian_blur, static_argnums=2)
+    np.testing.assert_array_equal(blur(img, 0.0, 3), img)                    # sigma 0: the image, exactly
+    assert float(jnp.abs(blur(img, 1.0, 3).mean() - img.mean())) < 2e-3      # blur keeps the mean
+    # zero camera ranges (the camera given or not): the params unchanged; ranges without a camera are refused
+    same = MjxRandomization(camera=cam)(p, jax.random.key(5))
+    np.testing.assert_array_equal(same.feature_map, p.feature_map)
+    with pytest.raises(ValueError, match="camera"):
+        MjxRandomization(**CAMERA)
+
+
+@pytest.mark.slow
+def test_the_camera_randomisation_reencodes_blurred_exposed_images_into_the_seed_feature_map(world):
+    from envs.mjx_randomization import CAMERA, TerrainCamera
+
+    p = world.default_params()
+    cam = TerrainCamera.of_scene(world.scene)
+    r = MjxRandomization(**CAMERA, camera=cam)
+    feats = jax.jit(cam.feature_images, static_argnums=3)
+    # the identity camera gives back the scene's features; the offset and the blur each move them
+    ident = np.asarray(feats(1.0, 0.0, 0.0, 3))
+    np.testing.assert_allclose(ident, world.scene.feature_images, atol=1e-5)
+    assert np.abs(np.asarray(feats(1.0, 0.02, 0.0, 3)) - ident).max() > 0.05
+    assert np.abs(np.asarray(feats(1.0, 0.0, 1.0, 3)) - ident).max() > 0.05
+    # the seed's feature map: its draw's images through the encoder, tiled over the map; pure in the key
+    keys = jnp.stack([jax.random.key(5), jax.random.key(5), jax.random.key(6)])
+    fm = np.asarray(jax.jit(jax.vmap(lambda k: r(p, k).feature_map))(keys))     # vmaps with the closed loop
+    np.testing.assert_array_equal(fm[0], fm[1])
+    assert not np.array_equal(fm[0], fm[2])
+    g, o, sg = r.camera_draw(keys[0])
+    tm, rc = np.asarray(p.terrain_map), np.arange(40) % 8                     # 128-px images, 16-px patches
+    want = np.asarray(feats(g, o, sg, 3))[tm, rc[:, None], rc[None, :]]
+    np.testing.assert_allclose(fm[0], want, atol=1e-5)
