@@ -143,6 +143,22 @@ def randomization(friction_jitter, cfg, world=None) -> MjxRandomization:
     return MjxRandomization(friction_jitter=tuple(float(j) for j in friction_jitter), **kw)
 
 
+def randomization_text_added(r: dict) -> str:
+    """The report's words for the slope angle, camera and reference-timing ranges of a RandomizationConfig dict
+    (empty where they are zero or absent)."""
+    out = []
+    tilt = [float(x) for x in r.get("slope_tilt_max", (0.0, 0.0))]
+    if any(tilt):
+        out.append(f"slope angle +-{np.degrees(tilt[0]):.1f} deg across, +-{np.degrees(tilt[1]):.1f} deg along")
+    if r.get("exposure_gain_range") or r.get("exposure_offset_max") or r.get("blur_sigma_max"):
+        out.append(f"camera exposure gain +-{r.get('exposure_gain_range', 0):g}, offset +-"
+                   f"{r.get('exposure_offset_max', 0):g}, blur sigma up to {r.get('blur_sigma_max', 0):g} px")
+    if r.get("ref_delay_max") or r.get("ref_time_scale_range"):
+        out.append(f"reference start delay up to {r.get('ref_delay_max', 0):g} s and time scale "
+                   f"+-{r.get('ref_time_scale_range', 0):g}")
+    return "".join(", " + x for x in out)
+
+
 def make_reference(reference, randomize: MjxRandomization):
     """The Monte-Carlo's ``make_reference``: the same ``reference`` for every seed when ``randomize`` leaves its
     timing alone (`experiments.harness.fixed_reference`, so those runs are exactly the earlier ones), else each
@@ -271,6 +287,22 @@ def waypoint_drives(world: MjxTrackedWorld, params, A, B, cfg: dict, randomize=N
     return dataset.log_from_drives(drives, dt, cfg["lpf_tau"], constant=(A, B))
 
 
+def same_data_config(logged: dict, now: dict) -> bool:
+    """Whether a log whose how-sidecar says ``logged`` was made under the data config ``now``. A log from before
+    the drives were randomised matches a config with the randomisation off; a randomisation range added since
+    (absent from ``logged``) matches where ``now`` has it off."""
+    now = json.loads(json.dumps(now))
+    if "randomization" not in logged:          # logged before drives were randomised
+        logged = dict(logged, randomization=None)
+        now = dict(now, randomization=None if not now["randomization"]["enabled"] else now["randomization"])
+    if isinstance(logged.get("randomization"), dict) and now["randomization"]:
+        off = json.loads(json.dumps(RandomizationConfig().off().to_dict()))
+        logged = dict(logged, randomization={**{k: v for k, v in now["randomization"].items()
+                                                if k not in logged["randomization"] and v == off.get(k)},
+                                             **logged["randomization"]})
+    return logged == now
+
+
 def slopes_basis(config: dict, print_fn=print):
     """The DNN Phi trained on the slopes log (`experiments.mjx_slopes` config), logging and training it first
     if the checkpoint is missing; returns (basis, info)."""
@@ -296,16 +328,7 @@ def slopes_basis(config: dict, print_fn=print):
     if os.path.exists(path):
         # a log made under another data config (e.g. other randomisation ranges) must not train this basis
         logged = dataset.load_log(path)[1].get("data_config")
-        now = json.loads(json.dumps(config["data"].to_dict()))
-        if logged is not None and "randomization" not in logged:      # logged before drives were randomised
-            logged = dict(logged, randomization=None)
-            now = dict(now, randomization=None if not now["randomization"]["enabled"] else now["randomization"])
-        if logged is not None and isinstance(logged.get("randomization"), dict) and now["randomization"]:
-            off = json.loads(json.dumps(RandomizationConfig().off().to_dict()))
-            logged = dict(logged, randomization={**{k: v for k, v in now["randomization"].items()
-                                                    if k not in logged["randomization"] and v == off.get(k)},
-                                                 **logged["randomization"]})
-        if logged is not None and logged != now:
+        if logged is not None and not same_data_config(logged, config["data"].to_dict()):
             raise ValueError(f"{path} was logged with another data config than this run's; delete it and "
                              f"{config['checkpoint']} (trained on it), or point data.path and checkpoint elsewhere")
     tcfg = TrainRunConfig(data=path, results=config["train_results"], train=config["train"])

@@ -240,7 +240,8 @@ def report_markdown(summary: dict, improvement: float) -> str:
         "that a control-matrix correction cannot cancel (the vehicle crabs uphill to hold the line).",
         f"- {summary['n_seeds']} simulated runs instead of 5 hardware runs. Runs differ by start pose, friction "
         "jitter per terrain, and the per-seed randomisation of envs.mjx_randomization "
-        f"({_randomization_text(cfg['eval']['randomization'])}); the training drives are randomised the same way. "
+        f"({_randomization_text(cfg['eval']['randomization'])}); the training drives are randomised as "
+        f"{_randomization_text(cfg['data']['randomization'])}. "
         "The RMSE is of the measured pose, as on hardware.",
         f"- Input limits: {cfg['u_limits'] or 'none on the controller side'}; u was clipped by the controller in "
         + ", ".join(f"{st[n]['saturated_steps']}" for n in ('constant_phi', 'dnn_phi')) + " steps (constant / DNN), "
@@ -260,7 +261,8 @@ def _randomization_text(r: dict) -> str:
             f"{list(r['vel_bias_max'])}, servo gain +-{r['servo_gain_range']:g}, command delay up to "
             f"{r['cmd_delay_max']:g} s and noise {list(r['cmd_noise_std'])}"
             + (f", fault factor +-{r['fault_factor_range']:g}, period +-{r['fault_period_range']:g} s"
-               + (", random phase" if r["fault_phase"] else "") if r["fault_factor_range"] or r["fault_phase"] else ""))
+               + (", random phase" if r["fault_phase"] else "") if r["fault_factor_range"] or r["fault_phase"] else "")
+            + mjx_common.randomization_text_added(r))
 
 
 def main(argv=None):

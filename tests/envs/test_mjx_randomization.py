@@ -210,3 +210,30 @@ def test_the_camera_randomisation_reencodes_blurred_exposed_images_into_the_seed
     tm, rc = np.asarray(p.terrain_map), np.arange(40) % 8                     # 128-px images, 16-px patches
     want = np.asarray(feats(g, o, sg, 3))[tm, rc[:, None], rc[None, :]]
     np.testing.assert_allclose(fm[0], want, atol=1e-5)
+
+
+def test_the_eval_configs_turn_the_new_ranges_on_the_data_config_keeps_them_off_and_its_old_log_still_matches(world):
+    from envs import mjx_randomization as R
+    from experiments import mjx_common, mjx_degradation, mjx_slopes
+
+    slopes, degr = mjx_slopes.default_config(), mjx_degradation.default_config()
+    e = mjx_common.randomization(slopes.eval.friction_jitter, slopes.eval.randomization, world)
+    assert e.ref_delay_max == R.REFERENCE["ref_delay_max"] and e.camera == R.TerrainCamera.of_scene(world.scene)
+    assert e.slope_tilt_max == R.SLOPE["slope_tilt_max"] and e.blur_sigma_max == R.CAMERA["blur_sigma_max"]
+    with pytest.raises(ValueError, match="camera"):                # camera ranges without the scene's images
+        mjx_common.randomization(slopes.eval.friction_jitter, slopes.eval.randomization)
+    d = degr.eval.randomization
+    assert d.slope_tilt_max == (0.0, 0.0) and d.fault_phase and d.exposure_gain_range == R.CAMERA["exposure_gain_range"]
+    # enabled=false: every range zero, so the world, the features and the reference are the earlier runs'
+    off = mjx_common.randomization((0.05,), slopes.eval.randomization.replace(enabled=False))
+    assert off == MjxRandomization(friction_jitter=(0.05,), field_cells=off.field_cells) and not off.retimes_reference
+    # the training drives: the new ranges stay zero, and a log made before they existed matches this config
+    data = slopes.data.to_dict()
+    assert not mjx_common.randomization((0.05,), slopes.data.randomization).randomizes_camera
+    new = ("ref_delay_max", "ref_time_scale_range", "slope_tilt_max", "exposure_gain_range", "exposure_offset_max",
+           "blur_sigma_max")
+    old_log = dict(data, randomization={k: v for k, v in data["randomization"].items() if k not in new})
+    assert mjx_common.same_data_config(old_log, data)
+    on = dict(data, randomization=dict(data["randomization"], blur_sigma_max=1.0))
+    assert not mjx_common.same_data_config(old_log, on)           # a log without camera blur: not this config's
+    assert not mjx_common.same_data_config(dict(old_log, num_drives=5), data)
