@@ -37,8 +37,8 @@ Ranges and their sources (``DEFAULT`` below; all are ours, chosen once, before a
   blur (at 0.4 m/s the ground moves 2 mm in a 5 ms exposure, about a pixel of a downward camera) and focus; ours,
   in pixels of the 128-px terrain image. The default texture encoder works on logs, so the gain cancels in it
   except where the image clips (`magic_jax.vision.default_encoder`); the offset and the blur do not. Cost: one
-  encoder pass per terrain image and seed, vmapped inside the compiled Monte-Carlo (about 10-15 ms per 128-px
-  image with the texture encoder on this 2-core CPU, so 0.8-1.2 s for 40 seeds of 2 terrains).
+  encoder pass per terrain image and seed, vmapped inside the compiled Monte-Carlo: blur, exposure and the texture
+  encoder take 0.54 s for 40 seeds x 2 terrain images of 128 px (6.8 ms per image; 2-core CPU, loaded).
 - **actuation**: the servos' speed gain x U[0.95, 1.05] (track tension, wear), the command reaching them up to
   20 ms late (4 physics substeps; network and driver latency), command noise 0.01 m/s and 0.01 rad/s.
 - **the fault** (where enabled): degradation factor 0.7 +- 0.1, period 3 +- 0.5 s, switching phase U[0, period)
