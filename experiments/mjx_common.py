@@ -110,8 +110,9 @@ class RandomizationConfig(Config):
     fault_factor_range: float = 0.0
     fault_period_range: float = 0.0
     fault_phase: bool = False
-    # where the experiment's eval config turns them on (EVAL_RANDOMIZATION): the documented ranges of
-    # envs.mjx_randomization.REFERENCE; zero here, so the training drives' config (and log) stay as they were
+    # where the eval configs turn them on (EVAL_RANDOMIZATION, FAULT_RANDOMIZATION): the documented ranges of
+    # envs.mjx_randomization.REFERENCE, SLOPE, CAMERA; zero here, so the training drives' config (and log) stay
+    # as they were (a config without them means them off)
     ref_delay_max: float = 0.0           # [s]
     ref_time_scale_range: float = 0.0
     slope_tilt_max: tuple = (0.0, 0.0)   # [rad] (cross-slope, grade); envs.mjx_randomization.SLOPE
@@ -327,7 +328,7 @@ def slopes_basis(config: dict, print_fn=print):
     path = config["data"]["path"]
     if os.path.exists(path):
         # a log made under another data config (e.g. other randomisation ranges) must not train this basis
-        logged = dataset.load_log(path)[1].get("data_config")
+        logged = (dataset.load_log(path)[1].get("made_by") or {}).get("data_config")   # save_log's how-sidecar
         if logged is not None and not same_data_config(logged, config["data"].to_dict()):
             raise ValueError(f"{path} was logged with another data config than this run's; delete it and "
                              f"{config['checkpoint']} (trained on it), or point data.path and checkpoint elsewhere")
