@@ -76,7 +76,7 @@ def fitted_oracle_basis(config: dict, world, A, B, print_fn=print):
     if log is None:
         t0 = time.time()
         log = waypoint_drives(ow, oparams, A, B, d,
-                              randomize=randomization(config["eval"]["friction_jitter"], d["randomization"]))
+                              randomize=randomization(config["eval"]["friction_jitter"], without_camera(d["randomization"])))
         dataset.save_log(path, log, {"kind": "oracle drives (one-hot terrain features)", "data_config": want,
                                      "command": "python -m experiments.mjx_slopes (oracle collector)"})
         print_fn(f"logged the oracle drives in {time.time() - t0:.1f} s -> {path}")
@@ -159,6 +159,15 @@ class RandomizationConfig(Config):
     fault_factor_range: float = 0.0
     fault_period_range: float = 0.0
     fault_phase: bool = False
+    # where the eval configs turn them on (EVAL_RANDOMIZATION, FAULT_RANDOMIZATION): the documented ranges of
+    # envs.mjx_randomization.REFERENCE, SLOPE, CAMERA; zero here, so the training drives' config (and log) stay
+    # as they were (a config without them means them off)
+    ref_delay_max: float = 0.0           # [s]
+    ref_time_scale_range: float = 0.0
+    slope_tilt_max: tuple = (0.0, 0.0)   # [rad] (cross-slope, grade); envs.mjx_randomization.SLOPE
+    exposure_gain_range: float = 0.0     # the camera image before the encoder: envs.mjx_randomization.CAMERA
+    exposure_offset_max: float = 0.0
+    blur_sigma_max: float = 0.0          # [px]
 
     def off(self) -> "RandomizationConfig":
         zero = {f.name: (tuple(0.0 for _ in getattr(self, f.name)) if isinstance(getattr(self, f.name), tuple)
@@ -167,20 +176,59 @@ class RandomizationConfig(Config):
         return self.replace(**zero)
 
 
-FAULT_RANDOMIZATION = RandomizationConfig(**R.FAULT)
+EVAL_RANDOMIZATION = RandomizationConfig(**R.REFERENCE, **R.SLOPE, **R.CAMERA)    # the slopes' evaluation
+# the slopes' training drives: the evaluation's ranges (a driver has no reference, so no timing); a basis trained
+# without the camera and tilt ranges loses control in 18 of 40 faulted runs (docs/mjx.md)
+TRAIN_RANDOMIZATION = RandomizationConfig(**R.SLOPE, **R.CAMERA)
+FAULT_RANDOMIZATION = RandomizationConfig(**R.REFERENCE, **R.CAMERA, **R.FAULT)    # the degradation's (level floor)
 
 
-def randomization(friction_jitter, cfg) -> MjxRandomization:
-    """The per-seed randomisation of an experiment: its per-terrain friction jitter and the ranges of ``cfg``."""
+def randomization(friction_jitter, cfg, world=None) -> MjxRandomization:
+    """The per-seed randomisation of an experiment: its per-terrain friction jitter and the ranges of ``cfg``;
+    ``world``: the MJX world whose scene's images and encoder the camera ranges re-run (needed only for those)."""
     cfg = RandomizationConfig.coerce(cfg)
     if not cfg.enabled:
         cfg = cfg.off()
     kw = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "enabled"}
     kw = {k: tuple(float(x) for x in v) if isinstance(v, (list, tuple)) else v for k, v in kw.items()}
+    if world is not None and (kw["exposure_gain_range"] or kw["exposure_offset_max"] or kw["blur_sigma_max"]):
+        kw["camera"] = R.TerrainCamera.of_scene(world.scene)
     return MjxRandomization(friction_jitter=tuple(float(j) for j in friction_jitter), **kw)
 
 
+def randomization_text_added(r: dict) -> str:
+    """The report's words for the slope angle, camera and reference-timing ranges of a RandomizationConfig dict
+    (empty where they are zero or absent)."""
+    out = []
+    tilt = [float(x) for x in r.get("slope_tilt_max", (0.0, 0.0))]
+    if any(tilt):
+        out.append(f"slope angle +-{np.degrees(tilt[0]):.1f} deg across, +-{np.degrees(tilt[1]):.1f} deg along")
+    if r.get("exposure_gain_range") or r.get("exposure_offset_max") or r.get("blur_sigma_max"):
+        out.append(f"camera exposure gain +-{r.get('exposure_gain_range', 0):g}, offset +-"
+                   f"{r.get('exposure_offset_max', 0):g}, blur sigma up to {r.get('blur_sigma_max', 0):g} px")
+    if r.get("ref_delay_max") or r.get("ref_time_scale_range"):
+        out.append(f"reference start delay up to {r.get('ref_delay_max', 0):g} s and time scale "
+                   f"+-{r.get('ref_time_scale_range', 0):g}")
+    return "".join(", " + x for x in out)
+
+
+def make_reference(reference, randomize: MjxRandomization):
+    """The Monte-Carlo's ``make_reference``: the same ``reference`` for every seed when ``randomize`` leaves its
+    timing alone (`experiments.harness.fixed_reference`, so those runs are exactly the earlier ones), else each
+    seed's reference with its own start delay and time scale (`envs.mjx_randomization.RandomTiming`)."""
+    if not randomize.retimes_reference:
+        return harness.fixed_reference(reference)
+    return R.RandomTiming(reference, randomize)
+
+
 bootstrap_reduction = harness.bootstrap_reduction  # (moved to experiments.harness; kept for its callers here)
+
+
+def without_camera(cfg) -> "RandomizationConfig":
+    """``cfg`` with the camera ranges zero: for the ceiling's one-hot worlds, whose features are the truth rather
+    than an encoder's. The other draws are unchanged (the camera's come from their own key stream)."""
+    return RandomizationConfig.coerce(cfg).replace(exposure_gain_range=0.0, exposure_offset_max=0.0,
+                                                   blur_sigma_max=0.0)
 
 
 def spread_figure(trajs: dict, dt: float, path: str, title: str, colours: dict | None = None) -> None:
@@ -287,6 +335,22 @@ def waypoint_drives(world: MjxTrackedWorld, params, A, B, cfg: dict, randomize=N
     return dataset.log_from_drives(drives, dt, cfg["lpf_tau"], constant=(A, B))
 
 
+def same_data_config(logged: dict, now: dict) -> bool:
+    """Whether a log whose how-sidecar says ``logged`` was made under the data config ``now``. A log from before
+    the drives were randomised matches a config with the randomisation off; a randomisation range added since
+    (absent from ``logged``) matches where ``now`` has it off."""
+    now = json.loads(json.dumps(now))
+    if "randomization" not in logged:          # logged before drives were randomised
+        logged = dict(logged, randomization=None)
+        now = dict(now, randomization=None if not now["randomization"]["enabled"] else now["randomization"])
+    if isinstance(logged.get("randomization"), dict) and now["randomization"]:
+        off = json.loads(json.dumps(RandomizationConfig().off().to_dict()))
+        logged = dict(logged, randomization={**{k: v for k, v in now["randomization"].items()
+                                                if k not in logged["randomization"] and v == off.get(k)},
+                                             **logged["randomization"]})
+    return logged == now
+
+
 def slopes_basis(config: dict, print_fn=print):
     """The DNN Phi trained on the slopes log (`experiments.mjx_slopes` config), logging and training it first
     if the checkpoint is missing; returns (basis, info)."""
@@ -297,7 +361,7 @@ def slopes_basis(config: dict, print_fn=print):
         t0 = time.time()
         d = config["data"]
         log = waypoint_drives(world, params, A, B, d,
-                              randomize=randomization(config["eval"]["friction_jitter"], d["randomization"]))
+                              randomize=randomization(config["eval"]["friction_jitter"], d["randomization"], world))
         how = {"kind": "mjx_slopes waypoint drives", "data_config": config["data"].to_dict(),
                "scene": config["scene"].to_dict(),
                "A": np.asarray(A).tolist(), "B": np.asarray(B).tolist(),
@@ -311,12 +375,8 @@ def slopes_basis(config: dict, print_fn=print):
     path = config["data"]["path"]
     if os.path.exists(path):
         # a log made under another data config (e.g. other randomisation ranges) must not train this basis
-        logged = dataset.load_log(path)[1].get("data_config")
-        now = json.loads(json.dumps(config["data"].to_dict()))
-        if logged is not None and "randomization" not in logged:      # logged before drives were randomised
-            logged = dict(logged, randomization=None)
-            now = dict(now, randomization=None if not now["randomization"]["enabled"] else now["randomization"])
-        if logged is not None and logged != now:
+        logged = (dataset.load_log(path)[1].get("made_by") or {}).get("data_config")   # save_log's how-sidecar
+        if logged is not None and not same_data_config(logged, config["data"].to_dict()):
             raise ValueError(f"{path} was logged with another data config than this run's; delete it and "
                              f"{config['checkpoint']} (trained on it), or point data.path and checkpoint elsewhere")
     tcfg = TrainRunConfig(data=path, results=config["train_results"], train=config["train"])

@@ -60,7 +60,7 @@ class SceneConfig(Config):
 class SlopesDataConfig(Config):
     """The training log: random-waypoint drives on the slopes (`experiments.mjx_common.waypoint_drives`)."""
 
-    path: str = "data/mjx_slopes/slopes_drive_randomised.npz"
+    path: str = "data/mjx_slopes/slopes_drive_randomised_camera_tilt.npz"
     num_drives: int = 4
     drive_s: float = 300.0
     seed: int = 0
@@ -70,8 +70,10 @@ class SlopesDataConfig(Config):
     perturb_hold_s: tuple = (0.5, 2.0)
     u_max: tuple = (1.0, 2.0)
     lpf_tau: float = 0.0
-    # each drive under the evaluation's kind of randomisation (its own keys, from ``seed``)
-    randomization: mjx_common.RandomizationConfig = dataclasses.field(default_factory=mjx_common.RandomizationConfig)
+    # each drive under the evaluation's randomisation (its own keys, from ``seed``): the same ranges, the camera and
+    # the slope angle included (issue 17: the logs are collected under the same randomisation)
+    randomization: mjx_common.RandomizationConfig = dataclasses.field(
+        default_factory=lambda: mjx_common.TRAIN_RANDOMIZATION)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,7 +86,8 @@ class SlopesEvalConfig(Config):
     speed: float = 0.4
     init_noise: tuple = (0.05, 0.05, 0.03)
     friction_jitter: tuple = (0.05, 0.10)
-    randomization: mjx_common.RandomizationConfig = dataclasses.field(default_factory=mjx_common.RandomizationConfig)
+    randomization: mjx_common.RandomizationConfig = dataclasses.field(
+        default_factory=lambda: mjx_common.EVAL_RANDOMIZATION)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,7 +95,7 @@ class SlopesConfig(Config):
     scene: SceneConfig = dataclasses.field(default_factory=SceneConfig)
     sysid_dir: str = "results/sysid"
     data: SlopesDataConfig = dataclasses.field(default_factory=SlopesDataConfig)
-    checkpoint: str = "checkpoints/mjx_slopes_randomised"
+    checkpoint: str = "checkpoints/mjx_slopes_randomised_camera_tilt"
     train_results: str = "results/mjx_slopes/train"
     train: TrainConfig = TrainConfig(steps=2000)   # tab:hyperparameters; steps: ours (CPU budget)
     eval: SlopesEvalConfig = dataclasses.field(default_factory=SlopesEvalConfig)
@@ -137,7 +140,7 @@ def sweep_target(config, scenario: str, names, cache: dict):
     r = r.off() if not r.enabled else r
     levels = {k: jnp.asarray(getattr(r, k), jnp.float32) for k in ("pose_noise_std", "vel_noise_std", "cmd_noise_std")}
     randomize = mjx_common.randomization(e["friction_jitter"], r.replace(
-        **{k: tuple(0.0 for _ in getattr(r, k)) for k in levels}))
+        **{k: tuple(0.0 for _ in getattr(r, k)) for k in levels}), world)
     duration = (e["end_x"] - e["start"][0]) / e["speed"]
     n_steps = int(round(duration / world.dt))
     reference = PositionReference(trajectory=line_trajectory(jnp.asarray(e["start"], jnp.float32), 0.0, e["speed"]),
@@ -146,7 +149,7 @@ def sweep_target(config, scenario: str, names, cache: dict):
     if any(n in paper_gains.NEVER_WORSE for n in names) and "stats" not in cache:
         cache["stats"] = mjx_common.basis_statistics(config, basis, info, B)
     controllers = mjx_common.controllers(config, A, B, world.dt, names, basis, info, stats=cache.get("stats"))
-    return (world, params, controllers, harness.fixed_reference(reference), n_steps,
+    return (world, params, controllers, mjx_common.make_reference(reference, randomize), n_steps,
             functools.partial(trajectory_metrics, dt=world.dt), randomize)
 
 
@@ -184,18 +187,20 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
         out["segment_rmse"] = {k: float(np.sqrt(err2[:, sl].mean(1)).mean()) for k, sl in segments.items()}
         return out
 
-    randomize = mjx_common.randomization(e["friction_jitter"], e["randomization"])
-    stats, trajs = harness.evaluate(world, params, controllers, harness.fixed_reference(reference), seeds, n_steps,
-                                    randomize=randomize, stats_fn=stats_fn, label="slopes", say=say,
-                                    metric="position_rmse")
+    randomize = mjx_common.randomization(e["friction_jitter"], e["randomization"], world)
+    make_ref = mjx_common.make_reference(reference, randomize)
+    stats, trajs = harness.evaluate(world, params, controllers, make_ref, seeds, n_steps, randomize=randomize,
+                                    stats_fn=stats_fn, label="slopes", say=say, metric="position_rmse")
     oracle_fit = None
     if config["oracles"]:
         ow, obase, oracle, C = mjx_common.fitted_oracle_basis(config, world, A, B, print_fn=lambda s: say(s, flush=True))
         oparams = mjx_common.seed_params(obase, [e["start"][0], e["start"][1], 0.0], e["init_noise"])
         ocs = mjx_common.controllers(config, A, B, world.dt, tuple(config["oracles"]), oracle_basis=oracle)
-        ostats, otrajs = harness.evaluate(ow, oparams, ocs, harness.fixed_reference(reference), seeds, n_steps,
-                                          randomize=randomize, stats_fn=stats_fn, label="slopes (ceiling)", say=say,
-                                          metric="position_rmse")
+        # the same draws, less the camera (the oracle's features are the terrain itself)
+        orand = mjx_common.randomization(e["friction_jitter"], mjx_common.without_camera(e["randomization"]), ow)
+        ostats, otrajs = harness.evaluate(ow, oparams, ocs, mjx_common.make_reference(reference, orand), seeds,
+                                          n_steps, randomize=orand, stats_fn=stats_fn, label="slopes (ceiling)",
+                                          say=say, metric="position_rmse")
         stats.update(ostats)
         trajs.update(otrajs)
         names_t = list(config["scene"]["terrain_names"])
@@ -277,7 +282,8 @@ def report_markdown(summary: dict, improvement: float) -> str:
         "that a control-matrix correction cannot cancel (the vehicle crabs uphill to hold the line).",
         f"- {summary['n_seeds']} simulated runs instead of 5 hardware runs. Runs differ by start pose, friction "
         "jitter per terrain, and the per-seed randomisation of envs.mjx_randomization "
-        f"({_randomization_text(cfg['eval']['randomization'])}); the training drives are randomised the same way. "
+        f"({_randomization_text(cfg['eval']['randomization'])}); the training drives are randomised as "
+        f"{_randomization_text(cfg['data']['randomization'])}. "
         "The RMSE is of the measured pose, as on hardware.",
         f"- Input limits: {cfg['u_limits'] or 'none on the controller side'}; u was clipped by the controller in "
         + ", ".join(f"{st[n]['saturated_steps']}" for n in ('constant_phi', 'dnn_phi')) + " steps (constant / DNN), "
@@ -325,7 +331,8 @@ def _randomization_text(r: dict) -> str:
             f"{list(r['vel_bias_max'])}, servo gain +-{r['servo_gain_range']:g}, command delay up to "
             f"{r['cmd_delay_max']:g} s and noise {list(r['cmd_noise_std'])}"
             + (f", fault factor +-{r['fault_factor_range']:g}, period +-{r['fault_period_range']:g} s"
-               + (", random phase" if r["fault_phase"] else "") if r["fault_factor_range"] or r["fault_phase"] else ""))
+               + (", random phase" if r["fault_phase"] else "") if r["fault_factor_range"] or r["fault_phase"] else "")
+            + mjx_common.randomization_text_added(r))
 
 
 def main(argv=None):

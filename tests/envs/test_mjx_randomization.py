@@ -138,3 +138,102 @@ def test_experiment_randomisation_config_and_the_paired_bootstrap():
     assert lo < noisy["value"] < hi and hi - lo > 1.0
     with pytest.raises(ValueError, match="paired"):
         mjx_common.bootstrap_reduction(a, b[:-1])
+
+
+def test_the_reference_timing_is_pure_in_the_key_inside_its_ranges_and_zero_ranges_keep_the_reference():
+    from envs.mjx_randomization import REFERENCE, RandomTiming
+    from experiments import mjx_common
+    from magic_jax.reference import PositionGains, PositionReference, line_trajectory
+
+    ref = PositionReference(trajectory=line_trajectory(jnp.zeros(2), 0.0, 0.4), gains=PositionGains())
+    r = MjxRandomization(**REFERENCE)
+    make = mjx_common.make_reference(ref, r)
+    assert isinstance(make, RandomTiming)
+    a, b, c = make(jax.random.key(5)), make(jax.random.key(5)), make(jax.random.key(6))
+    assert float(a.delay) == float(b.delay) and float(a.time_scale) == float(b.time_scale)
+    assert float(a.delay) != float(c.delay) and float(a.time_scale) != float(c.time_scale)
+    q = jax.vmap(make)(jax.random.split(jax.random.key(0), 200))          # vmaps with the closed loop
+    d, s = np.asarray(q.delay), np.asarray(q.time_scale)
+    assert d.min() >= 0 and d.max() <= REFERENCE["ref_delay_max"] and d.max() > 0.8 * REFERENCE["ref_delay_max"]
+    assert np.abs(s - 1).max() <= REFERENCE["ref_time_scale_range"] + 1e-6
+    # zero ranges: the one reference of every seed, exactly the earlier runs' make_reference
+    same = mjx_common.make_reference(ref, MjxRandomization(**DEFAULT))
+    assert same(jax.random.key(1)) is ref and MjxRandomization().reference(ref, jax.random.key(1)) is ref
+
+
+
+def test_the_camera_draws_are_pure_in_the_key_inside_their_ranges_and_zero_ranges_keep_the_features(world):
+    from envs.mjx_randomization import CAMERA, TerrainCamera, gaussian_blur
+
+    p = world.default_params()
+    cam = TerrainCamera.of_scene(world.scene)
+    assert cam == TerrainCamera.of_scene(world.scene) and hash(cam) == hash(TerrainCamera.of_scene(world.scene))
+    r = MjxRandomization(**CAMERA, camera=cam)
+    keys = jnp.concatenate([jnp.stack([jax.random.key(5), jax.random.key(5), jax.random.key(6)]),
+                            jax.random.split(jax.random.key(0), 400)])
+    gain, offset, sigma = (np.asarray(x) for x in jax.jit(jax.vmap(r.camera_draw))(keys))
+    assert gain[0] == gain[1] and offset[0] == offset[1] and sigma[0] == sigma[1]
+    assert gain[0] != gain[2] and offset[0] != offset[2] and sigma[0] != sigma[2]
+    assert np.abs(gain - 1).max() <= CAMERA["exposure_gain_range"] + 1e-6 and np.abs(gain - 1).max() > 0.15
+    assert np.abs(offset).max() <= CAMERA["exposure_offset_max"] + 1e-7
+    assert sigma.min() >= 0 and sigma.max() <= CAMERA["blur_sigma_max"] and sigma.max() > 0.8
+    img = jnp.asarray(world.scene.images["grass"])
+    blur = jax.jit(gaussian_blur, static_argnums=2)
+    np.testing.assert_array_equal(blur(img, 0.0, 3), img)                    # sigma 0: the image, exactly
+    assert float(jnp.abs(blur(img, 1.0, 3).mean() - img.mean())) < 2e-3      # blur keeps the mean
+    # zero camera ranges (the camera given or not): the params unchanged; ranges without a camera are refused
+    same = MjxRandomization(camera=cam)(p, jax.random.key(5))
+    np.testing.assert_array_equal(same.feature_map, p.feature_map)
+    with pytest.raises(ValueError, match="camera"):
+        MjxRandomization(**CAMERA)
+
+
+@pytest.mark.slow
+def test_the_camera_randomisation_reencodes_blurred_exposed_images_into_the_seed_feature_map(world):
+    from envs.mjx_randomization import CAMERA, TerrainCamera
+
+    p = world.default_params()
+    cam = TerrainCamera.of_scene(world.scene)
+    r = MjxRandomization(**CAMERA, camera=cam)
+    feats = jax.jit(cam.feature_images, static_argnums=3)
+    # the identity camera gives back the scene's features; the offset and the blur each move them
+    ident = np.asarray(feats(1.0, 0.0, 0.0, 3))
+    np.testing.assert_allclose(ident, world.scene.feature_images, atol=1e-5)
+    assert np.abs(np.asarray(feats(1.0, 0.02, 0.0, 3)) - ident).max() > 0.05
+    assert np.abs(np.asarray(feats(1.0, 0.0, 1.0, 3)) - ident).max() > 0.05
+    # the seed's feature map: its draw's images through the encoder, tiled over the map; pure in the key
+    keys = jnp.stack([jax.random.key(5), jax.random.key(5), jax.random.key(6)])
+    fm = np.asarray(jax.jit(jax.vmap(lambda k: r(p, k).feature_map))(keys))     # vmaps with the closed loop
+    np.testing.assert_array_equal(fm[0], fm[1])
+    assert not np.array_equal(fm[0], fm[2])
+    g, o, sg = r.camera_draw(keys[0])
+    tm, rc = np.asarray(p.terrain_map), np.arange(40) % 8                     # 128-px images, 16-px patches
+    want = np.asarray(feats(g, o, sg, 3))[tm, rc[:, None], rc[None, :]]
+    np.testing.assert_allclose(fm[0], want, atol=1e-5)
+
+
+def test_the_eval_configs_turn_the_new_ranges_on_the_data_config_keeps_them_off_and_its_old_log_still_matches(world):
+    from envs import mjx_randomization as R
+    from experiments import mjx_common, mjx_degradation, mjx_slopes
+
+    slopes, degr = mjx_slopes.default_config(), mjx_degradation.default_config()
+    e = mjx_common.randomization(slopes.eval.friction_jitter, slopes.eval.randomization, world)
+    assert e.ref_delay_max == R.REFERENCE["ref_delay_max"] and e.camera == R.TerrainCamera.of_scene(world.scene)
+    assert e.slope_tilt_max == R.SLOPE["slope_tilt_max"] and e.blur_sigma_max == R.CAMERA["blur_sigma_max"]
+    with pytest.raises(ValueError, match="camera"):                # camera ranges without the scene's images
+        mjx_common.randomization(slopes.eval.friction_jitter, slopes.eval.randomization)
+    d = degr.eval.randomization
+    assert d.slope_tilt_max == (0.0, 0.0) and d.fault_phase and d.exposure_gain_range == R.CAMERA["exposure_gain_range"]
+    # enabled=false: every range zero, so the world, the features and the reference are the earlier runs'
+    off = mjx_common.randomization((0.05,), slopes.eval.randomization.replace(enabled=False))
+    assert off == MjxRandomization(friction_jitter=(0.05,), field_cells=off.field_cells) and not off.retimes_reference
+    # the training drives: the new ranges stay zero, and a log made before they existed matches this config
+    data = slopes.data.to_dict()
+    assert not mjx_common.randomization((0.05,), slopes.data.randomization).randomizes_camera
+    new = ("ref_delay_max", "ref_time_scale_range", "slope_tilt_max", "exposure_gain_range", "exposure_offset_max",
+           "blur_sigma_max")
+    old_log = dict(data, randomization={k: v for k, v in data["randomization"].items() if k not in new})
+    assert mjx_common.same_data_config(old_log, data)
+    on = dict(data, randomization=dict(data["randomization"], blur_sigma_max=1.0))
+    assert not mjx_common.same_data_config(old_log, on)           # a log without camera blur: not this config's
+    assert not mjx_common.same_data_config(dict(old_log, num_drives=5), data)
