@@ -1,112 +1,378 @@
-"""Closed-loop throughput: analytic tracked world + constant-Phi composite adaptation (full law, exact form).
+"""Closed-loop throughput: the analytic tracked world + composite adaptation (full law, exact form), constant Phi
+and DNN Phi, JAX beside NumPy, with a roofline estimate.
 
-Prints one JSON line per measurement: JAX (jit, lax.scan over time, vmap over seeds) at several batch
-sizes, with compile time, beside a straightforward NumPy implementation of the same equations (time loop
-in Python, vectorised over seeds). Runs unchanged on CPU and GPU.
+Two closed loops, each in two implementations that compute the same thing (``tests/test_bench_rollout.py`` checks
+them step for step):
 
-    python -m experiments.bench_rollout [--batches 1,40,1024,4096] [--steps 1200]
+* ``constant``: constant Phi (`eq:constant_phi`), one terrain (eta 0.6), theta_0 = 0;
+* ``dnn``: an MLP basis as trained (x_dim 2 + feature_dim 40 -> 200 -> 200 -> 16, ReLU, random weights: the
+  weights change values, not cost) on the 120 x 240-cell, 3-terrain block map with 40 features per cell,
+  theta_0 = 1.
+
+JAX: `magic_jax.rollout.monte_carlo` (``lax.scan`` over time, ``vmap`` over seeds) in one jit call that returns
+per-seed metrics (final theta, cumulative error), as a sweep does. NumPy: the same loop as a competent user writes
+it, a Python loop over time vectorised over seeds (float32, ``np.linalg.solve`` for the 2 x 2 solves, the MLP as
+three matmuls). Timing: compile once, then ``--repeats`` rounds alternating JAX and NumPy calls (so load drift hits
+both); best call of each. Roofline: FLOPs per closed-loop step (XLA's count of one vmapped step, and the MLP's
+analytic count) and bytes per step (a traffic model: per-seed state read and written, the feature gather, the
+weights once per step for the whole batch) over the device's peak, measured here (matmul GFLOP/s, copy GB/s).
+
+    python -m experiments.bench_rollout [--batches 1,4,16,40,256,1024] [--steps 1200] [--phi constant,dnn]
+
+Prints one JSON line per measurement and returns the records (``make bench`` writes them to
+results/bench/summary.json). Runs unchanged on CPU and GPU; NumPy rows are skipped above ``--numpy-max``.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from magic_jax.reference import random_velocity_reference
-from magic_jax.rollout import monte_carlo
-from envs.terrain import uniform_terrain
+from envs.terrain import TerrainMap, block_layout, relayout, uniform_terrain
 from envs.tracked_analytic import TrackedAnalyticWorld
 from magic_jax.basis import constant_phi
 from magic_jax.control import make_controller
+from magic_jax.metrics import cumulative_error
+from magic_jax.networks import init_mlp_basis
+from magic_jax.reference import random_velocity_reference
+from magic_jax.rollout import monte_carlo
 from magic_jax.vehicle import nominal_matrices
 
 ETA, DT = 0.6, 0.05
 GAINS = dict(k_d=[0.05, 0.1], gamma0=0.01, R=0.1, Q=1.0, lam=0.01)  # tab:control_coeffs_sim
+FEATURE_DIM, HIDDEN, MAP_SHAPE, BLOCKS, CELL = 40, (200, 200), (120, 240), (4, 6), 0.25
+MAP_ETA = (0.7, 1.0, 0.4)           # experiments.config.BlockMapConfig's sand / grass / ice
+START_BOX = (10.0, 50.0, 5.0, 25.0)  # inside the map, as the training world
+CPU_BATCHES = (1, 4, 16, 40, 256, 1024)
+GPU_BATCHES = (1024, 4096, 16384, 65536, 262144)
 
 
-def jax_steps_per_s(batch: int, steps: int, repeats: int = 3) -> dict:
-    world = TrackedAnalyticWorld(dt=DT)
-    wp = world.default_params(terrain=uniform_terrain(ETA))
-    A, B = nominal_matrices(wp.vehicle)
-    cp = make_controller(A, B, DT, constant_phi(), law="full", **GAINS)
-    keys = jax.random.split(jax.random.key(0), batch)
-    f = jax.jit(lambda cp, keys: monte_carlo(world, wp, cp, lambda k: random_velocity_reference(k, steps, DT),
-                                             keys, steps).theta[:, -1])
-    t0 = time.perf_counter()
-    jax.block_until_ready(f(cp, keys))
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(cp, keys))
-        times.append(time.perf_counter() - t0)
-    best = min(times)
-    return {"impl": "jax", "batch": batch, "steps": steps, "seconds": best, "compile_s": compile_s,
-            "closed_loop_steps_per_s": batch * steps / best}
+# ------------------------------------------------------------------------------------------- problems
+
+class Problem:
+    """World, params, controller and reference of one closed loop (``phi``: "constant" or "dnn")."""
+
+    def __init__(self, phi: str, steps: int):
+        if phi not in ("constant", "dnn"):
+            raise ValueError(f"phi must be 'constant' or 'dnn', got {phi!r}")
+        self.phi, self.steps = phi, int(steps)
+        if phi == "constant":
+            self.world = TrackedAnalyticWorld(dt=DT)
+            self.wp = self.world.default_params(terrain=uniform_terrain(ETA))
+            basis, theta0 = constant_phi(), None
+        else:
+            k_tiles, k_net = jax.random.split(jax.random.key(1))
+            self.world = TrackedAnalyticWorld(dt=DT, feature_dim=FEATURE_DIM, wrap_map=True)
+            ids = block_layout(MAP_SHAPE, BLOCKS, len(MAP_ETA))
+            h, w = MAP_SHAPE[0] // BLOCKS[0], MAP_SHAPE[1] // BLOCKS[1]
+            tiles = jax.random.normal(k_tiles, (len(MAP_ETA), h, w, FEATURE_DIM)) + jnp.arange(len(MAP_ETA))[:, None,
+                                                                                                     None, None]
+            base = TerrainMap(terrain_ids=ids, features=jnp.zeros(MAP_SHAPE + (FEATURE_DIM,)),
+                              eta=jnp.asarray(MAP_ETA, jnp.float32), cell_size=jnp.asarray(CELL, jnp.float32),
+                              origin=jnp.zeros(2))
+            terrain = relayout(base, ids, tiles)
+            self.wp = self.world.default_params(terrain=terrain).replace(start_box=jnp.asarray(START_BOX))
+            f = terrain.features.reshape(-1, FEATURE_DIM)
+            basis = init_mlp_basis(k_net, n=2, m=2, n_theta=4, x_dim=2, feature_dim=FEATURE_DIM, hidden=HIDDEN,
+                                   x_std=jnp.array([0.5, 0.3]), e_mean=f.mean(0), e_std=f.std(0))
+            theta0 = jnp.ones(4)
+        A, B = nominal_matrices(self.wp.vehicle)
+        self.cp = make_controller(A, B, DT, basis, law="full", theta0=theta0, **GAINS)
+        self.make_reference = _Reference(self.steps)
+
+    def keys(self, batch: int):
+        return jax.random.split(jax.random.key(0), batch)
+
+    def jax_metrics(self):
+        """jit((wp, cp, keys) -> (theta at the end, cumulative error)) of `magic_jax.rollout.monte_carlo`."""
+        world, make_ref, steps = self.world, self.make_reference, self.steps
+
+        def run(wp, cp, keys):
+            traj = monte_carlo(world, wp, cp, make_ref, keys, steps)
+            return traj.theta[:, -1], cumulative_error(traj.v, traj.v_ref, DT)
+
+        return jax.jit(run)
+
+    def numpy_inputs(self, batch: int) -> dict:
+        """Everything the NumPy loop needs, as NumPy float32: start poses and references drawn by the same keys as
+        `magic_jax.rollout.seeded_rollout`, the terrain, the basis weights and the gains."""
+        keys = self.keys(batch)
+        world, wp = self.world, self.wp
+
+        def draw(key):
+            k_world, k_ref = jax.random.split(key)
+            ref = self.make_reference(k_ref)
+            return world.reset(wp, k_world).q, ref.v, ref.v_dot
+
+        q0, v_ref, v_dot = jax.vmap(draw)(keys)
+        cp, t = self.cp, wp.terrain
+        f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+        A, B = nominal_matrices(wp.vehicle)
+        out = dict(q0=f32(q0), v_ref=f32(np.swapaxes(v_ref, 0, 1)), v_ref_dot=f32(np.swapaxes(v_dot, 0, 1)),
+                   A=f32(A), B=f32(B), k_d=f32(cp.law.k_d), gamma0=f32(cp.adaptation.gamma0), Q=f32(cp.adaptation.Q),
+                   R=f32(cp.adaptation.R), lam=float(cp.adaptation.lam), theta0=f32(cp.theta0),
+                   theta_prior=f32(cp.theta_prior), dt=DT, substeps=world.substeps, ids=np.asarray(t.terrain_ids),
+                   features=f32(t.features), eta=f32(t.eta), cell=float(t.cell_size), origin=f32(t.origin),
+                   wrap=world.wrap_map, half_track=float(wp.half_track_width), phi=self.phi)
+        if self.phi == "constant":
+            out["phi_matrix"] = f32(cp.basis.matrices)
+        else:
+            b = cp.basis
+            p = b.params
+            out["mlp"] = [(f32(p[f"dense_{i}"]["kernel"]), f32(p[f"dense_{i}"]["bias"])) for i in range(len(HIDDEN) + 1)]
+            out.update(x_mean=f32(b.x_mean), x_std=f32(b.x_std), e_mean=f32(b.e_mean), e_std=f32(b.e_std))
+        return out
 
 
-def numpy_steps_per_s(batch: int, steps: int) -> dict:
-    """Same closed loop in NumPy: controller, full-law exact adaptation (Kalman sign), RK4 plant."""
-    rng = np.random.default_rng(0)
-    A = np.diag([-2.0, -1.0 / 0.3])
-    B = np.diag([2.0, 1.0 / 0.3])
-    k_d = np.array([0.05, 0.1])
-    R, Q, lam = 0.1 * np.eye(2), np.eye(4), 0.01
-    phi = np.eye(4).reshape(2, 2, 4)
-    v_ref = rng.uniform(-1, 1, size=(steps, batch, 2))
-    v = np.zeros((batch, 2))
-    theta = np.zeros((batch, 4))
-    Gamma = np.tile(0.01 * np.eye(4), (batch, 1, 1))
-    v_prev, u_prev, H_prev = np.zeros((batch, 2)), np.zeros((batch, 2)), np.zeros((batch, 2, 4))
-    t0 = time.perf_counter()
-    for k in range(steps):
-        y = (v - v_prev) / DT - (0.5 * (v + v_prev)) @ A.T - u_prev @ B.T
-        s = v - v_ref[k]
-        B_hat = B + np.einsum("nmk,bk->bnm", phi, theta)
-        r = k_d * s + v_ref[k] @ A.T
+class _Reference:
+    """make_reference for the bench (hashable by value, so the rollout cache and jit see one function per length)."""
+
+    def __init__(self, steps):
+        self.steps = steps
+
+    def __call__(self, key):
+        return random_velocity_reference(key, self.steps, DT)
+
+    def __eq__(self, other):
+        return type(other) is type(self) and other.steps == self.steps
+
+    def __hash__(self):
+        return hash((type(self).__name__, self.steps))
+
+
+# ------------------------------------------------------------------------------------------- NumPy loop
+
+def numpy_closed_loop(p: dict, steps: int | None = None, record: bool = False) -> dict:
+    """The closed loop in NumPy, vectorised over seeds: observe (features under the tracks), Phi, residual of the last
+    interval, `eq:main_controller`, the exact full-law adaptation (Kalman sign), RK4 of `eq:dynamicsAB` with the pose.
+
+    Returns {"theta": (B, k), "cumulative_error": (B,)} and, with ``record``, per-step "u", "v", "theta" (T, B, ...).
+    """
+    f32 = np.float32
+    A, B, k_d, R, Q, dt = p["A"], p["B"], p["k_d"], p["R"], p["Q"], f32(p["dt"])
+    lam = f32(p["lam"])
+    q = p["q0"].copy()
+    nb = q.shape[0]
+    steps = p["v_ref"].shape[0] if steps is None else steps
+    k = p["theta0"].shape[0]
+    v = np.zeros((nb, 2), f32)
+    theta = np.tile(p["theta0"], (nb, 1))
+    Gamma = np.tile(p["gamma0"], (nb, 1, 1))
+    v_prev, u_prev, H_prev = np.zeros((nb, 2), f32), np.zeros((nb, 2), f32), np.zeros((nb, 2, k), f32)
+    decay = f32(np.exp(-lam * dt))
+    q_int = f32(-np.expm1(-2 * lam * dt) / (2 * lam)) * Q
+    Rd = R / dt
+    eye = np.eye(k, dtype=f32)
+    ids, feats, eta, cell, origin = p["ids"], p["features"], p["eta"], f32(p["cell"]), p["origin"]
+    hw, wh = f32(p["half_track"]), np.array([ids.shape[1], ids.shape[0]], f32) * cell
+    hmax, wmax = ids.shape[0] - 1, ids.shape[1] - 1
+    dnn = p["phi"] == "dnn"
+    err = np.zeros(nb, f32)
+    log = {"u": [], "v": [], "theta": []} if record else None
+
+    def fold(xy):
+        return origin + np.mod(xy - origin, wh) if p["wrap"] else xy
+
+    def cells(xy):
+        col = np.clip(np.floor((xy[:, 0] - origin[0]) / cell).astype(np.int32), 0, wmax)
+        row = np.clip(np.floor((xy[:, 1] - origin[1]) / cell).astype(np.int32), 0, hmax)
+        return row, col
+
+    for t in range(steps):
+        v_ref, v_ref_dot = p["v_ref"][t], p["v_ref_dot"][t]
+        # Phi(x, E)
+        if dnn:
+            xy = fold(q[:, :2])
+            lat = np.stack([-np.sin(q[:, 2]), np.cos(q[:, 2])], axis=-1)
+            rl, cl = cells(xy + hw * lat)
+            rr, cr = cells(xy - hw * lat)
+            E = f32(0.5) * (feats[rl, cl] + feats[rr, cr])
+            z = np.concatenate([(v - p["x_mean"]) / p["x_std"], (E - p["e_mean"]) / p["e_std"]], axis=-1)
+            (W1, b1), (W2, b2), (W3, b3) = p["mlp"]
+            z = np.maximum(z @ W1 + b1, 0)
+            z = np.maximum(z @ W2 + b2, 0)
+            phi = (z @ W3 + b3).reshape(nb, 2, 2, k)
+        else:
+            phi = np.broadcast_to(p["phi_matrix"], (nb, 2, 2, k))
+        # residual of the last interval (zero before the first one)
+        y = (v - v_prev) / dt - (f32(0.5) * (v + v_prev)) @ A.T - u_prev @ B.T
+        if t == 0:
+            y = np.zeros_like(y)
+        s = v - v_ref
+        err += np.sqrt((s * s).sum(-1))
+        B_hat = B + np.einsum("bnmk,bk->bnm", phi, theta)
+        r = k_d * s + v_ref @ A.T - v_ref_dot
         u = -np.linalg.solve(B_hat, r[..., None])[..., 0]
-        H = np.einsum("nmk,bm->bnk", phi, u)
-        # predict
-        decay = np.exp(-lam * DT)
-        theta = decay * theta
-        Gamma = decay**2 * Gamma + (1 - np.exp(-2 * lam * DT)) / (2 * lam) * Q
-        # update (Kalman, n x n innovation)
-        Rd = R / DT
+        H = np.einsum("bnmk,bm->bnk", phi, u)
+        if record:
+            log["u"].append(u), log["v"].append(v), log["theta"].append(theta)
+        # adaptation: predict, Kalman update with the last interval's (H, y), tracking term with the current H
+        theta = p["theta_prior"] + decay * (theta - p["theta_prior"])
+        Gamma = decay**2 * Gamma + q_int
         S = np.einsum("bnk,bkl,bml->bnm", H_prev, Gamma, H_prev) + Rd
         K = np.linalg.solve(S, np.einsum("bnk,bkl->bnl", H_prev, Gamma)).transpose(0, 2, 1)
         theta = theta + np.einsum("bkn,bn->bk", K, y - np.einsum("bnk,bk->bn", H_prev, theta))
-        I_KH = np.eye(4) - np.einsum("bkn,bnl->bkl", K, H_prev)
+        I_KH = eye - np.einsum("bkn,bnl->bkl", K, H_prev)
         Gamma = I_KH @ Gamma @ I_KH.transpose(0, 2, 1) + K @ Rd @ K.transpose(0, 2, 1)
-        theta = theta + DT * np.einsum("bkl,bnl,bn->bk", Gamma, H, s)
-        # plant: RK4 of v_dot = A v + eta B u (two substeps)
+        Gamma = f32(0.5) * (Gamma + Gamma.transpose(0, 2, 1))
+        theta = theta + dt * np.einsum("bkl,bnl,bn->bk", Gamma, H, s)
+        # plant: RK4 of q_dot = S(q) v, v_dot = A v + eta B u (u held)
+        Bu = eta[ids[cells(fold(q[:, :2]))]][:, None] * (u @ B.T)
         v_prev, u_prev, H_prev = v, u, H
-        h = DT / 2
-        for _ in range(2):
-            f = lambda z: z @ A.T + ETA * u @ B.T
-            k1 = f(v); k2 = f(v + 0.5 * h * k1); k3 = f(v + 0.5 * h * k2); k4 = f(v + h * k3)
-            v = v + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    seconds = time.perf_counter() - t0
-    return {"impl": "numpy", "batch": batch, "steps": steps, "seconds": seconds,
-            "closed_loop_steps_per_s": batch * steps / seconds}
+        h = dt / p["substeps"]
+
+        def f(qq, vv):
+            return (np.stack([np.cos(qq[:, 2]) * vv[:, 0], np.sin(qq[:, 2]) * vv[:, 0], vv[:, 1]], axis=-1),
+                    vv @ A.T + Bu)
+
+        for _ in range(p["substeps"]):
+            a1, b1_ = f(q, v)
+            a2, b2_ = f(q + 0.5 * h * a1, v + 0.5 * h * b1_)
+            a3, b3_ = f(q + 0.5 * h * a2, v + 0.5 * h * b2_)
+            a4, b4_ = f(q + h * a3, v + h * b3_)
+            q = q + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
+            v = v + h / 6 * (b1_ + 2 * b2_ + 2 * b3_ + b4_)
+    out = {"theta": theta, "cumulative_error": err * dt}
+    if record:
+        out.update({name: np.stack(x) for name, x in log.items()})
+    return out
 
 
-def main(argv=None):
+# ------------------------------------------------------------------------------------------- roofline
+
+def measured_peaks(seconds: float = 1.0) -> dict:
+    """This device's float32 matmul GFLOP/s (2048^3, jitted, best call) and copy GB/s (64 MiB read + written)."""
+    n = 2048
+    a = jax.random.normal(jax.random.key(0), (n, n))
+    mm = jax.jit(lambda a: a @ a)
+    x = jnp.ones((16 * 2**20,), jnp.float32)
+    cp = jax.jit(lambda x: x * 1.0001)
+
+    def best(f, arg):
+        jax.block_until_ready(f(arg))
+        times, t_end = [], time.perf_counter() + seconds
+        while time.perf_counter() < t_end or len(times) < 3:
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(arg))
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    return {"matmul_gflops": 2 * n**3 / best(mm, a) / 1e9, "copy_gbs": 2 * x.nbytes / best(cp, x) / 1e9,
+            "how": "measured: best jitted call of a 2048^3 float32 matmul; of x * 1.0001 on 64 MiB (read + write)"}
+
+
+def mlp_flops() -> int:
+    """FLOPs of one MLP basis evaluation: three dense layers (2 per multiply-add), biases, ReLUs, normalisation."""
+    dims = (2 + FEATURE_DIM, *HIDDEN, 16)
+    return sum(2 * a * b + b for a, b in zip(dims[:-1], dims[1:])) + sum(HIDDEN) + 2 * dims[0]
+
+
+def step_cost(problem: Problem, batch: int) -> dict:
+    """XLA's FLOPs and bytes accessed of one closed-loop step (observe, reference, control, world step) per seed,
+    from the cost analysis of that step vmapped over ``batch`` seeds, and the traffic model of this module's doc."""
+    from magic_jax.control import control, init_controller
+
+    world, wp, cp = problem.world, problem.wp, problem.cp
+
+    def one(key):
+        ws = world.reset(wp, key)
+        ref_fn = problem.make_reference(key)
+        rs = ref_fn.init(ws.q)
+        return ws, init_controller(cp), rs, ref_fn
+
+    carry = jax.vmap(one)(problem.keys(batch))
+
+    def step(carry):
+        def single(ws, cs, rs, ref_fn):
+            obs = world.observe(wp, ws)
+            ref, rs = ref_fn.step(rs, 1, obs.pose, DT)
+            u, cs, _ = control(cp, cs, obs, ref)
+            return world.step(wp, ws, u), cs, rs
+
+        return jax.vmap(single)(*carry)
+
+    cost = jax.jit(step).lower(carry).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    state_floats = sum(int(np.prod(x.shape[1:])) for x in jax.tree.leaves(carry[:3]))
+    n_weights = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(cp.basis)) if problem.phi == "dnn" else 16
+    gather = 2 * FEATURE_DIM if problem.phi == "dnn" else 0
+    model_bytes = 4 * (2 * state_floats + 4 + gather) + 4 * n_weights / batch
+    return {"xla_flops_per_step": float(cost.get("flops", 0.0)) / batch,
+            "xla_bytes_per_step": float(cost.get("bytes accessed", 0.0)) / batch,
+            "mlp_flops_per_step": mlp_flops() if problem.phi == "dnn" else 0, "model_bytes_per_step": model_bytes,
+            "state_floats_per_seed": state_floats}
+
+
+def roofline(cost: dict, peaks: dict) -> dict:
+    """Steps/s bound max(FLOPs / peak FLOP/s, bytes / peak B/s) with the larger of XLA's and the MLP's FLOP counts."""
+    flops = max(cost["xla_flops_per_step"], cost["mlp_flops_per_step"])
+    t = max(flops / (peaks["matmul_gflops"] * 1e9), cost["model_bytes_per_step"] / (peaks["copy_gbs"] * 1e9))
+    return {"roofline_flops_per_step": flops, "roofline_steps_per_s": 1.0 / t}
+
+
+# ------------------------------------------------------------------------------------------- timing
+
+def bench_pair(problem: Problem, batch: int, repeats: int, numpy: bool, peaks: dict, common: dict) -> list:
+    keys = problem.keys(batch)
+    f = problem.jax_metrics()
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(problem.wp, problem.cp, keys))
+    compile_s = time.perf_counter() - t0
+    inputs = problem.numpy_inputs(batch) if numpy else None
+    jax_times, np_times = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(problem.wp, problem.cp, keys))
+        jax_times.append(time.perf_counter() - t0)
+        if numpy:
+            t0 = time.perf_counter()
+            numpy_closed_loop(inputs)
+            np_times.append(time.perf_counter() - t0)
+    steps = batch * problem.steps
+    cost = step_cost(problem, batch)
+    roof = roofline(cost, peaks)
+    jax_rate = steps / min(jax_times)
+    base = {"bench": "closed_loop", "phi": problem.phi, "batch": batch, "steps": problem.steps, **common}
+    rows = [{**base, "impl": "jax", "seconds": min(jax_times), "compile_s": compile_s,
+             "closed_loop_steps_per_s": jax_rate, **cost, **roof,
+             "roofline_fraction": jax_rate / roof["roofline_steps_per_s"], "load_avg_1m": os.getloadavg()[0]}]
+    if numpy:
+        np_rate = steps / min(np_times)
+        rows.append({**base, "impl": "numpy", "seconds": min(np_times), "closed_loop_steps_per_s": np_rate,
+                     "roofline_fraction": np_rate / roof["roofline_steps_per_s"], "load_avg_1m": os.getloadavg()[0]})
+        rows[0]["jax_over_numpy"] = jax_rate / np_rate
+    return rows
+
+
+def main(argv=None) -> list:
+    from magic_jax.report import device_description, versions
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--batches", default=None, help="default: 1,40 on CPU; 1,40,1024,4096,16384 on GPU")
-    p.add_argument("--numpy-batches", default="1,40")
+    p.add_argument("--batches", default=None, help=f"default: {CPU_BATCHES} on CPU; {GPU_BATCHES} on GPU")
+    p.add_argument("--numpy-max", type=int, default=1024, help="largest batch with a NumPy row")
     p.add_argument("--steps", type=int, default=1200)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--phi", default="constant,dnn")
     args = p.parse_args(argv)
-    device = f"{jax.devices()[0].platform}:{getattr(jax.devices()[0], 'device_kind', '')}"
-    if args.batches is None:
-        args.batches = "1,40" if jax.devices()[0].platform == "cpu" else "1,40,1024,4096,16384"
-    for b in [int(x) for x in args.batches.split(",") if x]:
-        print(json.dumps({"bench": "closed_loop", "device": device, **jax_steps_per_s(b, args.steps)}), flush=True)
-    for b in [int(x) for x in args.numpy_batches.split(",") if x]:
-        print(json.dumps({"bench": "closed_loop", "device": "numpy-cpu", **numpy_steps_per_s(b, args.steps)}),
-              flush=True)
+    backend = jax.default_backend()
+    batches = args.batches or ",".join(map(str, CPU_BATCHES if backend == "cpu" else GPU_BATCHES))
+    peaks = measured_peaks()
+    common = {"device": device_description(), "backend": backend, "cpu_count": os.cpu_count(),
+              "jax": jax.__version__, "numpy": np.__version__}
+    records = [{"bench": "peaks", **peaks, **common, "load_avg_1m": os.getloadavg()[0]}]
+    print(json.dumps(records[0]), flush=True)
+    for phi in [x for x in args.phi.split(",") if x]:
+        problem = Problem(phi, args.steps)
+        for b in [int(x) for x in batches.split(",") if x]:
+            for row in bench_pair(problem, b, args.repeats, b <= args.numpy_max, peaks, common):
+                print(json.dumps(row), flush=True)
+                records.append(row)
+    return records
 
 
 if __name__ == "__main__":

@@ -191,25 +191,74 @@ def tool_args(argv, doc: str, out_default, flag: str, flag_help: str):
     return args
 
 
-def run_benchmarks(only: str | None = None) -> list:
-    """``make bench``: every benchmark module (or ``only`` a comma-separated subset); returns the failed ones."""
+# What ``make bench`` passes to each benchmark (summary.json records it): the whole default training run of
+# bench_training (5-16 min on the 2-core CPU) is left out so that make bench stays under 10 min there; run
+# ``python -m experiments bench_training`` for it.
+BENCH_ARGS = {"bench_training": ["--skip-train"]}
+
+
+class _JsonLines:
+    """A stdout that passes everything through and keeps every line that parses as a JSON object."""
+
+    def __init__(self, out):
+        self.out, self.records, self._buf = out, [], ""
+
+    def write(self, text):
+        self.out.write(text)
+        self._buf += text
+        *lines, self._buf = self._buf.split("\n")
+        for line in lines:
+            if line.startswith("{"):
+                try:
+                    self.records.append(json.loads(line))
+                except ValueError:
+                    pass
+        return len(text)
+
+    def flush(self):
+        self.out.flush()
+
+
+def run_benchmarks(only: str | None = None, out_dir: str = "results/bench") -> list:
+    """``make bench``: every benchmark module (or ``only`` a comma-separated subset); returns the failed ones.
+
+    Writes ``out_dir/summary.json``: device, versions, the load average before and after each benchmark, its exact
+    command, wall time and every JSON line it printed."""
+    import contextlib
+    import os
+
+    from magic_jax.report import atomic_write_text, device_description, versions
+
     failed = []
     names = [m for m in (only or ",".join(BENCHMARKS)).split(",") if m]
     for name in names:
         if name not in BENCHMARKS:
             raise ValueError(f"unknown benchmark {name!r}; expected one of {BENCHMARKS}")
+    summary = {"command": "python -m experiments bench" + (f" --only {only}" if only else ""),
+               "device": device_description(), "cpu_count": os.cpu_count(), "versions": versions(),
+               "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "benchmarks": {}}
     for name in names:
         try:
             module = importlib.import_module(f"experiments.{name}")
         except ModuleNotFoundError as e:
             print(f"# {name}: not available ({e})", flush=True)
+            summary["benchmarks"][name] = {"error": f"not available ({e})"}
             continue
         print(f"# {name}", flush=True)
+        args = BENCH_ARGS.get(name, [])
+        entry = {"command": " ".join(["python -m experiments", name, *(["--", *args] if args else [])]),
+                 "load_avg_before": list(os.getloadavg())}
+        t0, sink = time.perf_counter(), _JsonLines(sys.stdout)
         try:
-            module.main([])
+            with contextlib.redirect_stdout(sink):
+                module.main(list(args))
         except Exception as e:  # keep going: one broken benchmark should not hide the others
             print(f"# {name} failed: {type(e).__name__}: {e}", flush=True)
             failed.append(name)
+            entry["error"] = f"{type(e).__name__}: {e}"
+        entry.update(seconds=time.perf_counter() - t0, load_avg_after=list(os.getloadavg()), records=sink.records)
+        summary["benchmarks"][name] = entry
+        atomic_write_text(os.path.join(out_dir, "summary.json"), json.dumps(summary, indent=2) + "\n")
     return failed
 
 
@@ -231,12 +280,13 @@ def main(argv=None) -> int:
         print(f"{'tools':18s} {', '.join(TOOLS)} (their own options after --)")
         return 0
     if name in TOOLS:
-        return int(importlib.import_module(f"experiments.{name}").main(passthrough) or 0)
+        rc = importlib.import_module(f"experiments.{name}").main(passthrough)
+        return rc if isinstance(rc, int) else 0   # benchmarks return their records
     if passthrough:
         p.error(f"{name} takes no options after --")
     if name == "bench":
         try:
-            failed = run_benchmarks(args.only)
+            failed = run_benchmarks(args.only, args.out or "results/bench")
         except ValueError as e:
             p.error(str(e))
         if failed:
