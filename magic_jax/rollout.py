@@ -16,6 +16,7 @@ import numpy as np
 from flax import struct
 
 from magic_jax.control import ControllerParams, control, init_controller
+from magic_jax.small_ops import small_ops_elementwise
 from magic_jax.metrics import (cumulative_error, position_rmse, velocity_rmse, velocity_rmse_angular,
                                velocity_rmse_linear)
 
@@ -52,7 +53,7 @@ def rollout(world, world_params, ctrl_params: ControllerParams, reference, key, 
         ws, cs, rs = carry
         obs = world.observe(world_params, ws)
         ref, rs = reference.step(rs, k, obs.pose, dt)
-        u, cs, info = control(ctrl_params, cs, obs, ref)
+        u, cs, info = fast_control(ctrl_params, cs, obs, ref)
         ws = world.step(world_params, ws, u)
         out = Trajectory(pose=obs.pose, v=obs.v, v_ref=ref.v, p_d=ref.p_d, u=u, s=info.s, y=info.y,
                          theta=info.theta, Gamma=info.Gamma, phi=info.phi, phi_theta=info.phi_theta,
@@ -63,6 +64,11 @@ def rollout(world, world_params, ctrl_params: ControllerParams, reference, key, 
     _, traj = jax.lax.scan(step, carry0, jnp.arange(n_steps))
     return traj
 
+
+# The controller with its 2 x 2 to 4 x 4 products and solves (the adaptation law's) run as fused elementwise code
+# instead of one matrix-multiply or LAPACK call per seed (`magic_jax.small_ops`): the same equations, rounded
+# differently only by the order of the 2-4 terms of a sum. The world's step is left as written.
+fast_control = small_ops_elementwise(control)
 
 RANDOMIZE_STREAM = 0x5EED   # fold_in tag of the per-seed randomisation key (independent of reset and reference)
 

@@ -1,0 +1,64 @@
+"""magic_jax.small_ops: tiny products, LU and triangular solves rewritten elementwise give lax's results."""
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from magic_jax.small_ops import (dot_general_elementwise, lu_unrolled, small_ops_elementwise,
+                                 triangular_solve_unrolled)
+
+
+def test_lu_matches_lax_including_pivots():
+    for n in (1, 2, 3, 4):
+        a = jax.random.normal(jax.random.key(n), (16, n, n))
+        lu, piv, perm = jax.vmap(jax.lax.linalg.lu)(a)
+        lu2, piv2, perm2 = jax.jit(lambda a: lu_unrolled(a, piv.dtype, perm.dtype))(a)
+        np.testing.assert_array_equal(piv2, piv)
+        np.testing.assert_array_equal(perm2, perm)
+        np.testing.assert_allclose(lu2, lu, rtol=1e-5, atol=1e-5)
+
+
+def test_triangular_solve_matches_lax():
+    a = jnp.eye(3) * 2 + 0.3 * jax.random.normal(jax.random.key(0), (3, 3))
+    b = jax.random.normal(jax.random.key(1), (3, 3))
+    combos = list(itertools.product((True, False), repeat=4))
+
+    def both(a, b):
+        out = []
+        for left_side, lower, transpose_a, unit_diagonal in combos:
+            kw = dict(left_side=left_side, lower=lower, transpose_a=transpose_a, conjugate_a=False,
+                      unit_diagonal=unit_diagonal)
+            out.append((triangular_solve_unrolled(a, b, **kw), lax.linalg.triangular_solve(a, b, **kw)))
+        return out
+
+    for combo, (got, ref) in zip(combos, jax.jit(both)(a, b)):
+        np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-6, err_msg=str(combo))
+
+
+def test_dot_general_elementwise_layout():
+    x = jax.random.normal(jax.random.key(0), (3, 2, 4))
+    y = jax.random.normal(jax.random.key(1), (3, 4, 5))
+    dn = (((2,), (1,)), ((0,), (0,)))
+    np.testing.assert_allclose(dot_general_elementwise(x, y, dn), lax.dot_general(x, y, dn), rtol=1e-5, atol=1e-6)
+
+
+def test_rewritten_function_equals_original_under_vmap_and_keeps_large_matmuls():
+    """A solve, a Joseph-form product and a 42 x 200 layer: same values; the layer stays a dot."""
+    w = jax.random.normal(jax.random.key(2), (42, 200))
+
+    def f(A, b, z):
+        K = jnp.linalg.solve(A, b)
+        return K.T @ A @ K, jnp.tanh(z @ w)
+
+    A = jnp.eye(4) + 0.2 * jax.random.normal(jax.random.key(3), (8, 4, 4))
+    b = jax.random.normal(jax.random.key(4), (8, 4, 2))
+    z = jax.random.normal(jax.random.key(5), (8, 42))
+    ref = jax.vmap(f)(A, b, z)
+    got = jax.jit(jax.vmap(small_ops_elementwise(f)))(A, b, z)
+    for r, g in zip(ref, got):
+        np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)
+    hlo = jax.jit(jax.vmap(small_ops_elementwise(f))).lower(A, b, z).as_text()
+    assert "lapack" not in hlo and "triangular_solve" not in hlo
+    assert hlo.count("dot_general") == 1   # only the 42 x 200 layer
