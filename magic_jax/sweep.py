@@ -37,6 +37,8 @@ TRAJECTORY_MEMORY_FACTOR = 3.0   # live bytes per run over its trajectory's byte
 # ------------------------------------------------------------------------------------------- batching
 
 def _leaves_equal(a, b) -> bool:
+    if a is b:          # points built with .replace share their unswept leaves: no copy to the host to compare
+        return True
     a, b = np.asarray(a), np.asarray(b)
     return a.shape == b.shape and a.dtype == b.dtype and bool(np.array_equal(a, b, equal_nan=True))
 
@@ -77,8 +79,30 @@ def _pad_points(tree, batched, n_points: int, chunk_points: int, start: int):
 
 # ------------------------------------------------------------------------------------------ the call
 
+_RUN_BYTES: dict = {}
+
+
+def _shapes(tree):
+    return jax.tree.structure(tree), tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__)))
+                                           for x in jax.tree.leaves(tree))
+
+
 def run_bytes(world, world_params, ctrl_params, make_reference, n_steps: int) -> int:
-    """Bytes of one run's trajectory (``jax.eval_shape``, nothing runs)."""
+    """Bytes of one run's trajectory (``jax.eval_shape``, nothing runs; kept per world, reference maker, n_steps and
+    the params' shapes, so a repeated sweep does not trace the loop again)."""
+    try:
+        cache_key = (world, make_reference, int(n_steps), _shapes(world_params), _shapes(ctrl_params))
+        if cache_key in _RUN_BYTES:
+            return _RUN_BYTES[cache_key]
+    except TypeError:   # unhashable world or reference maker
+        cache_key = None
+    out = _run_bytes(world, world_params, ctrl_params, make_reference, n_steps)
+    if cache_key is not None:
+        _RUN_BYTES[cache_key] = out
+    return out
+
+
+def _run_bytes(world, world_params, ctrl_params, make_reference, n_steps: int) -> int:
     key = jax.random.key(0)
     out = jax.eval_shape(lambda: seeded_rollout(world, world_params, ctrl_params, make_reference, key, n_steps))
     return int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(out)))
@@ -90,7 +114,30 @@ def default_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices), ("runs",))
 
 
+_CHUNK_CACHE: dict = {}
+CHUNK_CACHE_SIZE = 32   # jitted chunk functions kept (oldest dropped first)
+
+
 def _chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batched, wp_batched, mesh):
+    """The jitted call of one chunk, and the runs sharding. Kept in a cache keyed by everything the traced function
+    depends on besides its arguments' shapes (world, reference maker, n_steps, metric_fn, randomize, which leaves
+    are swept, mesh), so repeated sweeps and every chunk of one reuse one compilation per shape."""
+    key = (world, make_reference, n_steps, metric_fn, randomize, jax.tree.structure(cp_batched),
+           tuple(jax.tree.leaves(cp_batched)), jax.tree.structure(wp_batched), tuple(jax.tree.leaves(wp_batched)),
+           mesh)
+    try:
+        hit = _CHUNK_CACHE.pop(key)
+    except TypeError:      # an unhashable part (e.g. a make_reference object without __hash__): no caching
+        return _make_chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batched, wp_batched, mesh)
+    except KeyError:
+        hit = _make_chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batched, wp_batched, mesh)
+    _CHUNK_CACHE[key] = hit
+    while len(_CHUNK_CACHE) > CHUNK_CACHE_SIZE:
+        _CHUNK_CACHE.pop(next(iter(_CHUNK_CACHE)))
+    return hit
+
+
+def _make_chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batched, wp_batched, mesh):
     runs = NamedSharding(mesh, PartitionSpec("runs"))
 
     def call(wp, cp, keys, point_idx, seed_idx):
@@ -183,9 +230,13 @@ def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, k
         raise ValueError(f"world_params has {len(wp_list)} points but ctrl_params has {n_points}")
     keys = check_keys(keys)
     n_seeds = int(keys.shape[0])
+    # The reference is the same for every point, and points usually share one world params object: build and check
+    # each once (on a 1,000-point sweep per-point checks took longer than the runs).
+    reference0, checked_worlds = make_reference(keys[0]), set()
     for i, (wp, cp) in enumerate(zip(wp_list, ctrl_params)):
         try:
-            validate_rollout_inputs(world, wp, cp, make_reference(keys[0]), keys, n_steps)
+            validate_rollout_inputs(world, wp, cp, reference0, keys, n_steps, check_world=id(wp) not in checked_worlds)
+            checked_worlds.add(id(wp))
         except ValueError as e:
             raise ValueError(f"sweep point {i}: {e}") from None
     cp_stack, cp_batched = stack_points(ctrl_params, "controller params")

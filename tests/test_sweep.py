@@ -71,6 +71,19 @@ def test_chunked_and_resumed_sweeps_equal_one_call(tmp_path):
         SweepStore(str(tmp_path / "s"), fingerprint("something else"))
 
 
+def test_repeated_sweeps_of_the_same_shapes_compile_once():
+    """Every chunk of a sweep and a second sweep of the same shapes (other values) reuse one compiled call."""
+    from magic_jax import sweep as sweep_module
+
+    world, wp, cps, make_ref, keys = _setup()
+    first, _ = run_sweep(world, wp, cps, make_ref, keys, T, _metrics, chunk_points=1)
+    again, _ = run_sweep(world, wp, cps[::-1], make_ref, keys, T, _metrics, chunk_points=1)
+    calls = [fn for key, (fn, _) in sweep_module._CHUNK_CACHE.items() if key[1] == make_ref and key[3] is _metrics]
+    assert len(calls) == 1 and calls[0]._cache_size() == 1
+    for k in first:
+        np.testing.assert_array_equal(again[k], first[k][::-1])
+
+
 def test_bad_specs_fail_before_any_work():
     world, wp, cps, make_ref, keys = _setup()
     bad = cps[0].replace(adaptation=cps[0].adaptation.replace(Q=-cps[0].adaptation.Q))
