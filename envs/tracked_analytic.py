@@ -40,6 +40,17 @@ class TrackedWorldState:
     k: jnp.ndarray      # () step counter
 
 
+def _draw_noise(std, key):
+    k_noise, k_next = jax.random.split(key)
+    return std * jax.random.normal(k_noise, (2,)), k_next
+
+
+def _no_noise(std, key):
+    """What ``_draw_noise`` gives for std = 0 (zeros), without drawing: no threefry per step in noise-free worlds.
+    The key is not advanced; nothing but the noise reads it, so every output is the same."""
+    return jnp.zeros(2, jnp.result_type(std, jnp.result_type(float))), key
+
+
 class TrackedAnalyticWorld:
     """The analytic world; stateless, all numbers in ``TrackedWorldParams``."""
 
@@ -119,9 +130,9 @@ class TrackedAnalyticWorld:
                 return z + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), None
 
             z, _ = jax.lax.scan(rk4, z, None, length=self.substeps)
-        k_noise, k_next = jax.random.split(state.key)
-        noise = params.obs_noise_std * jax.random.normal(k_noise, (2,))
-        return TrackedWorldState(q=z[:3], v=z[3:], noise=noise, key=k_next, k=state.k + 1)
+        noise, key = jax.lax.cond(jnp.any(params.obs_noise_std != 0), _draw_noise, _no_noise,
+                                  params.obs_noise_std, state.key)
+        return TrackedWorldState(q=z[:3], v=z[3:], noise=noise, key=key, k=state.k + 1)
 
     def observe(self, params: TrackedWorldParams, state: TrackedWorldState) -> Obs:
         t = params.terrain
