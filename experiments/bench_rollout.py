@@ -14,10 +14,11 @@ per-seed metrics (final theta, cumulative error), as a sweep does. NumPy: the sa
 it, a Python loop over time vectorised over seeds (float32, ``np.linalg.solve`` for the 2 x 2 solves, the MLP as
 three matmuls). Timing: compile once, then ``--repeats`` rounds alternating JAX and NumPy calls (so load drift hits
 both); best call of each. Roofline: FLOPs per closed-loop step (XLA's count of one vmapped step, and the MLP's
-analytic count) and bytes per step (a traffic model: per-seed state read and written, the feature gather, the
-weights once per step for the whole batch) over the device's peak, measured here (matmul GFLOP/s, copy GB/s).
+analytic count) and bytes per step (a traffic model: per-seed state read and written, the reference sample, the
+feature gather; the weights stay in cache) over the device's peak, measured here (matmul GFLOP/s, copy GB/s).
 
     python -m experiments.bench_rollout [--batches 1,4,16,40,256,1024] [--steps 1200] [--phi constant,dnn]
+                                        [--sweep-points 1000 [--sweep-seeds 40] [--sweep-budget-gib 2]]
 
 Prints one JSON line per measurement and returns the records (``make bench`` writes them to
 results/bench/summary.json). Runs unchanged on CPU and GPU; NumPy rows are skipped above ``--numpy-max``.
@@ -250,20 +251,24 @@ def measured_peaks(seconds: float = 1.0) -> dict:
     n = 2048
     a = jax.random.normal(jax.random.key(0), (n, n))
     mm = jax.jit(lambda a: a @ a)
-    x = jnp.ones((16 * 2**20,), jnp.float32)
-    cp = jax.jit(lambda x: x * 1.0001)
+    n_copy = 16 * 2**20
+    scale = jax.jit(lambda x: x * 1.0001, donate_argnums=0)   # in place: streams 64 MiB in and out
 
-    def best(f, arg):
-        jax.block_until_ready(f(arg))
+    def best(f, arg, donated=False):
+        warm = jax.block_until_ready(f(arg))
+        arg = warm if donated else arg
         times, t_end = [], time.perf_counter() + seconds
         while time.perf_counter() < t_end or len(times) < 3:
             t0 = time.perf_counter()
-            jax.block_until_ready(f(arg))
+            out = jax.block_until_ready(f(arg))
             times.append(time.perf_counter() - t0)
+            arg = out if donated else arg
         return min(times)
 
-    return {"matmul_gflops": 2 * n**3 / best(mm, a) / 1e9, "copy_gbs": 2 * x.nbytes / best(cp, x) / 1e9,
-            "how": "measured: best jitted call of a 2048^3 float32 matmul; of x * 1.0001 on 64 MiB (read + write)"}
+    return {"matmul_gflops": 2 * n**3 / best(mm, a) / 1e9,
+            "copy_gbs": 2 * 4 * n_copy / best(scale, jnp.ones((n_copy,), jnp.float32), donated=True) / 1e9,
+            "how": "measured: best jitted call of a 2048^3 float32 matmul; of x * 1.0001 in place on 64 MiB "
+                   "(read + write)"}
 
 
 def mlp_flops() -> int:
@@ -301,8 +306,11 @@ def step_cost(problem: Problem, batch: int) -> dict:
     state_floats = sum(int(np.prod(x.shape[1:])) for x in jax.tree.leaves(carry[:3]))
     n_weights = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(cp.basis)) if problem.phi == "dnn" else 16
     gather = 2 * FEATURE_DIM if problem.phi == "dnn" else 0
-    model_bytes = 4 * (2 * state_floats + 4 + gather) + 4 * n_weights / batch
-    return {"xla_flops_per_step": float(cost.get("flops", 0.0)) / batch,
+    # DRAM traffic per step: the per-seed state read and written, the reference sample, the feature gather. The
+    # basis weights (206 KB for the MLP) stay in the L2 cache (2 MiB per core here, 50 MB on an H100) from one step
+    # to the next, so they are not counted (with them, one seed on this CPU would be "above" the roofline).
+    model_bytes = 4 * (2 * state_floats + 4 + gather)
+    return {"weights_bytes": 4 * n_weights, "xla_flops_per_step": float(cost.get("flops", 0.0)) / batch,
             "xla_bytes_per_step": float(cost.get("bytes accessed", 0.0)) / batch,
             "mlp_flops_per_step": mlp_flops() if problem.phi == "dnn" else 0, "model_bytes_per_step": model_bytes,
             "state_floats_per_seed": state_floats}
@@ -349,6 +357,36 @@ def bench_pair(problem: Problem, batch: int, repeats: int, numpy: bool, peaks: d
     return rows
 
 
+def bench_sweep(points: int, seeds: int, steps: int, budget_gib: float, common: dict) -> dict:
+    """`magic_jax.sweep.run_sweep` of ``points`` DNN-Phi controllers (Q from 0.1 to 10, log-spaced) x ``seeds`` seeds,
+    twice: the first call compiles, the second (other Q values, same shapes) reuses the compiled chunks."""
+    from magic_jax.sweep import run_sweep
+
+    problem = Problem("dnn", steps)
+    keys = problem.keys(seeds)
+    dt = problem.world.dt
+
+    def metric_fn(traj):
+        return {"cumulative_error": cumulative_error(traj.v, traj.v_ref, dt)}
+
+    def controllers(lo, hi):
+        return [problem.cp.replace(adaptation=problem.cp.adaptation.replace(Q=q * jnp.eye(4)))
+                for q in np.geomspace(lo, hi, points)]
+
+    out = {"bench": "sweep", "phi": "dnn", "points": points, "seeds": seeds, "steps": steps, **common}
+    for label, cps in (("first", controllers(0.1, 10.0)), ("again", controllers(0.2, 20.0))):
+        t0 = time.perf_counter()
+        metrics, timing = run_sweep(problem.world, problem.wp, cps, problem.make_reference, keys, steps, metric_fn,
+                                    memory_budget_bytes=budget_gib * 2**30)
+        wall = time.perf_counter() - t0
+        out[label] = {"wall_s": wall, "closed_loop_steps_per_s": timing["closed_loop_steps"] / wall,
+                      "chunks": timing["chunks"], "first_chunk_s": timing["first_call_s"],
+                      "finite": bool(np.isfinite(metrics["cumulative_error"]).all()),
+                      "load_avg_1m": os.getloadavg()[0]}
+    out["closed_loop_steps"] = points * seeds * steps
+    return out
+
+
 def main(argv=None) -> list:
     from magic_jax.report import device_description, versions
 
@@ -358,6 +396,9 @@ def main(argv=None) -> list:
     p.add_argument("--steps", type=int, default=1200)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--phi", default="constant,dnn")
+    p.add_argument("--sweep-points", type=int, default=0, help="also time a DNN-Phi sweep of this many points")
+    p.add_argument("--sweep-seeds", type=int, default=40)
+    p.add_argument("--sweep-budget-gib", type=float, default=2.0, help="run_sweep's memory budget")
     args = p.parse_args(argv)
     backend = jax.default_backend()
     batches = args.batches or ",".join(map(str, CPU_BATCHES if backend == "cpu" else GPU_BATCHES))
@@ -372,6 +413,10 @@ def main(argv=None) -> list:
             for row in bench_pair(problem, b, args.repeats, b <= args.numpy_max, peaks, common):
                 print(json.dumps(row), flush=True)
                 records.append(row)
+    if args.sweep_points:
+        row = bench_sweep(args.sweep_points, args.sweep_seeds, args.steps, args.sweep_budget_gib, common)
+        print(json.dumps(row), flush=True)
+        records.append(row)
     return records
 
 
