@@ -163,8 +163,16 @@ def small_ops_elementwise(f):
     @functools.wraps(f)
     def wrapped(*args):
         flat, tree = jax.tree.flatten(args)
-        closed, out_shape = jax.make_jaxpr(lambda *flat: f(*jax.tree.unflatten(tree, flat)), return_shape=True)(*flat)
-        out = _eval(closed.jaxpr, closed.consts, *flat)
+        # Leaves that are not arrays or numbers (an object a caller passes whole) are closed over, not traced.
+        traced = [isinstance(x, (jax.Array, np.ndarray, np.generic, bool, int, float, complex)) for x in flat]
+        dynamic = [x for x, t in zip(flat, traced) if t]
+
+        def call(*dynamic):
+            it = iter(dynamic)
+            return f(*jax.tree.unflatten(tree, [next(it) if t else x for x, t in zip(flat, traced)]))
+
+        closed, out_shape = jax.make_jaxpr(call, return_shape=True)(*dynamic)
+        out = _eval(closed.jaxpr, closed.consts, *dynamic)
         return jax.tree.unflatten(jax.tree.structure(out_shape), out)
 
     return wrapped
