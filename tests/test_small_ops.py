@@ -11,10 +11,12 @@ from magic_jax.small_ops import (dot_general_elementwise, lu_unrolled, small_ops
 
 
 def test_lu_matches_lax_including_pivots():
-    for n in (1, 2, 3, 4):
-        a = jax.random.normal(jax.random.key(n), (16, n, n))
-        lu, piv, perm = jax.vmap(jax.lax.linalg.lu)(a)
-        lu2, piv2, perm2 = jax.jit(lambda a: lu_unrolled(a, piv.dtype, perm.dtype))(a)
+    mats = [jax.random.normal(jax.random.key(n), (16, n, n)) for n in (1, 2, 3, 4)]
+
+    def both(mats):
+        return [(jax.vmap(jax.lax.linalg.lu)(a), lu_unrolled(a, jnp.int32, jnp.int32)) for a in mats]
+
+    for (lu, piv, perm), (lu2, piv2, perm2) in jax.jit(both)(mats):
         np.testing.assert_array_equal(piv2, piv)
         np.testing.assert_array_equal(perm2, perm)
         np.testing.assert_allclose(lu2, lu, rtol=1e-5, atol=1e-5)

@@ -48,6 +48,9 @@ def test_a_sweep_point_is_the_configuration_run_alone():
 
 
 def test_chunked_and_resumed_sweeps_equal_one_call(tmp_path):
+    from magic_jax import sweep as sweep_module
+
+    sweep_module._CHUNK_CACHE.clear()
     world, wp, cps, make_ref, keys = _setup()
     whole, _ = run_sweep(world, wp, cps, make_ref, keys, T, _metrics, chunk_points=0)
     chunked, timing = run_sweep(world, wp, cps, make_ref, keys, T, _metrics, chunk_points=2)
@@ -67,21 +70,11 @@ def test_chunked_and_resumed_sweeps_equal_one_call(tmp_path):
         np.testing.assert_array_equal(resumed[k], whole[k])
         np.testing.assert_array_equal(first[k], whole[k])
     assert not any(n.endswith(".tmp") or ".tmp." in n for n in os.listdir(tmp_path / "s"))
+    # four sweeps, every chunk of them, reused one jitted call: compiled once per chunk shape (3, 2 and 1 points)
+    calls = [fn for key, (fn, _) in sweep_module._CHUNK_CACHE.items() if key[1] == make_ref and key[3] is _metrics]
+    assert len(calls) == 1 and calls[0]._cache_size() == 3
     with pytest.raises(ValueError, match="another sweep"):
         SweepStore(str(tmp_path / "s"), fingerprint("something else"))
-
-
-def test_repeated_sweeps_of_the_same_shapes_compile_once():
-    """Every chunk of a sweep and a second sweep of the same shapes (other values) reuse one compiled call."""
-    from magic_jax import sweep as sweep_module
-
-    world, wp, cps, make_ref, keys = _setup()
-    first, _ = run_sweep(world, wp, cps, make_ref, keys, T, _metrics, chunk_points=1)
-    again, _ = run_sweep(world, wp, cps[::-1], make_ref, keys, T, _metrics, chunk_points=1)
-    calls = [fn for key, (fn, _) in sweep_module._CHUNK_CACHE.items() if key[1] == make_ref and key[3] is _metrics]
-    assert len(calls) == 1 and calls[0]._cache_size() == 1
-    for k in first:
-        np.testing.assert_array_equal(again[k], first[k][::-1])
 
 
 def test_bad_specs_fail_before_any_work():
