@@ -16,6 +16,7 @@ import numpy as np
 from flax import struct
 
 from magic_jax.control import ControllerParams, control, init_controller
+from magic_jax.small_ops import small_ops_elementwise
 from magic_jax.metrics import (cumulative_error, position_rmse, velocity_rmse, velocity_rmse_angular,
                                velocity_rmse_linear)
 
@@ -52,7 +53,7 @@ def rollout(world, world_params, ctrl_params: ControllerParams, reference, key, 
         ws, cs, rs = carry
         obs = world.observe(world_params, ws)
         ref, rs = reference.step(rs, k, obs.pose, dt)
-        u, cs, info = control(ctrl_params, cs, obs, ref)
+        u, cs, info = fast_control(ctrl_params, cs, obs, ref)
         ws = world.step(world_params, ws, u)
         out = Trajectory(pose=obs.pose, v=obs.v, v_ref=ref.v, p_d=ref.p_d, u=u, s=info.s, y=info.y,
                          theta=info.theta, Gamma=info.Gamma, phi=info.phi, phi_theta=info.phi_theta,
@@ -63,6 +64,11 @@ def rollout(world, world_params, ctrl_params: ControllerParams, reference, key, 
     _, traj = jax.lax.scan(step, carry0, jnp.arange(n_steps))
     return traj
 
+
+# The controller with its 2 x 2 to 4 x 4 products and solves (the adaptation law's) run as fused elementwise code
+# instead of one matrix-multiply or LAPACK call per seed (`magic_jax.small_ops`): the same equations, rounded
+# differently only by the order of the 2-4 terms of a sum. The world's step is left as written.
+fast_control = small_ops_elementwise(control)
 
 RANDOMIZE_STREAM = 0x5EED   # fold_in tag of the per-seed randomisation key (independent of reset and reference)
 
@@ -138,19 +144,19 @@ def check_finite(traj: Trajectory, seeds=None) -> None:
 
 
 def validate_rollout_inputs(world, world_params, ctrl_params: ControllerParams, reference, keys,
-                            n_steps: int):
+                            n_steps: int, check_world: bool = True):
     """Raise ``ValueError`` naming the field for bad closed-loop inputs, before anything is traced.
 
     Checks the controller (gains, shapes, law), the world's parameters (``world.validate_params`` when the
     world has one), ``n_steps``, that the
     controller's dt is the world's control period, that ``keys`` is a batch of PRNG keys, and the reference.
     Returns ``keys`` as an array. Every entry point that runs closed loops (``run_monte_carlo`` and the
-    experiments) calls it.
+    experiments) calls it. ``check_world=False`` skips the world's parameters (a sweep checks each distinct one once).
     """
     from magic_jax.validation import validate_controller, validate_reference
 
     validate_controller(ctrl_params)
-    if hasattr(world, "validate_params"):
+    if check_world and hasattr(world, "validate_params"):
         world.validate_params(world_params)
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
