@@ -43,8 +43,9 @@ sensitivity: $(STAMP)
 train: $(STAMP)
 	$(VPY) -m experiments train
 
+# MAGIC_JAX_SMALL_OPS=1: the controller's tiny products as fused elementwise code (magic_jax/small_ops.py; opt-in)
 bench: $(STAMP)
-	$(VPY) -m experiments bench
+	MAGIC_JAX_SMALL_OPS=1 $(VPY) -m experiments bench
 
 clean:
 	rm -rf results checkpoints data

@@ -8,6 +8,8 @@ per-seed reference and an optional per-seed randomisation of the world, all draw
 """
 from __future__ import annotations
 
+import os
+
 from typing import Any, Callable
 
 import jax
@@ -53,7 +55,7 @@ def rollout(world, world_params, ctrl_params: ControllerParams, reference, key, 
         ws, cs, rs = carry
         obs = world.observe(world_params, ws)
         ref, rs = reference.step(rs, k, obs.pose, dt)
-        u, cs, info = fast_control(ctrl_params, cs, obs, ref)
+        u, cs, info = step_control(ctrl_params, cs, obs, ref)
         ws = world.step(world_params, ws, u)
         out = Trajectory(pose=obs.pose, v=obs.v, v_ref=ref.v, p_d=ref.p_d, u=u, s=info.s, y=info.y,
                          theta=info.theta, Gamma=info.Gamma, phi=info.phi, phi_theta=info.phi_theta,
@@ -69,6 +71,11 @@ def rollout(world, world_params, ctrl_params: ControllerParams, reference, key, 
 # instead of one matrix-multiply or LAPACK call per seed (`magic_jax.small_ops`): the same equations, rounded
 # differently only by the order of the 2-4 terms of a sum. The world's step is left as written.
 fast_control = small_ops_elementwise(control)
+# Opt-in for now: MAGIC_JAX_SMALL_OPS=1 (read at import) runs every closed loop's controller through it. Off by
+# default until make eval's and make eval-mjx's summaries are compared before and after (issue 14): its sums round
+# differently at float32 level, and the MJX runs where constant Phi loses control are sensitive to that.
+SMALL_OPS = os.environ.get("MAGIC_JAX_SMALL_OPS", "0") == "1"
+step_control = fast_control if SMALL_OPS else control
 
 RANDOMIZE_STREAM = 0x5EED   # fold_in tag of the per-seed randomisation key (independent of reset and reference)
 
