@@ -1,17 +1,13 @@
-"""`make train` (python -m experiments.train): flags, outputs, and kill-then-rerun resumption."""
-import json
+"""`make train` (python -m experiments.train): flags and outputs. Kill-then-rerun resumption is
+tests/test_faults.py's (tests/kill_train.py)."""
 import os
-import signal
-import subprocess
 import sys
-import time
 
-import jax
 import numpy as np
 import pytest
 
 from experiments import train as train_cli
-from magic_jax import checkpoint as ck, dataset
+from magic_jax import dataset
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -58,59 +54,6 @@ def _command(data, out, results, steps):
     for k, v in sets.items():
         cmd += ["--set", f"train.{k}={v}"]
     return cmd
-
-
-@pytest.mark.slow
-def test_kill_and_rerun_resumes_to_the_uninterrupted_result(tmp_path):
-    log, how, _ = dataset.synthetic_log(jax.random.key(0), num_trajectories=2, num_steps=1000, feature_dim=3)
-    data = tmp_path / "log.npz"
-    dataset.save_log(data, log, {"kind": "synthetic", **how})
-    steps = 400
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-
-    # interrupted: SIGKILL once a few checkpoints exist, then rerun the same command
-    out_a, res_a = tmp_path / "ckpt_a", tmp_path / "res_a"
-    proc = subprocess.Popen(_command(data, out_a, res_a, steps), cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    deadline = time.time() + 240
-    killed_at = None
-    while time.time() < deadline and proc.poll() is None:
-        try:
-            killed_at = ck.read_sidecar(out_a)["latest_step"]
-        except (FileNotFoundError, ValueError):
-            killed_at = None
-        if killed_at is not None and killed_at >= 50:
-            proc.send_signal(signal.SIGKILL)
-            break
-        time.sleep(0.02)
-    proc.wait(timeout=60)
-    assert proc.returncode == -signal.SIGKILL, proc.stdout.read().decode()[-3000:]
-    assert killed_at is not None and killed_at < steps
-    rerun = subprocess.run(_command(data, out_a, res_a, steps), cwd=REPO, env=env, capture_output=True, text=True,
-                           timeout=300)
-    assert rerun.returncode == 0, rerun.stdout[-3000:] + rerun.stderr[-3000:]
-    assert "resuming from" in rerun.stdout
-    first_step = int(rerun.stdout.split("step ")[1].split("/")[0].strip())
-    assert first_step > 0  # the rerun's first progress line is past 0: it continued
-
-    # uninterrupted
-    out_b, res_b = tmp_path / "ckpt_b", tmp_path / "res_b"
-    straight = subprocess.run(_command(data, out_b, res_b, steps), cwd=REPO, env=env, capture_output=True,
-                              text=True, timeout=300)
-    assert straight.returncode == 0, straight.stdout[-3000:] + straight.stderr[-3000:]
-
-    a, info_a = ck.load_basis(out_a, n=2, m=2, feature_dim=3)
-    b, info_b = ck.load_basis(out_b, n=2, m=2, feature_dim=3)
-    assert info_a["step"] == info_b["step"] == steps
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-        np.testing.assert_array_equal(x, y)
-    np.testing.assert_array_equal(info_a["theta_converged"], info_b["theta_converged"])
-
-    summary = json.loads((res_a / "summary.json").read_text())
-    assert summary["final_val_loss"] < summary["initial_val_loss"]
-    assert (res_a / "training_curve.png").read_bytes()[:4] == b"\x89PNG"
-    steps_logged = [h["step"] for h in summary["history"]]
-    assert steps_logged == sorted(set(steps_logged)) and steps_logged[-1] == steps
 
 
 def test_train_collects_the_car_log_by_vehicle_name(tmp_path):

@@ -212,7 +212,7 @@ def test_the_camera_randomisation_reencodes_blurred_exposed_images_into_the_seed
     np.testing.assert_allclose(fm[0], want, atol=1e-5)
 
 
-def test_the_eval_configs_turn_the_new_ranges_on_the_data_config_keeps_them_off_and_its_old_log_still_matches(world):
+def test_the_eval_configs_turn_the_new_ranges_on_and_the_training_drives_share_the_camera_and_slope_ranges(world):
     from envs import mjx_randomization as R
     from experiments import mjx_common, mjx_degradation, mjx_slopes
 
@@ -227,13 +227,16 @@ def test_the_eval_configs_turn_the_new_ranges_on_the_data_config_keeps_them_off_
     # enabled=false: every range zero, so the world, the features and the reference are the earlier runs'
     off = mjx_common.randomization((0.05,), slopes.eval.randomization.replace(enabled=False))
     assert off == MjxRandomization(friction_jitter=(0.05,), field_cells=off.field_cells) and not off.retimes_reference
-    # the training drives: the new ranges stay zero, and a log made before they existed matches this config
+    # the training drives: the evaluation's camera and slope ranges (no reference timing: a driver has none), so a
+    # log made before those ranges existed is not this config's, and one made under it is
     data = slopes.data.to_dict()
-    assert not mjx_common.randomization((0.05,), slopes.data.randomization).randomizes_camera
+    t = slopes.data.randomization
+    assert t.slope_tilt_max == R.SLOPE["slope_tilt_max"] and t.blur_sigma_max == R.CAMERA["blur_sigma_max"]
+    assert t.ref_delay_max == 0.0 and t.ref_time_scale_range == 0.0
+    assert mjx_common.randomization((0.05,), t, world).randomizes_camera
     new = ("ref_delay_max", "ref_time_scale_range", "slope_tilt_max", "exposure_gain_range", "exposure_offset_max",
            "blur_sigma_max")
     old_log = dict(data, randomization={k: v for k, v in data["randomization"].items() if k not in new})
-    assert mjx_common.same_data_config(old_log, data)
-    on = dict(data, randomization=dict(data["randomization"], blur_sigma_max=1.0))
-    assert not mjx_common.same_data_config(old_log, on)           # a log without camera blur: not this config's
+    assert not mjx_common.same_data_config(old_log, data)         # a log without camera blur: not this config's
+    assert mjx_common.same_data_config(data, data)
     assert not mjx_common.same_data_config(dict(old_log, num_drives=5), data)
