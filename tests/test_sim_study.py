@@ -2,6 +2,7 @@
 import json
 import os
 
+import numpy as np
 import pytest
 
 from experiments import sim_study
@@ -20,7 +21,11 @@ def small_study(tmp_path_factory):
                                                  chunks_per_step=4, log_every=50, eval_every=150,
                                                  checkpoint_every=150, val_windows=64))
     train_exp.run(tcfg, print_fn=lambda *a: None)
-    cfg = sim_study.default_config().replace(checkpoint=tcfg.out, duration_s=30.0)
+    # the paper's rows, one never-worse row and the ceiling (each new controller is a compile; the suite's budget)
+    cfg = sim_study.default_config().replace(checkpoint=tcfg.out, duration_s=30.0,
+                                             controllers=("constant_phi", "dnn_phi", "dnn_phi_no_adapt",
+                                                          "dnn_phi_fixed_converged", "pd", "dnn_phi_aug_proj"),
+                                             oracles=("oracle_phi",))
     out = str(tmp / "results")
     summary = sim_study.run(list(range(6)), cfg, out_dir=out, figures=True, verbose=False)
     return summary, out
@@ -44,6 +49,21 @@ def test_summary_json_has_the_common_shape(small_study):
     assert "90.1%" in report and "in_distribution" in report
     for scenario in ("in_distribution", "night", "adversarial"):
         assert os.path.getsize(os.path.join(out, f"{scenario}.png")) > 10_000
+
+
+def test_the_summary_has_reductions_with_intervals_and_the_ceiling(small_study):
+    summary, out = small_study
+    red = summary["scenarios"]["in_distribution"]["reductions_vs_constant"]
+    assert set(red) == {"dnn_phi", "dnn_phi_no_adapt", "dnn_phi_fixed_converged", "pd", "dnn_phi_aug_proj",
+                        "oracle_phi"}
+    for r in red.values():
+        lo, hi = r["median"]["ci95"]
+        assert lo <= hi and np.isfinite(r["median"]["value"])
+    top = red["oracle_phi"]["median"]
+    assert top["share_of_ceiling"] == (1.0 if top["value"] > 0 else None)
+    with open(os.path.join(out, "report.md")) as f:
+        text = f.read()
+    assert "seeds 0-5" in text and "oracle_phi" in text and "dnn_phi_aug_proj" in text
 
 
 def test_trained_dnn_beats_constant_phi_in_distribution(small_study):
