@@ -71,9 +71,7 @@ class FeatureLinearBasis:
 
 def terrain_oracle_basis(B_n: jnp.ndarray, eta: jnp.ndarray) -> FeatureLinearBasis:
     """FeatureLinearBasis for one-hot features and B = eta_j B_n: Phi_i(E) = sum_j E_j (eta_j - 1) B_n[i] e_i."""
-    n, m = B_n.shape
-    units = jnp.eye(n * m).reshape(n, m, n * m) * B_n[:, :, None]
-    return FeatureLinearBasis(matrices=(jnp.asarray(eta) - 1.0)[:, None, None, None] * units[None])
+    return feature_linear_from_matrices((jnp.asarray(eta) - 1.0)[:, None, None] * jnp.asarray(B_n)[None])
 
 
 @struct.dataclass
