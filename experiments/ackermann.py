@@ -461,16 +461,14 @@ def report_markdown(summary: dict) -> str:
 
 def _ceiling_text(circle: dict) -> list:
     """The ceiling's section: RMS e_perp reductions vs PD and vs constant Phi, bootstrap intervals, shares."""
-    from experiments.sim_study import reductions_table
-
     if not circle.get("reductions_vs_pd"):
         return []
     return ["## Ceiling (not in the paper)", "",
             "`oracle_phi`: a basis that knows the terrain under the car (one-hot features), B = (mu / mu_nominal) B_n "
             "per terrain (exact for the linear tyre, C_y proportional to mu), theta_0 exact; `oracle_phi_theta0_zero`: "
             "theta_0 = 0. Same gains and seeds. RMS e_perp reductions, paired bootstrap 95 % intervals over the runs.",
-            "", "Against PD:", "", reductions_table(circle["reductions_vs_pd"], "PD"), "", "Against constant Phi:", "",
-            reductions_table(circle["reductions_vs_constant"]), "",
+            "", "Against PD:", "", harness.reductions_table(circle["reductions_vs_pd"], "PD"), "", "Against constant Phi:", "",
+            harness.reductions_table(circle["reductions_vs_constant"]), "",
             *(["The ceiling does not beat constant Phi here (median RMS e_perp "
                f"{circle['controllers']['oracle_phi']['e_perp_rms']['median']:.4f} m against "
                f"{circle['controllers']['constant_phi']['e_perp_rms']['median']:.4f} m). The likely reason, not tested "

@@ -223,6 +223,23 @@ def reductions_with_ceiling(per_seed: dict, baseline: str = "constant_phi", ceil
     return out
 
 
+def reductions_table(red: dict, baseline: str = "constant Phi") -> str:
+    """Markdown table of ``harness.reductions_with_ceiling``: reduction vs ``baseline`` (median, mean) with the
+    bootstrap interval, and the share of the ceiling's reduction."""
+    if not red:
+        return ""
+
+    def cell(r):
+        share = r.get("share_of_ceiling")
+        return (f"{r['value']:+.1f}% [{r['ci95'][0]:+.1f}, {r['ci95'][1]:+.1f}]"
+                + ("" if share is None else f" ({100 * share:.0f}% of ceiling)"))
+
+    lines = [f"| controller | reduction vs {baseline}, median [95% CI] | reduction, mean [95% CI] |", "|---|---|---|"]
+    for name, r in red.items():
+        lines.append(f"| {name} | {cell(r['median'])} | {cell(r['mean'])} |")
+    return "\n".join(lines)
+
+
 @dataclasses.dataclass(frozen=True)
 class BasisStatistics:
     """What the whitened controllers (``dnn_phi_white*``, `experiments.gains`) take from a basis's training log:
@@ -238,8 +255,7 @@ def basis_statistics(basis, log, B_n, max_rows: int = 50_000) -> BasisStatistics
     ``max_rows``; deterministic); ``B_n`` gives constant Phi's shape (n, m)."""
     from magic_jax.basis import constant_phi, regressor_information
 
-    T = log.x.shape[1]
-    valid = np.arange(T)[None, :] < np.asarray(log.lengths)[:, None]
+    valid = log.valid_steps()
     x, e, u = (np.asarray(a)[valid] for a in (log.x, log.E, log.u))
     if x.shape[0] == 0:
         raise ValueError("the driving log has no valid steps")

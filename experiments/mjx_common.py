@@ -80,8 +80,7 @@ def fitted_oracle_basis(config: dict, world, A, B, print_fn=print):
         dataset.save_log(path, log, {"kind": "oracle drives (one-hot terrain features)", "data_config": want,
                                      "command": "python -m experiments.mjx_slopes (oracle collector)"})
         print_fn(f"logged the oracle drives in {time.time() - t0:.1f} s -> {path}")
-    T = log.x.shape[1]
-    valid = np.arange(T)[None, :] < np.asarray(log.lengths)[:, None]
+    valid = log.valid_steps()
     C = fit_feature_control_matrices(np.asarray(log.E)[valid], np.asarray(log.u)[valid], np.asarray(log.y)[valid])
     return ow, oparams, feature_linear_from_matrices(C), C
 

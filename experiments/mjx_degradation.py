@@ -489,8 +489,6 @@ def report_markdown(summary: dict) -> str:
 
 def _never_worse_text(summary: dict) -> list:
     """The rows that are not in the paper: reductions against PD and constant Phi, intervals and the ceiling."""
-    from experiments.sim_study import reductions_table
-
     deg = summary["scenarios"]["degraded"]
     if not deg.get("reductions_vs_pd"):
         return []
@@ -501,8 +499,8 @@ def _never_worse_text(summary: dict) -> list:
             "fault clock) with dB per state fitted by least squares from the PD runs, theta_0 exact "
             "(`oracle_phi_theta0_zero`: theta_0 = 0). `constant_phi_proj`, `dnn_phi_aug`, `dnn_phi_white` and the "
             "`_proj` rows are ours (docs/choices.md). Position-RMSE reductions over the runs with paired bootstrap "
-            "95 % intervals.", "", "Against PD:", "", reductions_table(deg["reductions_vs_pd"], "PD"), "",
-            "Against constant Phi:", "", reductions_table(deg["reductions_vs_constant"]), "",
+            "95 % intervals.", "", "Against PD:", "", harness.reductions_table(deg["reductions_vs_pd"], "PD"), "",
+            "Against constant Phi:", "", harness.reductions_table(deg["reductions_vs_constant"]), "",
             "Worst run's position RMSE: " + ", ".join(f"{k} {v:.3f} m" for k, v in worst.items()), "",
             "Phi's singular values (as an (n m) x n_theta matrix, median over runs and steps): " + "; ".join(
                 f"{k} {', '.join(f'{x:.3g}' for x in v['phi_singular_values_median'])}" for k, v in st.items()

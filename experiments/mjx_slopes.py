@@ -234,9 +234,7 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
     atomic_write_text(os.path.join(out_dir, "report.md"), report_markdown(summary, improvement))
     say(metrics_table(stats, metrics=("position_rmse", "velocity_rmse")))
     if reductions:
-        from experiments.sim_study import reductions_table
-
-        say(reductions_table(reductions))
+        say(harness.reductions_table(reductions))
     return summary
 
 
@@ -296,8 +294,6 @@ def report_markdown(summary: dict, improvement: float) -> str:
 
 def _never_worse_text(summary: dict) -> list:
     """The report's section on the rows that are not in the paper: reductions with intervals and the ceiling."""
-    from experiments.sim_study import reductions_table
-
     body = summary["scenarios"]["slopes"]
     red = body.get("reductions_vs_constant") or {}
     if not red:
@@ -310,7 +306,7 @@ def _never_worse_text(summary: dict) -> list:
              "drives repeated on that world, theta_0 exact (`oracle_phi_theta0_zero`: theta_0 = 0). "
              "`constant_phi_proj`, `dnn_phi_aug` ([Phi_dnn, Phi_const]), `dnn_phi_white` (whitened theta "
              "coordinates) and the `_proj` rows (the control-matrix projection: B_hat kept away from singular at every step) are ours "
-             "(docs/choices.md).", "", reductions_table(red), ""]
+             "(docs/choices.md).", "", harness.reductions_table(red), ""]
     fit = body.get("oracle_fit") or {}
     for t, f in fit.items():
         lines.append(f"- fitted B_n + dB on {t}: singular values {', '.join(f'{x:.3f}' for x in f['B_singular_values'])}")

@@ -157,15 +157,23 @@ def run_scenario(config, scenario, seeds, basis, info, verbose=True, stats_cache
         stats_cache["stats"] = basis_statistics(config, basis, info, B)
     controllers = make_controllers(config, A, B, world.dt, basis, info, stats=stats_cache.get("stats"))
     say = print if verbose else (lambda *a, **k: None)
-    stats, trajs = harness.evaluate(world, wp, controllers, make_ref, seeds, n_steps, label=scenario, say=say)
+    per_seed = {}
+
+    def stats_fn(name, traj):   # the harness's statistics, keeping each run's cumulative error for the intervals
+        m = trajectory_metrics(traj, world.dt)
+        per_seed[name] = np.asarray(m["cumulative_error"])
+        return harness.controller_statistics(traj, world.dt, m, seeds=seeds)
+
+    stats, trajs = harness.evaluate(world, wp, controllers, make_ref, seeds, n_steps, label=scenario, say=say,
+                                    stats_fn=stats_fn)
     if config["oracles"]:
         ow, owp = oracle_world(world, wp)
         oracle = terrain_oracle_basis(B, owp.terrain.eta)
         ocs = make_controllers(config, A, B, world.dt, basis, info, names=config["oracles"], oracle_basis=oracle)
-        ostats, otrajs = harness.evaluate(ow, owp, ocs, make_ref, seeds, n_steps, label=scenario, say=say)
+        ostats, otrajs = harness.evaluate(ow, owp, ocs, make_ref, seeds, n_steps, label=scenario, say=say,
+                                          stats_fn=stats_fn)
         stats.update(ostats)
         trajs.update(otrajs)
-    per_seed = {name: np.asarray(trajectory_metrics(tr, world.dt)["cumulative_error"]) for name, tr in trajs.items()}
     extra = {"per_seed_cumulative_error": per_seed,
              "phi_singular_values": terrain_singular_values(list(config["scenarios"][scenario]["images"]), controllers,
                                                             wp)}
@@ -267,7 +275,7 @@ def run(seeds, config=None, out_dir="results/sim_study", figures=True, verbose=T
         for scenario in config["scenarios"]:
             print(f"\n### {scenario}  (cumulative-error reduction DNN vs constant Phi: {reductions[scenario]:.1f}%)")
             print(metrics_table(scenarios[scenario]["controllers"]))
-            print(reductions_table(scenarios[scenario]["reductions_vs_constant"]))
+            print(harness.reductions_table(scenarios[scenario]["reductions_vs_constant"]))
     return summary
 
 
@@ -291,23 +299,6 @@ def sensitivity_digest(path: str) -> dict | None:
         text += (f"no point reaches {an['headline_pct']} %; the largest is {best['reduction_pct']:.1f} % at dt "
                  f"{best['dt']:g} s, R/Q {best['R_over_Q']:.3g}.")
     return {"path": path, "n_seeds": s["n_seeds"], "seeds": s["seeds"], "text": text}
-
-
-def reductions_table(red: dict, baseline: str = "constant Phi") -> str:
-    """Markdown table of ``harness.reductions_with_ceiling``: reduction vs ``baseline`` (median, mean) with the
-    bootstrap interval, and the share of the ceiling's reduction."""
-    if not red:
-        return ""
-
-    def cell(r):
-        share = r.get("share_of_ceiling")
-        return (f"{r['value']:+.1f}% [{r['ci95'][0]:+.1f}, {r['ci95'][1]:+.1f}]"
-                + ("" if share is None else f" ({100 * share:.0f}% of ceiling)"))
-
-    lines = [f"| controller | reduction vs {baseline}, median [95% CI] | reduction, mean [95% CI] |", "|---|---|---|"]
-    for name, r in red.items():
-        lines.append(f"| {name} | {cell(r['median'])} | {cell(r['mean'])} |")
-    return "\n".join(lines)
 
 
 def report_markdown(summary: dict, reductions: dict) -> str:
@@ -340,7 +331,7 @@ def report_markdown(summary: dict, reductions: dict) -> str:
         if body.get("reductions_vs_constant"):
             lines += ["Cumulative-error reduction against constant Phi, with paired bootstrap 95% intervals over "
                       "seeds (4,000 resamples); the ceiling is `oracle_phi` (the true eta per terrain, theta_0 "
-                      "exact):", "", reductions_table(body["reductions_vs_constant"]), ""]
+                      "exact):", "", harness.reductions_table(body["reductions_vs_constant"]), ""]
         sv = body.get("phi_singular_values", {})
         if sv:
             lines += ["Singular values of each learned basis on every terrain (Phi as an (n m) x n_theta matrix at "

@@ -48,6 +48,10 @@ class DrivingLog:
     def feature_dim(self) -> int:
         return int(self.E.shape[2])
 
+    def valid_steps(self) -> np.ndarray:
+        """(N, T) bool: the steps inside each trajectory's length (the rest is padding)."""
+        return np.arange(self.x.shape[1])[None, :] < np.asarray(self.lengths)[:, None]
+
 
 def validate_log(log: DrivingLog) -> None:
     """Raise ValueError naming the field if shapes disagree, lengths are out of range, dt is not
