@@ -139,8 +139,12 @@ def oracle_world(world, params):
     return ow, params.replace(terrain=t.replace(features=onehot[t.terrain_ids]), tiles=onehot.reshape(k, 1, 1, k))
 
 
-def oracle_controllers(config: AckermannConfig, law, names) -> dict:
-    """The ceiling rows: the terrain-oracle basis with eta = mu / mu_nominal (theta_0 exact, and 0), same gains."""
+def oracle_controllers(config: AckermannConfig, law, names, eta=None) -> dict:
+    """The ceiling rows: the terrain-oracle basis B_j = eta_j B_n per terrain (theta_0 exact, and 0), same gains.
+
+    ``eta``: per terrain, the true control matrix over the nominal one; default mu / mu_nominal (the analytic car's
+    linear tyre: C_y, so B, is proportional to mu). The MJX car passes its identified C_y per terrain over the
+    nominal C_y (`experiments.mjx_ackermann.oracle_eta`)."""
     from magic_jax.basis import terrain_oracle_basis
 
     g = config.gains
@@ -148,7 +152,9 @@ def oracle_controllers(config: AckermannConfig, law, names) -> dict:
                   u_max=law.delta_max)
     B = law.nominal(Obs(pose=jnp.zeros(3), v=jnp.array([config.speed, 0.0]), x=jnp.zeros(2), features=jnp.zeros(1),
                         terrain=jnp.asarray(0)))[1]
-    oracle = terrain_oracle_basis(B, jnp.asarray(config.mu, jnp.float32) / config.mu_nominal)
+    if eta is None:
+        eta = jnp.asarray(config.mu, jnp.float32) / config.mu_nominal
+    oracle = terrain_oracle_basis(B, jnp.asarray(eta, jnp.float32))
     k = oracle.shape[-1]
     builders = {"oracle_phi": lambda: make_composite_controller(law, config.dt, oracle, theta0=jnp.ones(k), **common),
                 "oracle_phi_theta0_zero": lambda: make_composite_controller(law, config.dt, oracle, **common)}
@@ -459,13 +465,16 @@ def report_markdown(summary: dict) -> str:
          "to +-1.5 m/s) is ours: the paper's speed controller is not given."), ""])
 
 
-def _ceiling_text(circle: dict) -> list:
+ORACLE_TEXT = ("B = (mu / mu_nominal) B_n per terrain (exact for the linear tyre, C_y proportional to mu)")
+
+
+def _ceiling_text(circle: dict, oracle_text: str = ORACLE_TEXT) -> list:
     """The ceiling's section: RMS e_perp reductions vs PD and vs constant Phi, bootstrap intervals, shares."""
     if not circle.get("reductions_vs_pd"):
         return []
     return ["## Ceiling (not in the paper)", "",
-            "`oracle_phi`: a basis that knows the terrain under the car (one-hot features), B = (mu / mu_nominal) B_n "
-            "per terrain (exact for the linear tyre, C_y proportional to mu), theta_0 exact; `oracle_phi_theta0_zero`: "
+            f"`oracle_phi`: a basis that knows the terrain under the car (one-hot features), {oracle_text}, "
+            "theta_0 exact; `oracle_phi_theta0_zero`: "
             "theta_0 = 0. Same gains and seeds. RMS e_perp reductions, paired bootstrap 95 % intervals over the runs.",
             "", "Against PD:", "", harness.reductions_table(circle["reductions_vs_pd"], "PD"), "", "Against constant Phi:", "",
             harness.reductions_table(circle["reductions_vs_constant"]), "",

@@ -75,6 +75,7 @@ class MjxAckermannConfig(Config):
     collect_u_low: tuple = (1.0, -0.25)
     collect_u_high: tuple = (3.0, 0.25)
     train: TrainConfig = TrainConfig(steps=1000, val_fraction=0.2)   # tab:hyperparameters except steps (CPU budget)
+    oracles: tuple = analytic.ORACLES  # ceiling rows at the circle's speed (() to skip); `oracle_eta`
 
 
 def default_config() -> MjxAckermannConfig:
@@ -182,6 +183,31 @@ def nominal_law(config: MjxAckermannConfig, sysid: dict) -> LateralLaw:
                       delta_max=f(0.42))
 
 
+def oracle_eta(config: MjxAckermannConfig, sysid: dict) -> np.ndarray:
+    """Per terrain, the ceiling's B over B_n: the identified C_y of that terrain at the circle's speed (linear in
+    v_x between the identification speeds) over the nominal C_y (B of eq:simplified_dynamics_traxxas is
+    proportional to C_y)."""
+    eta = []
+    for name in config.terrains:
+        fits = sorted(sysid["cornering"][name], key=lambda f: f["v_x"])
+        c = np.interp(config.speed, [f["v_x"] for f in fits], [f["C_y"] for f in fits])
+        eta.append(c / sysid["C_y_nominal"])
+    return np.asarray(eta, np.float32)
+
+
+def oracle_world(world: MjxCarWorld, params):
+    """(world, params) with one-hot terrain features and one-hot tiles (so the per-seed layout keeps them one-hot):
+    the same car, scene, noise and starts, so its runs pair with ``world``'s seed by seed."""
+    scene = world.scene
+    k = len(scene.terrain_names)
+    onehot = np.eye(k, dtype=np.float32)
+    oscene = dataclasses.replace(scene, feature_images=onehot.reshape(k, 1, 1, k),
+                                 feature_map=onehot[np.asarray(scene.terrain_map)])
+    ow = MjxCarWorld(oscene, dt=world.dt)
+    op = ow.default_params()
+    return ow, params.replace(feature_map=op.feature_map, tiles=op.tiles)
+
+
 # --------------------------------------------------------------------------------------------- training
 
 def collect_log(config: MjxAckermannConfig, world, params, law, path: str, print_fn=print) -> dict:
@@ -256,7 +282,7 @@ def run(seeds, config=None, out_dir="results/mjx_ackermann", figures=True, verbo
     n_steps = int(round(config.duration_s / config.dt))
     layout = MjxBoundaryLayout(config.layout_angle_deg, config.layout_shift_m)
 
-    def evaluate(speed, run_seeds, keep):
+    def evaluate(speed, run_seeds, keep, world=world, params=params, controllers=controllers, label=""):
         _, ref = analytic.circle_reference(config, speed)
         p = analytic.circle_start(config, params, speed)
         per_run = {}
@@ -267,18 +293,35 @@ def run(seeds, config=None, out_dir="results/mjx_ackermann", figures=True, verbo
             return {**{k: seed_statistics(v) for k, v in m.items()}, **harness.step_counts(traj)}
 
         stats, trajs = harness.evaluate(world, p, controllers, harness.fixed_reference(ref), run_seeds, n_steps,
-                                        randomize=layout, stats_fn=stats_fn, label=f"MJX circle {speed} m/s",
+                                        randomize=layout, stats_fn=stats_fn, label=f"MJX circle {speed} m/s{label}",
                                         say=say, metric="e_perp_rms", keep=keep)
         return stats, trajs, per_run
 
     stats, trajs, per_run = evaluate(config.speed, seeds, keep=figures)
+    eta = oracle_eta(config, sysid)
+    if config.oracles:
+        ow, op = oracle_world(world, params)
+        ostats, otrajs, oper = evaluate(config.speed, seeds, keep=figures, world=ow, params=op,
+                                        controllers=analytic.oracle_controllers(config, law, config.oracles, eta),
+                                        label=" (ceiling)")
+        stats.update(ostats)
+        trajs.update(otrajs)
+        per_run.update(oper)
     sweep = {}
     for speed in config.speed_sweep:
         st, _, _ = evaluate(float(speed), seeds[:config.sweep_seeds], keep=False)
         sweep[f"{float(speed):g}"] = {k: v["e_perp_rms"] for k, v in st.items()}
     pd = stats["pd"]["e_perp_rms"]["median"]
     reductions = {k: harness.reduction_pct(pd, stats[k]["e_perp_rms"]["median"]) for k in controllers if k != "pd"}
-    scenarios = {"circle": {"controllers": stats, "e_perp_rms_reduction_pct_vs_pd": reductions, "paper": PAPER_CLAIM},
+    e_runs = {k: np.asarray(v[0]["e_perp_rms"]) for k, v in per_run.items()}
+    ceiling = "oracle_phi" if "oracle_phi" in e_runs else None
+    scenarios = {"circle": {"controllers": stats, "e_perp_rms_reduction_pct_vs_pd": reductions,
+                            "reductions_vs_pd": (harness.reductions_with_ceiling(e_runs, "pd", ceiling)
+                                                 if len(seeds) > 1 else {}),
+                            "reductions_vs_constant": (harness.reductions_with_ceiling(e_runs, "constant_phi", ceiling)
+                                                       if len(seeds) > 1 else {}),
+                            "oracle_eta": {n: float(x) for n, x in zip(config.terrains, eta)},
+                            "paper": PAPER_CLAIM},
                  "speed_sweep": {"seeds": seeds[:config.sweep_seeds], "e_perp_rms_by_speed": sweep}}
     sysid_short = {k: v for k, v in sysid.items() if k != "responses"}
     cfg_out = dict(config.to_dict(), checkpoint_step=int(info["step"]), n_steps=n_steps,
@@ -362,6 +405,7 @@ def report_markdown(summary: dict) -> str:
         metrics_table(st, metrics=metrics), "",
         "Median RMS e_perp reduction vs nonlinear PD: " + ", ".join(f"{k} {v:.0f} %" for k, v in red.items()) + ".",
         "", f"Paper: {body['circle']['paper']}.", "",
+        *analytic._ceiling_text(body["circle"], _oracle_text(body["circle"])),
         *([f"## Speed sweep ({len(body['speed_sweep']['seeds'])} runs per point)", "", *sweep_rows, ""]
           if sweep_rows else []),
         "![e_perp and v_y](trajectories.png) ![adaptation](adaptation.png)", "",
@@ -371,6 +415,12 @@ def report_markdown(summary: dict) -> str:
         "with v_x.",
         "- Terrains differ in friction and in the friction constraint's softness (envs.mjx_scenes.TERRAINS).",
         "- The speed law is ours, as in the analytic experiment.", ""])
+
+
+def _oracle_text(circle: dict) -> str:
+    eta = circle.get("oracle_eta", {})
+    return ("B = eta B_n per terrain with eta the identified C_y at the circle's speed over the nominal C_y ("
+            + ", ".join(f"{k} {v:.3f}" for k, v in eta.items()) + ")")
 
 
 def main(argv=None):
