@@ -8,7 +8,7 @@ SEED_LIST ?=
 PYTEST_ARGS ?=
 SWEEP_ARGS ?=
 
-.PHONY: test test-fast eval eval-mjx train sweep sensitivity bench clean venv
+.PHONY: test test-fast eval eval-mjx train sweep sensitivity sensitivity-mjx bench clean venv
 
 $(STAMP): pyproject.toml
 	@test -x $(VPY) || $(PY) -m venv $(VENV)
@@ -39,6 +39,10 @@ sweep: $(STAMP)
 # The sim study's reduction against R/Q and the control period (experiments/sensitivity.py); the sim study's report links it.
 sensitivity: $(STAMP)
 	$(VPY) -m experiments sensitivity --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
+
+# The same for the MJX slopes (results/sensitivity_mjx_slopes; the slopes report links it)
+sensitivity-mjx: $(STAMP)
+	$(VPY) -m experiments sensitivity --set target=mjx_slopes --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
 
 train: $(STAMP)
 	$(VPY) -m experiments train

@@ -288,3 +288,25 @@ def seed_text(seeds) -> str:
     if seeds and seeds == list(range(seeds[0], seeds[-1] + 1)) and len(seeds) > 2:
         return f"seeds {seeds[0]}-{seeds[-1]}"
     return "seeds " + ",".join(str(s) for s in seeds)
+
+
+def sensitivity_digest(path: str) -> dict | None:
+    """What a report says of `experiments.sensitivity`'s results, read from its summary.json (None if absent)."""
+    import json
+
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        s = json.load(f)
+    an = s["scenarios"]["points"]["analysis"]
+    ref, reached, best = an["paper_point"], an["points_reaching_headline"], an["best"]
+    text = f"at the paper's point {ref['reduction_pct']:.1f} %; " if ref else ""
+    if reached:
+        text += (f"{an['headline_pct']} % is reached at {len(reached)} point(s), e.g. dt {reached[0]['dt']:g} s, "
+                 f"R/Q {reached[0]['R_over_Q']:.3g}, where constant Phi's median error is "
+                 f"{reached[0]['constant_phi']:.3g}" + (f" ({reached[0]['constant_phi_vs_paper_point']:.1f}x its "
+                                                          f"error at the paper's point)." if ref else "."))
+    else:
+        text += (f"no point reaches {an['headline_pct']} %; the largest is {best['reduction_pct']:.1f} % at dt "
+                 f"{best['dt']:g} s, R/Q {best['R_over_Q']:.3g}.")
+    return {"path": path, "n_seeds": s["n_seeds"], "seeds": s["seeds"], "text": text}

@@ -36,12 +36,15 @@ def nominal_model(sysid_dir: str):
     return A, B, vp
 
 
-def slopes_world(scene_cfg: dict):
-    """The slopes scene's MJX world and its default params."""
+TRAIN_DT = 0.05   # [s] the control period of the training drives (and the paper's 20 Hz)
+
+
+def slopes_world(scene_cfg: dict, dt: float = TRAIN_DT):
+    """The slopes scene's MJX world at control period ``dt`` and its default params."""
     scene = slopes_scene(cross_slope_deg=scene_cfg["cross_slope_deg"], grades_deg=tuple(scene_cfg["grades_deg"]),
                          lengths=tuple(scene_cfg["lengths"]), terrain_names=tuple(scene_cfg["terrain_names"]),
                          images=scene_cfg["images"])
-    world = MjxTrackedWorld(scene)
+    world = MjxTrackedWorld(scene, dt=float(dt))
     return world, world.default_params()
 
 
@@ -65,6 +68,8 @@ def fitted_oracle_basis(config: dict, world, A, B, print_fn=print):
     from magic_jax.basis import feature_linear_from_matrices, fit_feature_control_matrices
 
     ow, oparams = oracle_world(world)
+    # the drives repeat the training log's, so they run at its control period whatever the evaluation's
+    drive_world = ow if abs(ow.dt - TRAIN_DT) < 1e-12 else MjxTrackedWorld(ow.scene, dt=TRAIN_DT)
     d = config["data"]
     path = os.path.splitext(d["path"])[0] + "_oracle.npz"
     want = json.loads(json.dumps(d.to_dict() if hasattr(d, "to_dict") else dict(d)))
@@ -75,7 +80,7 @@ def fitted_oracle_basis(config: dict, world, A, B, print_fn=print):
             log = None
     if log is None:
         t0 = time.time()
-        log = waypoint_drives(ow, oparams, A, B, d,
+        log = waypoint_drives(drive_world, drive_world.default_params(), A, B, d,
                               randomize=randomization(config["eval"]["friction_jitter"], without_camera(d["randomization"])))
         dataset.save_log(path, log, {"kind": "oracle drives (one-hot terrain features)", "data_config": want,
                                      "command": "python -m experiments.mjx_slopes (oracle collector)"})

@@ -84,6 +84,7 @@ class SlopesEvalConfig(Config):
     start: tuple = (-1.0, 0.0)
     end_x: float = 12.5
     speed: float = 0.4
+    dt: float = mjx_common.TRAIN_DT    # [s] control period (the paper's 20 Hz; the training drives keep theirs)
     init_noise: tuple = (0.05, 0.05, 0.03)
     friction_jitter: tuple = (0.05, 0.10)
     randomization: mjx_common.RandomizationConfig = dataclasses.field(
@@ -128,9 +129,10 @@ def sweep_target(config, scenario: str, names, cache: dict):
     config = SlopesConfig.coerce(config)
     if scenario != "slopes":
         raise ValueError(f"unknown scenario {scenario!r} for mjx_slopes; expected 'slopes'")
-    wkey = json.dumps(["world", config.scene.to_dict(), config.sysid_dir], default=str)
+    wkey = json.dumps(["world", config.scene.to_dict(), config.sysid_dir, config.eval.dt], default=str)
     if wkey not in cache:
-        cache[wkey] = (*mjx_common.slopes_world(config["scene"]), mjx_common.nominal_model(config["sysid_dir"]))
+        cache[wkey] = (*mjx_common.slopes_world(config["scene"], config.eval.dt),
+                       mjx_common.nominal_model(config["sysid_dir"]))
     world, base, (A, B, _) = cache[wkey]
     if "basis" not in cache:
         cache["basis"] = mjx_common.slopes_basis(config)
@@ -161,7 +163,7 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
     mjx_common.input_limits(config["u_limits"])   # a bad u_limits fails here, not after the training
     say = print if verbose else (lambda *a, **k: None)
     t0 = time.time()
-    world, base = mjx_common.slopes_world(config["scene"])
+    world, base = mjx_common.slopes_world(config["scene"], config["eval"]["dt"])
     A, B, vp = mjx_common.nominal_model(config["sysid_dir"])
     basis, info = mjx_common.slopes_basis(config, print_fn=lambda s: say(s, flush=True))
     e = config["eval"]
@@ -224,6 +226,10 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
                             "paper": {"position_rmse_mean_std": PAPER_RMSE, "improvement_pct": PAPER_IMPROVEMENT_PCT}}}
     summary = summary_dict("mjx_slopes", seeds, cfg_out, scenarios)
     summary["wall_s"] = time.time() - t0
+    sens = harness.sensitivity_digest(os.path.join(os.path.dirname(os.path.abspath(out_dir)), "sensitivity_mjx_slopes",
+                                                   "summary.json"))
+    if sens:
+        summary["sensitivity"] = sens
     write_summary(out_dir, summary)
     if figures:
         shown = {k: v for k, v in trajs.items() if k in CONTROLLERS}
@@ -266,7 +272,13 @@ def report_markdown(summary: dict, improvement: float) -> str:
         *rows, "",
         "![tracking error](tracking_error.png) ![spread](spread.png)", "",
         metrics_table(st, metrics=("position_rmse", "velocity_rmse")), "",
-        *_never_worse_text(summary), 
+        *_never_worse_text(summary),
+        "## Sensitivity", "",
+        "The reduction against R/Q and the control period, with the paper's gains marked: "
+        "[../sensitivity_mjx_slopes/report.md](../sensitivity_mjx_slopes/report.md) (`python -m experiments "
+        "sensitivity --set target=mjx_slopes`)." + (f" From its summary.json ({summary['sensitivity']['n_seeds']} "
+                                                    f"seeds): {summary['sensitivity']['text']}"
+                                                    if summary.get("sensitivity") else " Not run for this report."), "",
         "## What differs from the paper", "",
         "- Slip emerges from the MuJoCo contact: " + "; ".join(
             f"{n} mu {TERRAINS[n].friction}, shear {TERRAINS[n].shear} s, resistance {TERRAINS[n].resistance} N s/m"

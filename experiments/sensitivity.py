@@ -1,18 +1,22 @@
-"""Sensitivity of the simulation study's headline reduction: DNN Phi vs constant Phi as a function of R/Q and of
-the control period, with the paper's gains marked (a number with its region, not a single number).
+"""Sensitivity of an experiment's headline reduction: DNN Phi vs constant Phi as a function of R/Q and of the control
+period, with the paper's gains marked (a number with its region, not a single number).
 
-Two sweeps of `experiments.sweep` on the sim study (same seeds, same checkpoint, the paper's scenario):
+Two sweeps of `experiments.sweep` on the target (``target``: the simulation study, or the MJX slopes; same seeds,
+same checkpoint, the paper's scenario):
 
 * R/Q: the grid ``qr_axes`` of Q x R at the paper's control period;
-* control period: for each dt of ``periods`` (world.dt, a fixed override: the run length in steps changes), the
-  R axis ``period_axes`` at the paper's Q.
+* control period: for each dt of ``periods`` (a fixed override: the world's period, so the run length in steps
+  changes; one compiled loop per period), the R axis ``period_axes`` at the paper's Q.
 
-The report (``results/sensitivity/report.md``, from its summary.json) tabulates every point's median cumulative
-error of both controllers and the reduction, marks the paper's point (tab:control_coeffs_sim, dt 0.05 s), states
-in which region the paper's headline reduction (90.1 %) is reached and what the baseline's absolute error is
-there against the paper's point. The default scenario and gains stay the paper's; nothing is tuned.
+The report (``results/sensitivity/report.md``, or ``results/sensitivity_mjx_slopes/``, from its summary.json)
+tabulates every point's median metric of both controllers and the reduction, marks the paper's point (its gain
+table, dt 0.05 s), states in which region the paper's headline reduction is reached (sim study: 90.1 % of the
+cumulative error; slopes: 53 % of the position RMSE, which the paper states of the mean, here of the median) and
+what the baseline's absolute error is there against the paper's point. The default scenario and gains stay the
+paper's; nothing is tuned.
 
     python -m experiments sensitivity [--seeds 40] [--set periods=[0.025,0.05]] [--out results/sensitivity]
+    python -m experiments sensitivity --set target=mjx_slopes --out results/sensitivity_mjx_slopes
 """
 from __future__ import annotations
 
@@ -27,21 +31,42 @@ from experiments.config import Config
 from magic_jax.report import atomic_write_text, summary_dict, write_summary
 
 
+# per target: (scenario, metric, gain table, headline reduction [%], config path of the control period)
+TARGETS = {"sim_study": ("in_distribution", "cumulative_error", "sim", sim_study.PAPER_REDUCTION_PCT, "world.dt"),
+           "mjx_slopes": ("slopes", "position_rmse", "slopes", 53.0, "eval.dt")}   # mjx_slopes.PAPER_IMPROVEMENT_PCT
+
+
+# per target: the Q x R grid and the R axis of the period sweep, each holding the paper's gains
+AXES = {"sim_study": ({"gains.Q": [0.001, 0.01, 0.1, 1.0], "gains.R": [0.1, 1.0, 10.0]}, {"gains.R": [0.1, 1.0, 10.0]}),
+        "mjx_slopes": ({"gains.Q": [0.01, 0.1, 1.0], "gains.R": [0.5, 5.0, 50.0]}, {"gains.R": [0.5, 5.0, 50.0]})}
+
+
 @dataclasses.dataclass(frozen=True)
 class SensitivityConfig(Config):
-    scenario: str = "in_distribution"
-    qr_axes: dict = dataclasses.field(default_factory=lambda: {"gains.Q": [0.001, 0.01, 0.1, 1.0],
-                                                               "gains.R": [0.1, 1.0, 10.0]})
+    target: str = "sim_study"          # TARGETS; the fields below left at their defaults follow the target
+    scenario: str = ""                 # "" = the target's
+    qr_axes: dict = dataclasses.field(default_factory=dict)      # {} = the target's (AXES)
     periods: tuple = (0.025, 0.05, 0.1)
-    period_axes: dict = dataclasses.field(default_factory=lambda: {"gains.R": [0.1, 1.0, 10.0]})
+    period_axes: dict = dataclasses.field(default_factory=dict)  # {} = the target's (AXES)
     controllers: tuple = ("constant_phi", "dnn_phi")
-    headline_pct: float = sim_study.PAPER_REDUCTION_PCT
+    headline_pct: float = -1.0         # < 0: the target's headline (TARGETS)
     paper_dt: float = 0.05
     fixed: dict = dataclasses.field(default_factory=dict)   # overrides of the sim study at every point (e.g. duration_s)
 
 
 def default_config() -> SensitivityConfig:
     return SensitivityConfig()
+
+
+def resolved(config: SensitivityConfig) -> SensitivityConfig:
+    """``config`` with the target's scenario and headline where they are left at their defaults."""
+    if config.target not in TARGETS:
+        raise ValueError(f"target must be one of {list(TARGETS)}, got {config.target!r}")
+    scenario, _, _, headline, _ = TARGETS[config.target]
+    qr, per = AXES[config.target]
+    return config.replace(scenario=config.scenario or scenario,
+                          headline_pct=headline if config.headline_pct < 0 else config.headline_pct,
+                          qr_axes=dict(config.qr_axes) or qr, period_axes=dict(config.period_axes) or per)
 
 
 def _points(summary: dict, dt: float, paper, metric: str = "cumulative_error") -> list[dict]:
@@ -59,6 +84,7 @@ def _points(summary: dict, dt: float, paper, metric: str = "cumulative_error") -
 def analyse(rows: list[dict], paper, config: SensitivityConfig) -> dict:
     """Marks the paper's point in ``rows`` (in place, with every row's errors relative to it) and returns where the
     headline reduction is reached, the paper's point and the best point."""
+    config = resolved(config)
     for r in rows:
         r["paper_point"] = bool(np.isclose(r["Q"], paper.Q) and np.isclose(r["R"], paper.R)
                                 and np.isclose(r["dt"], config.paper_dt))
@@ -72,32 +98,44 @@ def analyse(rows: list[dict], paper, config: SensitivityConfig) -> dict:
             "best": max(rows, key=lambda r: r["reduction_pct"])}
 
 
-def run(seeds, config=None, out_dir="results/sensitivity", figures=True, verbose=True) -> dict:
+DEFAULT_OUT = "results/sensitivity"
+
+
+def default_out(target: str) -> str:
+    """Where a target's sensitivity goes unless ``--out`` says otherwise (the reports link these folders)."""
+    return DEFAULT_OUT if target == "sim_study" else f"{DEFAULT_OUT}_{target}"
+
+
+def run(seeds, config=None, out_dir=DEFAULT_OUT, figures=True, verbose=True) -> dict:
     from experiments import gains as paper_gains
     from experiments import sweep
 
-    config = SensitivityConfig.coerce(config)
+    config = resolved(SensitivityConfig.coerce(config))
+    _, metric, table, _, dt_path = TARGETS[config.target]
+    out_dir = default_out(config.target) if out_dir == DEFAULT_OUT else out_dir
     if not config.periods:
         raise ValueError("periods must hold at least one control period")
     if any(not float(dt) > 0 for dt in config.periods):
         raise ValueError(f"periods must be > 0 s, got {list(config.periods)}")
-    paper = paper_gains.table("sim")
-    common = dict(target="sim_study", scenario=config.scenario, controllers=tuple(config.controllers))
+    paper = paper_gains.table(table)
+    common = dict(target=config.target, scenario=config.scenario, controllers=tuple(config.controllers),
+                  metric=metric)
     sweeps = {"qr": sweep.run(seeds, sweep.SweepConfig(**common, axes=dict(config.qr_axes), fixed=dict(config.fixed),
                                                        name="sensitivity-qr"),
                               out_dir=os.path.join(out_dir, "qr"), figures=figures, verbose=verbose)}
-    rows = _points(sweeps["qr"], config.paper_dt, paper)
+    rows = _points(sweeps["qr"], config.paper_dt, paper, metric)
     for dt in config.periods:
         if abs(float(dt) - config.paper_dt) < 1e-12 and set(config.period_axes) <= set(config.qr_axes):
             continue   # the R/Q grid already holds these points
         s = sweep.run(seeds, sweep.SweepConfig(**common, axes=dict(config.period_axes),
-                                               fixed={**config.fixed, "world.dt": float(dt)},
+                                               fixed={**config.fixed, dt_path: float(dt)},
                                                name=f"sensitivity-dt{dt:g}"),
                       out_dir=os.path.join(out_dir, f"dt_{dt:g}"), figures=figures, verbose=verbose)
         sweeps[f"dt_{dt:g}"] = s
-        rows += _points(s, float(dt), paper)
+        rows += _points(s, float(dt), paper, metric)
     analysis = analyse(rows, paper, config)
-    summary = summary_dict("sensitivity", seeds, dict(config.to_dict(), paper_gains=paper.to_dict()),
+    summary = summary_dict("sensitivity", seeds, dict(config.to_dict(), paper_gains=paper.to_dict(), metric=metric,
+                                                      gain_table=table),
                            {"points": {"rows": rows, "analysis": analysis}})
     write_summary(out_dir, summary)
     if figures:
@@ -133,8 +171,9 @@ def figure(rows, config, path):
         ax.set_xlabel("R / Q")
         ax.grid(alpha=0.3)
     ax1.set_yscale("log")
-    ax0.set_ylabel("reduction of the median cumulative error [%]")
-    ax1.set_ylabel("median cumulative error")
+    metric = TARGETS[config.target][1].replace("_", " ")
+    ax0.set_ylabel(f"reduction of the median {metric} [%]")
+    ax1.set_ylabel(f"median {metric}")
     ax0.legend(fontsize=7)
     ax1.legend(fontsize=6)
     fig.tight_layout()
@@ -145,11 +184,15 @@ def report_markdown(summary: dict) -> str:
     cfg = summary["config"]
     body = summary["scenarios"]["points"]
     rows, an = body["rows"], body["analysis"]
-    lines = [f"# Sensitivity of the sim study's reduction ({cfg['scenario']})", "",
-             f"{summary['n_seeds']} seeds per point; DNN Phi vs constant Phi, reduction of the median cumulative "
-             f"error. The paper's point: Q {cfg['paper_gains']['Q']}, R {cfg['paper_gains']['R']} "
-             f"(tab:control_coeffs_sim), dt {cfg['paper_dt']} s (marked *). Made by `python -m experiments "
-             "sensitivity`; every point is a sweep point of `make sweep` (results/sensitivity/qr, dt_*).", "",
+    target = cfg.get("target", "sim_study")
+    metric = cfg.get("metric", "cumulative_error").replace("_", " ")
+    table = {"sim": "tab:control_coeffs_sim", "slopes": "tab:control_coeffs_slopes"}[cfg.get("gain_table", "sim")]
+    command = "python -m experiments sensitivity" + ("" if target == "sim_study" else f" --set target={target}")
+    lines = [f"# Sensitivity of the {target.replace('_', ' ')} reduction ({cfg['scenario']})", "",
+             f"{summary['n_seeds']} seeds per point; DNN Phi vs constant Phi, reduction of the median {metric}. "
+             f"The paper's point: Q {cfg['paper_gains']['Q']}, R {cfg['paper_gains']['R']} "
+             f"({table}), dt {cfg['paper_dt']} s (marked *). Made by `{command}`; every point is a sweep point of "
+             "`make sweep` (qr/, dt_*/ beside this report).", "",
              "| dt [s] | Q | R | R/Q | constant Phi | DNN Phi | reduction [%] | constant Phi / paper point |",
              "|---|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (r["dt"], r["R_over_Q"], r["Q"])):

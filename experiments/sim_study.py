@@ -255,7 +255,7 @@ def run(seeds, config=None, out_dir="results/sim_study", figures=True, verbose=T
     if "stats" in cache:
         cfg_out["basis_statistics_rows"] = cache["stats"].rows
     summary = summary_dict("sim_study", seeds, cfg_out, scenarios)
-    sens = sensitivity_digest(os.path.join(os.path.dirname(os.path.abspath(out_dir)), "sensitivity", "summary.json"))
+    sens = harness.sensitivity_digest(os.path.join(os.path.dirname(os.path.abspath(out_dir)), "sensitivity", "summary.json"))
     if sens:
         summary["sensitivity"] = sens
     write_summary(out_dir, summary)
@@ -277,28 +277,6 @@ def run(seeds, config=None, out_dir="results/sim_study", figures=True, verbose=T
             print(metrics_table(scenarios[scenario]["controllers"]))
             print(harness.reductions_table(scenarios[scenario]["reductions_vs_constant"]))
     return summary
-
-
-def sensitivity_digest(path: str) -> dict | None:
-    """What the report says of `experiments.sensitivity`'s results, read from its summary.json (None if absent)."""
-    import json
-
-    if not os.path.exists(path):
-        return None
-    with open(path) as f:
-        s = json.load(f)
-    an = s["scenarios"]["points"]["analysis"]
-    ref, reached, best = an["paper_point"], an["points_reaching_headline"], an["best"]
-    text = f"at the paper's point {ref['reduction_pct']:.1f} %; " if ref else ""
-    if reached:
-        text += (f"{an['headline_pct']} % is reached at {len(reached)} point(s), e.g. dt {reached[0]['dt']:g} s, "
-                 f"R/Q {reached[0]['R_over_Q']:.3g}, where constant Phi's median error is "
-                 f"{reached[0]['constant_phi']:.3g}" + (f" ({reached[0]['constant_phi_vs_paper_point']:.1f}x its "
-                                                          f"error at the paper's point)." if ref else "."))
-    else:
-        text += (f"no point reaches {an['headline_pct']} %; the largest is {best['reduction_pct']:.1f} % at dt "
-                 f"{best['dt']:g} s, R/Q {best['R_over_Q']:.3g}.")
-    return {"path": path, "n_seeds": s["n_seeds"], "seeds": s["seeds"], "text": text}
 
 
 def report_markdown(summary: dict, reductions: dict) -> str:

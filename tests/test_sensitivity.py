@@ -48,3 +48,19 @@ def test_reductions_with_ceiling_and_seed_text():
     lo, hi = red["dnn_phi"]["median"]["ci95"]
     assert lo <= 40.0 + 1e-9 and hi >= 40.0 - 1e-9     # a constant ratio: the interval collapses onto the value
     assert seed_text(range(40)) == "seeds 0-39" and seed_text([3, 5]) == "seeds 3,5"
+
+
+def test_the_slopes_target_takes_its_gain_table_headline_period_path_and_an_own_results_folder():
+    from experiments.sensitivity import AXES, TARGETS, default_out, resolved
+
+    cfg = resolved(SensitivityConfig(target="mjx_slopes"))
+    slopes = gains.table("slopes")
+    assert cfg.scenario == "slopes" and cfg.headline_pct == 53.0 and TARGETS["mjx_slopes"][4] == "eval.dt"
+    assert slopes.Q in cfg.qr_axes["gains.Q"] and slopes.R in cfg.qr_axes["gains.R"]   # the grid holds the paper's point
+    assert cfg.period_axes == AXES["mjx_slopes"][1]
+    assert default_out("mjx_slopes") != default_out("sim_study")
+    an = analyse([row(0.05, slopes.Q, slopes.R, 0.1, 0.06), row(0.05, 1.0, 0.5, 0.2, 0.08)], slopes, cfg)
+    assert an["paper_point"]["R"] == slopes.R and len(an["points_reaching_headline"]) == 1   # 60 % >= 53 %
+    import pytest
+    with pytest.raises(ValueError, match="target must be one of"):
+        resolved(SensitivityConfig(target="nope"))
