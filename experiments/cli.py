@@ -34,13 +34,25 @@ from typing import Callable
 
 
 def parse_seeds(seeds: int, seed_list: str | None = None) -> list[int]:
-    """The seed list of ``--seeds`` / ``--seed-list``; ``ValueError`` for none, negatives, repeats or non-integers."""
+    """The seed list of ``--seeds`` / ``--seed-list`` (comma-separated integers or inclusive ranges: ``3,5,40-79``);
+    ``ValueError`` for none, negatives, repeats, empty ranges or non-integers."""
     if seed_list is not None:
         parts = [s.strip() for s in seed_list.split(",") if s.strip()]
+        out = []
         try:
-            out = [int(s) for s in parts]
-        except ValueError:
-            raise ValueError(f"--seed-list must be comma-separated integers, got {seed_list!r}") from None
+            for part in parts:
+                lo, sep, hi = part.partition("-")
+                if sep and lo.strip():
+                    lo, hi = int(lo), int(hi)
+                    if hi < lo:
+                        raise ValueError(f"--seed-list range {part!r} is empty (its end is below its start)")
+                    out += list(range(lo, hi + 1))
+                else:
+                    out.append(int(part))
+        except ValueError as e:
+            if "empty" in str(e):
+                raise
+            raise ValueError(f"--seed-list must be comma-separated integers or ranges a-b, got {seed_list!r}") from None
         if not out:
             raise ValueError(f"--seed-list holds no seeds: {seed_list!r}")
         if min(out) < 0 or max(out) >= 2 ** 32:

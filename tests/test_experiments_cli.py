@@ -8,6 +8,7 @@ from experiments.cli import apply_overrides, parse_seeds
 def test_seeds_count_and_list():
     assert parse_seeds(3) == [0, 1, 2]
     assert parse_seeds(40, "5, 7,11") == [5, 7, 11]     # the list wins over the count
+    assert parse_seeds(40, "40-42, 7") == [40, 41, 42, 7]   # inclusive ranges: make eval SEED_LIST=40-79
 
 
 @pytest.mark.parametrize("seeds, seed_list, match", [
@@ -18,6 +19,9 @@ def test_seeds_count_and_list():
     (40, "3,-1", r"\[0, 2\*\*32\)"),
     (40, "0,4294967296", r"\[0, 2\*\*32\)"),
     (40, "2,2", "repeats"),
+    (40, "2,1-3", "repeats"),
+    (40, "5-3", "is empty"),
+    (40, "1-2-3", "ranges a-b"),
 ])
 def test_bad_seeds_raise_value_error(seeds, seed_list, match):
     with pytest.raises(ValueError, match=match):
