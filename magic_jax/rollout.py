@@ -84,7 +84,9 @@ def monte_carlo(world, world_params, ctrl_params: ControllerParams, make_referen
                 keys, n_steps: int, randomize: Callable | None = None) -> Trajectory:
     """vmap of ``rollout`` over keys; each key gives the start pose and noise (reset), ``make_reference(key)``
     and, with ``randomize``, this seed's world: ``randomize(world_params, key) -> world_params``, a pure function
-    of the key (friction fields, sensor noise, faults: anything that is a leaf of the world's params)."""
+    of the key (friction fields, sensor noise, faults: anything that is a leaf of the world's params). A
+    ``randomize`` with a ``reference(reference, world_params, key)`` method also redraws the seed's reference
+    (``seed_world_and_reference``)."""
 
     return jax.vmap(lambda key: seeded_rollout(world, world_params, ctrl_params, make_reference, key, n_steps,
                                                randomize))(keys)
@@ -94,9 +96,26 @@ def seeded_rollout(world, world_params, ctrl_params: ControllerParams, make_refe
                    key, n_steps: int, randomize: Callable | None = None) -> Trajectory:
     """One seed's run of ``monte_carlo``: the key gives the reset (start pose, noise), ``make_reference`` and the
     optional randomisation of the world, each from its own stream. Sweeps (`magic_jax.sweep`) run exactly this."""
-    k_world, k_ref = jax.random.split(key)
+    k_world, _ = jax.random.split(key)
+    wp, reference = seed_world_and_reference(world_params, make_reference, key, randomize)
+    return rollout(world, wp, ctrl_params, reference, k_world, n_steps)
+
+
+def seed_world_and_reference(world_params, make_reference: Callable[[jax.Array], Any], key,
+                             randomize: Callable | None = None):
+    """(world params, reference) of the seed whose key is ``key``, as ``seeded_rollout`` runs them: the world
+    ``randomize(world_params, fold_in(key, RANDOMIZE_STREAM))`` (or ``world_params``) and the reference
+    ``make_reference(k_ref)``, k_ref the second half of ``split(key)``; a ``randomize`` with a
+    ``reference(reference, world_params, key)`` method then redraws that reference from the seed's (randomised)
+    world params and k_ref, so the reference's per-seed quantities can be drawn from ranges that are leaves of the
+    world params (and swept like them)."""
+    _, k_ref = jax.random.split(key)
     wp = world_params if randomize is None else randomize(world_params, jax.random.fold_in(key, RANDOMIZE_STREAM))
-    return rollout(world, wp, ctrl_params, make_reference(k_ref), k_world, n_steps)
+    reference = make_reference(k_ref)
+    retime = getattr(randomize, "reference", None)
+    if retime is not None:
+        reference = retime(reference, wp, k_ref)
+    return wp, reference
 
 
 def trajectory_metrics(traj: Trajectory, dt: float) -> dict:
