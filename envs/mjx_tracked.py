@@ -21,6 +21,8 @@ projected on the body x axis and omega the body-frame yaw rate (a gyro), the fea
 from __future__ import annotations
 
 import copy
+import dataclasses
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -85,6 +87,10 @@ class MjxTrackedParams:
     # (2,) [rad] the ground (every plane of the world body) turned rigidly about the world origin: by tilt[0]
     # about x (cross-slope + tilt[0]: +y rises), then by tilt[1] about -y (grade + tilt[1]: +x rises). None: as built.
     ground_tilt: jnp.ndarray | None = None
+    # The ranges those draws come from (`envs.mjx_randomization.RandomizationRanges`, traced leaves the randomiser
+    # reads, so runs and sweep points that differ in them share one compiled loop); None: no randomisation. The
+    # world itself never reads them.
+    randomization: Any = None
 
 
 @struct.dataclass
@@ -194,7 +200,8 @@ class MjxTrackedWorld:
             cell_size=jnp.float32(s.cell_size), origin=jnp.asarray(s.origin, jnp.float32),
             init_pose=jnp.asarray(s.start_pose, jnp.float32), init_noise=jnp.zeros(3, jnp.float32),
             degradation=no_degradation())
-        p = p.replace(**{k: (v if isinstance(v, Degradation) else jnp.asarray(v)) for k, v in overrides.items()})
+        p = p.replace(**{k: (v if v is None or dataclasses.is_dataclass(v) else jnp.asarray(v))
+                         for k, v in overrides.items()})
         return self.validate_params(p)
 
     def validate_params(self, p: MjxTrackedParams) -> MjxTrackedParams:
@@ -253,6 +260,8 @@ class MjxTrackedWorld:
             raise ValueError(f"ground_tilt must be (cross-slope, grade) [rad], got shape {jnp.shape(gt)}")
         if gt is not None and concrete(gt) and not bool(jnp.all(jnp.isfinite(gt) & (jnp.abs(gt) < np.radians(20)))):
             raise ValueError(f"ground_tilt must be finite and within +-20 deg, got {np.asarray(gt)}")
+        if p.randomization is not None:
+            p.randomization.validate()
         d = p.degradation
         if concrete(d.factor) and not bool(jnp.all((d.factor >= 0) & (d.factor <= 1))):
             raise ValueError(f"degradation factor must be in [0, 1], got {d.factor}")

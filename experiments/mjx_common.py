@@ -75,8 +75,8 @@ def fitted_oracle_basis(config: dict, world, A, B, print_fn=print):
             log = None
     if log is None:
         t0 = time.time()
-        log = waypoint_drives(ow, oparams, A, B, d,
-                              randomize=randomization(config["eval"]["friction_jitter"], without_camera(d["randomization"])))
+        orand, oranges = randomization(config["eval"]["friction_jitter"], without_camera(d["randomization"]))
+        log = waypoint_drives(ow, oparams.replace(randomization=oranges), A, B, d, randomize=orand)
         dataset.save_log(path, log, {"kind": "oracle drives (one-hot terrain features)", "data_config": want,
                                      "command": "python -m experiments.mjx_slopes (oracle collector)"})
         print_fn(f"logged the oracle drives in {time.time() - t0:.1f} s -> {path}")
@@ -139,8 +139,9 @@ class FrictionJitter:
 
 @dataclasses.dataclass(frozen=True)
 class RandomizationConfig(Config):
-    """Per-seed ranges of `envs.mjx_randomization.MjxRandomization` (its docstring gives each range's source);
-    ``off()`` sets every range to zero. The per-terrain friction jitter stays in each experiment's own config."""
+    """Per-seed ranges of `envs.mjx_randomization.RandomizationRanges` (the module's docstring gives each range's
+    source) and the randomiser's ``field_cells`` and ``fault_phase``; ``off()`` sets every range to zero. The
+    per-terrain friction jitter stays in each experiment's own config. `randomization` makes both."""
 
     enabled: bool = True               # False: every range below counts as zero (the earlier, unrandomised runs)
     # defaults: the documented ranges of envs.mjx_randomization.DEFAULT (one source); no fault ranges
@@ -182,17 +183,20 @@ TRAIN_RANDOMIZATION = RandomizationConfig(**R.SLOPE, **R.CAMERA)
 FAULT_RANDOMIZATION = RandomizationConfig(**R.REFERENCE, **R.CAMERA, **R.FAULT)    # the degradation's (level floor)
 
 
-def randomization(friction_jitter, cfg, world=None) -> MjxRandomization:
-    """The per-seed randomisation of an experiment: its per-terrain friction jitter and the ranges of ``cfg``;
-    ``world``: the MJX world whose scene's images and encoder the camera ranges re-run (needed only for those)."""
+def randomization(friction_jitter, cfg, world=None) -> tuple[MjxRandomization, R.RandomizationRanges]:
+    """The per-seed randomisation of an experiment, (randomiser, ranges) of
+    `envs.mjx_randomization.MjxRandomization.of`: its per-terrain friction jitter and the ranges of ``cfg``, every
+    nonzero one drawn. The ranges go into the world's params (``params.replace(randomization=ranges)``), where the
+    randomiser reads them. ``world``: the MJX world whose scene's images and encoder the camera ranges re-run
+    (needed only for those)."""
     cfg = RandomizationConfig.coerce(cfg)
     if not cfg.enabled:
         cfg = cfg.off()
     kw = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "enabled"}
     kw = {k: tuple(float(x) for x in v) if isinstance(v, (list, tuple)) else v for k, v in kw.items()}
-    if world is not None and (kw["exposure_gain_range"] or kw["exposure_offset_max"] or kw["blur_sigma_max"]):
+    if world is not None and any(kw[n] for n in R.CAMERA_RANGES):
         kw["camera"] = R.TerrainCamera.of_scene(world.scene)
-    return MjxRandomization(friction_jitter=tuple(float(j) for j in friction_jitter), **kw)
+    return MjxRandomization.of(friction_jitter=tuple(float(j) for j in friction_jitter), **kw)
 
 
 def randomization_text_added(r: dict) -> str:
@@ -211,13 +215,12 @@ def randomization_text_added(r: dict) -> str:
     return "".join(", " + x for x in out)
 
 
-def make_reference(reference, randomize: MjxRandomization):
-    """The Monte-Carlo's ``make_reference``: the same ``reference`` for every seed when ``randomize`` leaves its
-    timing alone (`experiments.harness.fixed_reference`, so those runs are exactly the earlier ones), else each
-    seed's reference with its own start delay and time scale (`envs.mjx_randomization.RandomTiming`)."""
-    if not randomize.retimes_reference:
-        return harness.fixed_reference(reference)
-    return R.RandomTiming(reference, randomize)
+def make_reference(reference, randomize: MjxRandomization | None = None):
+    """The Monte-Carlo's ``make_reference``: the same ``reference`` for every seed
+    (`experiments.harness.fixed_reference`). Each seed's start delay and time scale, where ``randomize`` draws them,
+    are drawn by the randomiser itself (`envs.mjx_randomization.MjxRandomization.reference`, which
+    `magic_jax.rollout.seeded_rollout` calls with the seed's reference key), from ranges in the world's params."""
+    return harness.fixed_reference(reference)
 
 
 bootstrap_reduction = harness.bootstrap_reduction  # (moved to experiments.harness; kept for its callers here)
@@ -306,8 +309,9 @@ class WaypointDriver:
 def waypoint_drives(world: MjxTrackedWorld, params, A, B, cfg: dict, randomize=None) -> dataset.DrivingLog:
     """``num_drives`` drives of ``drive_s`` seconds by a `WaypointDriver` from random start poses; a DrivingLog
     with residuals of the nominal model (A_n, B_n), through `magic_jax.dataset.drive`. ``randomize(params, key)``
-    redraws each drive's world (the evaluation's randomisation; its key comes from the drive's key, and the drive
-    keys from ``cfg["seed"]``, so they are not the keys of evaluation seeds)."""
+    redraws each drive's world (the evaluation's randomisation, its ranges in ``params.randomization``; its key
+    comes from the drive's key, and the drive keys from ``cfg["seed"]``, so they are not the keys of evaluation
+    seeds)."""
     dt = world.dt
     n_steps = int(round(cfg["drive_s"] / dt))
     x0, x1, y0, y1 = cfg["region"]
@@ -359,8 +363,8 @@ def slopes_basis(config: dict, print_fn=print):
     def make_log(path):
         t0 = time.time()
         d = config["data"]
-        log = waypoint_drives(world, params, A, B, d,
-                              randomize=randomization(config["eval"]["friction_jitter"], d["randomization"], world))
+        randomize, ranges = randomization(config["eval"]["friction_jitter"], d["randomization"], world)
+        log = waypoint_drives(world, params.replace(randomization=ranges), A, B, d, randomize=randomize)
         how = {"kind": "mjx_slopes waypoint drives", "data_config": config["data"].to_dict(),
                "scene": config["scene"].to_dict(),
                "A": np.asarray(A).tolist(), "B": np.asarray(B).tolist(),

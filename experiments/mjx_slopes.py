@@ -26,6 +26,7 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
+from envs import mjx_randomization as R
 from envs.mjx_scenes import TERRAINS
 from experiments import gains as paper_gains
 from experiments import harness, mjx_common
@@ -114,38 +115,102 @@ def default_config() -> SlopesConfig:
     return SlopesConfig()
 
 
+SWEEP_LEVELS = ("pose_noise_std", "vel_noise_std", "cmd_noise_std")   # per-step levels: params leaves, not draws
+
+
+def _sweep_ranges(config: SlopesConfig):
+    """(randomisation config with the per-step noise levels zero, {level name: array}) of ``config.eval``."""
+    r = mjx_common.RandomizationConfig.coerce(config["eval"]["randomization"])
+    r = r.off() if not r.enabled else r
+    levels = {}
+    for k in SWEEP_LEVELS:
+        v = getattr(r, k)
+        n = R.RANGE_SHAPES[k][0]
+        try:
+            a = np.asarray(v, np.float32)
+        except (TypeError, ValueError):
+            a = None
+        if a is None or a.shape != (n,):
+            raise ValueError(f"eval.randomization.{k} must be a list of {n} numbers, got {v!r}")
+        levels[k] = jnp.asarray(a)
+    return r.replace(**{k: (0.0,) * R.RANGE_SHAPES[k][0] for k in SWEEP_LEVELS}), levels
+
+
+def sweep_randomization(config, base_config, world):
+    """(randomiser, ranges, noise levels) of one sweep point: the randomiser of ``base_config`` (which ranges are
+    drawn, the blur kernel's radius, the field cells and fault phase: what the compiled loop depends on), the ranges
+    of ``config`` (leaves of the world's params, so they can differ between points) and its per-step noise levels
+    (written into the params directly, so they can be swept from zero). ValueError, naming the entry, where the
+    point needs another compiled loop: a range nonzero here but zero in the base config, a larger blur_sigma_max,
+    another field_cells or fault_phase."""
+    r_pt, levels = _sweep_ranges(config)
+    r_base, _ = _sweep_ranges(base_config)
+    randomize, _ = mjx_common.randomization(base_config["eval"]["friction_jitter"], r_base, world)
+    try:
+        own, ranges = mjx_common.randomization(config["eval"]["friction_jitter"], r_pt, world)
+    except ValueError as e:
+        raise ValueError(f"eval.randomization: {e}") from None
+    for k in ("field_cells", "fault_phase"):
+        if getattr(own, k) != getattr(randomize, k):
+            raise ValueError(f"eval.randomization.{k} shapes the compiled loop and cannot differ from the sweep's base "
+                             f"config ({getattr(randomize, k)!r}); set it in `fixed`")
+    missing = randomize.not_drawn(ranges)
+    if missing:
+        blur = [n for n in missing if n == "blur_sigma_max" and n in randomize.draws]
+        off = [n for n in missing if n not in blur]
+        msg = []
+        if off:
+            msg.append(", ".join(f"eval.randomization.{n}" for n in off) + " is nonzero at this point but zero in the "
+                       "sweep's base config, so its draw is not in the compiled loop: set it nonzero in `fixed` (or "
+                       "the base config); its values (0 included) can then be swept")
+        if blur:
+            msg.append(f"eval.randomization.blur_sigma_max exceeds the base config's "
+                       f"({r_base.blur_sigma_max:g} px), which sets the blur kernel's radius: set the largest value "
+                       f"swept in `fixed`")
+        raise ValueError("; ".join(msg))
+    return randomize, ranges, levels
+
+
 def sweep_target(config, scenario: str, names, cache: dict):
     """What `experiments.sweep` runs at one point (see `experiments.sim_study.sweep_target`); scenario "slopes".
 
-    The per-step noise levels of ``eval.randomization`` (pose jitter, velocity and command noise) are written into
-    the world's params rather than drawn by the randomiser, so sweeps can vary them (e.g. the ranking against the
-    sensor noise level); the randomised draws (fields, biases, gain, delay) stay in the randomiser."""
+    Every range of ``eval.randomization`` and the per-terrain ``eval.friction_jitter`` are leaves of the world's
+    params (`envs.mjx_randomization.RandomizationRanges`), so a sweep varies them in one compiled loop, e.g.
+    ``axes={"eval.randomization.pose_bias_max": [[0, 0, 0], [0.01, 0.01, 0.005]]}`` or
+    ``eval.randomization.ref_delay_max``. Which of them are drawn at all is static and comes from the sweep's base
+    config (the defaults with the sweep's ``fixed``: ``cache["sweep_base_config"]``, else this point's config;
+    `sweep_randomization`). The per-step noise levels (pose jitter, velocity and command noise) are written into the
+    world's params rather than drawn by the randomiser, so they can be swept from zero too (e.g. the ranking
+    against the sensor noise level)."""
     import functools
     import json
 
     from magic_jax.rollout import trajectory_metrics
 
     config = SlopesConfig.coerce(config)
+    base_config = SlopesConfig.coerce(cache.get("sweep_base_config", config))
     if scenario != "slopes":
         raise ValueError(f"unknown scenario {scenario!r} for mjx_slopes; expected 'slopes'")
-    wkey = json.dumps(["world", config.scene.to_dict(), config.sysid_dir], default=str)
+    wkey = json.dumps(["world", config.scene.to_dict()], default=str)
     if wkey not in cache:
-        cache[wkey] = (*mjx_common.slopes_world(config["scene"]), mjx_common.nominal_model(config["sysid_dir"]))
-    world, base, (A, B, _) = cache[wkey]
+        cache[wkey] = mjx_common.slopes_world(config["scene"])
+    world, base = cache[wkey]
+    # the point's randomisation is checked before the nominal model and the basis (which may identify or train)
+    randomize, ranges, levels = sweep_randomization(config, base_config, world)
+    nkey = json.dumps(["nominal", config.sysid_dir])
+    if nkey not in cache:
+        cache[nkey] = mjx_common.nominal_model(config["sysid_dir"])
+    A, B, _ = cache[nkey]
     if "basis" not in cache:
         cache["basis"] = mjx_common.slopes_basis(config)
     basis, info = cache["basis"]
     e = config["eval"]
-    r = mjx_common.RandomizationConfig.coerce(e["randomization"])
-    r = r.off() if not r.enabled else r
-    levels = {k: jnp.asarray(getattr(r, k), jnp.float32) for k in ("pose_noise_std", "vel_noise_std", "cmd_noise_std")}
-    randomize = mjx_common.randomization(e["friction_jitter"], r.replace(
-        **{k: tuple(0.0 for _ in getattr(r, k)) for k in levels}), world)
     duration = (e["end_x"] - e["start"][0]) / e["speed"]
     n_steps = int(round(duration / world.dt))
     reference = PositionReference(trajectory=line_trajectory(jnp.asarray(e["start"], jnp.float32), 0.0, e["speed"]),
                                   gains=mjx_common.position_gains(config["gains"]))
-    params = mjx_common.seed_params(base, [e["start"][0], e["start"][1], 0.0], e["init_noise"]).replace(**levels)
+    params = mjx_common.seed_params(base, [e["start"][0], e["start"][1], 0.0], e["init_noise"]).replace(
+        randomization=ranges, **levels)
     if any(n in paper_gains.NEVER_WORSE for n in names) and "stats" not in cache:
         cache["stats"] = mjx_common.basis_statistics(config, basis, info, B)
     controllers = mjx_common.controllers(config, A, B, world.dt, names, basis, info, stats=cache.get("stats"))
@@ -187,17 +252,20 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
         out["segment_rmse"] = {k: float(np.sqrt(err2[:, sl].mean(1)).mean()) for k, sl in segments.items()}
         return out
 
-    randomize = mjx_common.randomization(e["friction_jitter"], e["randomization"], world)
+    randomize, ranges = mjx_common.randomization(e["friction_jitter"], e["randomization"], world)
+    params = params.replace(randomization=ranges)
     make_ref = mjx_common.make_reference(reference, randomize)
     stats, trajs = harness.evaluate(world, params, controllers, make_ref, seeds, n_steps, randomize=randomize,
                                     stats_fn=stats_fn, label="slopes", say=say, metric="position_rmse")
     oracle_fit = None
     if config["oracles"]:
         ow, obase, oracle, C = mjx_common.fitted_oracle_basis(config, world, A, B, print_fn=lambda s: say(s, flush=True))
-        oparams = mjx_common.seed_params(obase, [e["start"][0], e["start"][1], 0.0], e["init_noise"])
         ocs = mjx_common.controllers(config, A, B, world.dt, tuple(config["oracles"]), oracle_basis=oracle)
         # the same draws, less the camera (the oracle's features are the terrain itself)
-        orand = mjx_common.randomization(e["friction_jitter"], mjx_common.without_camera(e["randomization"]), ow)
+        orand, oranges = mjx_common.randomization(e["friction_jitter"], mjx_common.without_camera(e["randomization"]),
+                                                  ow)
+        oparams = mjx_common.seed_params(obase, [e["start"][0], e["start"][1], 0.0], e["init_noise"]).replace(
+            randomization=oranges)
         ostats, otrajs = harness.evaluate(ow, oparams, ocs, mjx_common.make_reference(reference, orand), seeds,
                                           n_steps, randomize=orand, stats_fn=stats_fn, label="slopes (ceiling)",
                                           say=say, metric="position_rmse")

@@ -86,6 +86,9 @@ def validate_config(config: SweepConfig) -> None:
         if path.split(".")[0] == "gains" and any(x < 0 for v in values for x in (v if isinstance(v, (list, tuple))
                                                                                    else [v])):
             raise ValueError(f"axis {path!r}: gains must be >= 0, got {values!r}")
+        if "randomization" in path.split(".")[:-1] and any(x < 0 for v in values
+                                                            for x in (v if isinstance(v, (list, tuple)) else [v])):
+            raise ValueError(f"axis {path!r}: randomisation ranges must be >= 0, got {values!r}")
     if config.mode not in ("grid", "random"):
         raise ValueError(f"mode must be 'grid' or 'random', got {config.mode!r}")
     if config.mode == "random":
@@ -139,12 +142,16 @@ def _same_reference(a, b, key) -> bool:
 
 def build_points(config: SweepConfig, scenario: str, pts: list[dict], say=print):
     """Per point: the target's world params and controllers. Returns (world, wps, {name: [cp per point]},
-    make_reference, n_steps, metric_fn, randomize). ValueError if a swept value changes the compiled loop."""
+    make_reference, n_steps, metric_fn, randomize). ValueError if a swept value changes the compiled loop.
+
+    The targets' ``cache`` starts with the base config (the target's defaults with ``fixed``) under
+    ``"sweep_base_config"``: a target whose static settings follow the config (`experiments.mjx_slopes`: which
+    randomisation ranges are drawn at all) takes them from it, so points differ only in leaves."""
     from experiments.cli import EXPERIMENTS, configure
 
     module = EXPERIMENTS[config.target].load()
     base = configure(module.default_config(), _override_items(config.fixed))
-    cache: dict = {}
+    cache: dict = {"sweep_base_config": base}
     first, wps, cps = None, [], {n: [] for n in config.controllers}
     key = jax.random.key(0)
     for i, point in enumerate(pts):
@@ -152,8 +159,11 @@ def build_points(config: SweepConfig, scenario: str, pts: list[dict], say=print)
             cfg = configure(base, _override_items(point))
         except ValueError as e:
             raise ValueError(f"sweep point {point}: {e}") from None
-        world, wp, ctrl, make_ref, n_steps, metric_fn, randomize = module.sweep_target(cfg, scenario,
-                                                                                       config.controllers, cache)
+        try:
+            world, wp, ctrl, make_ref, n_steps, metric_fn, randomize = module.sweep_target(cfg, scenario,
+                                                                                           config.controllers, cache)
+        except ValueError as e:
+            raise ValueError(f"sweep point {point}: {e}") from None
         if first is None:
             first = (world, make_ref, n_steps, metric_fn, randomize)
         else:

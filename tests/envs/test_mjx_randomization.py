@@ -20,9 +20,14 @@ def _leaves(p):
     return [np.asarray(x) for x in jax.tree.leaves(p)]
 
 
+def _ranged(p, **kw):
+    """(randomiser, params holding its ranges) of MjxRandomization.of(**kw)."""
+    r, ranges = MjxRandomization.of(**kw)
+    return r, p.replace(randomization=ranges)
+
+
 def test_the_randomisation_is_a_pure_function_of_the_key(world):
-    p = world.default_params(degradation=paper_degradation())
-    r = MjxRandomization(friction_jitter=(0.1,), **DEFAULT, **FAULT)
+    r, p = _ranged(world.default_params(degradation=paper_degradation()), friction_jitter=(0.1,), **DEFAULT, **FAULT)
     a, b = r(p, jax.random.key(3)), r(p, jax.random.key(3))
     c = r(p, jax.random.key(4))
     for x, y in zip(_leaves(a), _leaves(b)):
@@ -35,8 +40,7 @@ def test_the_randomisation_is_a_pure_function_of_the_key(world):
 
 
 def test_draws_stay_inside_their_documented_ranges(world):
-    p = world.default_params(degradation=paper_degradation())
-    r = MjxRandomization(friction_jitter=(0.1,), **DEFAULT, **FAULT)
+    r, p = _ranged(world.default_params(degradation=paper_degradation()), friction_jitter=(0.1,), **DEFAULT, **FAULT)
     q = jax.vmap(r, in_axes=(None, 0))(p, jax.random.split(jax.random.key(1), 200))
     for name in ("friction_field", "shear_field", "resistance_field"):
         f = np.asarray(getattr(q, name))
@@ -62,11 +66,13 @@ def test_draws_stay_inside_their_documented_ranges(world):
 def test_zero_ranges_leave_the_params_unchanged_and_the_jitter_alone_is_the_old_friction_jitter(world):
     p = world.default_params()
     key = jax.random.key(7)
-    same = MjxRandomization()(p, key)
-    assert jax.tree.structure(same) == jax.tree.structure(p)
-    for x, y in zip(_leaves(same), _leaves(p)):
-        np.testing.assert_array_equal(x, y)
-    np.testing.assert_array_equal(MjxRandomization(friction_jitter=(0.1, 0.2, 0.3, 0.4))(p, key).terrain_friction,
+    for q in (p, p.replace(randomization=MjxRandomization.of()[1])):
+        same = MjxRandomization()(q, key)           # without ranges, and with every range zero
+        assert jax.tree.structure(same) == jax.tree.structure(q)
+        for x, y in zip(_leaves(same), _leaves(q)):
+            np.testing.assert_array_equal(x, y)
+    r, q = _ranged(p, friction_jitter=(0.1, 0.2, 0.3, 0.4))
+    np.testing.assert_array_equal(r(q, key).terrain_friction,
                                   FrictionJitter((0.1, 0.2, 0.3, 0.4))(p, key).terrain_friction)
 
 
@@ -76,10 +82,10 @@ def test_smooth_field_has_unit_variance_at_its_nodes():
 
 
 def test_bad_ranges_are_refused():
-    with pytest.raises(ValueError, match="must be >= 0"):
-        MjxRandomization(friction_field_std=-0.1)
+    with pytest.raises(ValueError, match="must be finite and >= 0"):
+        MjxRandomization.of(friction_field_std=-0.1)
     with pytest.raises(ValueError, match="< 1"):
-        MjxRandomization(servo_gain_range=1.2)
+        MjxRandomization.of(servo_gain_range=1.2)
 
 
 def _variant(base, **kw):
@@ -124,10 +130,11 @@ def test_experiment_randomisation_config_and_the_paired_bootstrap():
     from experiments import mjx_common
 
     cfg = mjx_common.RandomizationConfig()
-    r = mjx_common.randomization((0.05, 0.1), cfg)
-    assert r.friction_field_std == 0.1 and r.friction_jitter == (0.05, 0.1)
-    off = mjx_common.randomization((0.05,), cfg.replace(enabled=False))
-    assert off == MjxRandomization(friction_jitter=(0.05,), field_cells=cfg.field_cells)
+    r, ranges = mjx_common.randomization((0.05, 0.1), cfg)
+    assert "friction_field_std" in r.draws and float(ranges.friction_field_std) == np.float32(0.1)
+    np.testing.assert_array_equal(ranges.friction_jitter, np.float32([0.05, 0.1]))
+    off, off_ranges = mjx_common.randomization((0.05,), cfg.replace(enabled=False))
+    assert off == MjxRandomization(field_cells=cfg.field_cells) and off_ranges.nonzero() == ()
     a = np.linspace(1.0, 2.0, 40)
     b = 0.5 * a
     boot = mjx_common.bootstrap_reduction(a, b)
@@ -140,15 +147,15 @@ def test_experiment_randomisation_config_and_the_paired_bootstrap():
         mjx_common.bootstrap_reduction(a, b[:-1])
 
 
-def test_the_reference_timing_is_pure_in_the_key_inside_its_ranges_and_zero_ranges_keep_the_reference():
-    from envs.mjx_randomization import REFERENCE, RandomTiming
+def test_the_reference_timing_is_pure_in_the_key_inside_its_ranges_and_zero_ranges_keep_the_reference(world):
+    from envs.mjx_randomization import REFERENCE
     from experiments import mjx_common
     from magic_jax.reference import PositionGains, PositionReference, line_trajectory
 
     ref = PositionReference(trajectory=line_trajectory(jnp.zeros(2), 0.0, 0.4), gains=PositionGains())
-    r = MjxRandomization(**REFERENCE)
-    make = mjx_common.make_reference(ref, r)
-    assert isinstance(make, RandomTiming)
+    r, p = _ranged(world.default_params(), **REFERENCE)
+    assert r.retimes_reference
+    make = lambda k: r.reference(ref, p, k)  # noqa: E731 - as magic_jax.rollout.seed_world_and_reference calls it
     a, b, c = make(jax.random.key(5)), make(jax.random.key(5)), make(jax.random.key(6))
     assert float(a.delay) == float(b.delay) and float(a.time_scale) == float(b.time_scale)
     assert float(a.delay) != float(c.delay) and float(a.time_scale) != float(c.time_scale)
@@ -157,8 +164,10 @@ def test_the_reference_timing_is_pure_in_the_key_inside_its_ranges_and_zero_rang
     assert d.min() >= 0 and d.max() <= REFERENCE["ref_delay_max"] and d.max() > 0.8 * REFERENCE["ref_delay_max"]
     assert np.abs(s - 1).max() <= REFERENCE["ref_time_scale_range"] + 1e-6
     # zero ranges: the one reference of every seed, exactly the earlier runs' make_reference
-    same = mjx_common.make_reference(ref, MjxRandomization(**DEFAULT))
-    assert same(jax.random.key(1)) is ref and MjxRandomization().reference(ref, jax.random.key(1)) is ref
+    same, q = _ranged(world.default_params(), **DEFAULT)
+    assert same.reference(ref, q, jax.random.key(1)) is ref
+    assert MjxRandomization().reference(ref, p, jax.random.key(1)) is ref
+    assert mjx_common.make_reference(ref, r)(jax.random.key(1)) is ref     # the randomiser retimes, not make_reference
 
 
 
@@ -168,10 +177,10 @@ def test_the_camera_draws_are_pure_in_the_key_inside_their_ranges_and_zero_range
     p = world.default_params()
     cam = TerrainCamera.of_scene(world.scene)
     assert cam == TerrainCamera.of_scene(world.scene) and hash(cam) == hash(TerrainCamera.of_scene(world.scene))
-    r = MjxRandomization(**CAMERA, camera=cam)
+    r, ranges = MjxRandomization.of(**CAMERA, camera=cam)
     keys = jnp.concatenate([jnp.stack([jax.random.key(5), jax.random.key(5), jax.random.key(6)]),
                             jax.random.split(jax.random.key(0), 400)])
-    gain, offset, sigma = (np.asarray(x) for x in jax.jit(jax.vmap(r.camera_draw))(keys))
+    gain, offset, sigma = (np.asarray(x) for x in jax.jit(jax.vmap(r.camera_draw, in_axes=(None, 0)))(ranges, keys))
     assert gain[0] == gain[1] and offset[0] == offset[1] and sigma[0] == sigma[1]
     assert gain[0] != gain[2] and offset[0] != offset[2] and sigma[0] != sigma[2]
     assert np.abs(gain - 1).max() <= CAMERA["exposure_gain_range"] + 1e-6 and np.abs(gain - 1).max() > 0.15
@@ -182,19 +191,19 @@ def test_the_camera_draws_are_pure_in_the_key_inside_their_ranges_and_zero_range
     np.testing.assert_array_equal(blur(img, 0.0, 3), img)                    # sigma 0: the image, exactly
     assert float(jnp.abs(blur(img, 1.0, 3).mean() - img.mean())) < 2e-3      # blur keeps the mean
     # zero camera ranges (the camera given or not): the params unchanged; ranges without a camera are refused
-    same = MjxRandomization(camera=cam)(p, jax.random.key(5))
+    r0, zero = MjxRandomization.of(camera=cam)
+    same = r0(p.replace(randomization=zero), jax.random.key(5))
     np.testing.assert_array_equal(same.feature_map, p.feature_map)
     with pytest.raises(ValueError, match="camera"):
-        MjxRandomization(**CAMERA)
+        MjxRandomization.of(**CAMERA)
 
 
 @pytest.mark.slow
 def test_the_camera_randomisation_reencodes_blurred_exposed_images_into_the_seed_feature_map(world):
     from envs.mjx_randomization import CAMERA, TerrainCamera
 
-    p = world.default_params()
     cam = TerrainCamera.of_scene(world.scene)
-    r = MjxRandomization(**CAMERA, camera=cam)
+    r, p = _ranged(world.default_params(), **CAMERA, camera=cam)
     feats = jax.jit(cam.feature_images, static_argnums=3)
     # the identity camera gives back the scene's features; the offset and the blur each move them
     ident = np.asarray(feats(1.0, 0.0, 0.0, 3))
@@ -206,7 +215,7 @@ def test_the_camera_randomisation_reencodes_blurred_exposed_images_into_the_seed
     fm = np.asarray(jax.jit(jax.vmap(lambda k: r(p, k).feature_map))(keys))     # vmaps with the closed loop
     np.testing.assert_array_equal(fm[0], fm[1])
     assert not np.array_equal(fm[0], fm[2])
-    g, o, sg = r.camera_draw(keys[0])
+    g, o, sg = r.camera_draw(p.randomization, keys[0])
     tm, rc = np.asarray(p.terrain_map), np.arange(40) % 8                     # 128-px images, 16-px patches
     want = np.asarray(feats(g, o, sg, 3))[tm, rc[:, None], rc[None, :]]
     np.testing.assert_allclose(fm[0], want, atol=1e-5)
@@ -217,23 +226,25 @@ def test_the_eval_configs_turn_the_new_ranges_on_and_the_training_drives_share_t
     from experiments import mjx_common, mjx_degradation, mjx_slopes
 
     slopes, degr = mjx_slopes.default_config(), mjx_degradation.default_config()
-    e = mjx_common.randomization(slopes.eval.friction_jitter, slopes.eval.randomization, world)
-    assert e.ref_delay_max == R.REFERENCE["ref_delay_max"] and e.camera == R.TerrainCamera.of_scene(world.scene)
-    assert e.slope_tilt_max == R.SLOPE["slope_tilt_max"] and e.blur_sigma_max == R.CAMERA["blur_sigma_max"]
+    e, er = mjx_common.randomization(slopes.eval.friction_jitter, slopes.eval.randomization, world)
+    assert float(er.ref_delay_max) == R.REFERENCE["ref_delay_max"] and e.camera == R.TerrainCamera.of_scene(world.scene)
+    np.testing.assert_array_equal(er.slope_tilt_max, np.float32(R.SLOPE["slope_tilt_max"]))
+    assert float(er.blur_sigma_max) == R.CAMERA["blur_sigma_max"] and e.blur_radius == 3
+    assert {"ref_delay_max", "slope_tilt_max", "blur_sigma_max"} <= set(e.draws)
     with pytest.raises(ValueError, match="camera"):                # camera ranges without the scene's images
         mjx_common.randomization(slopes.eval.friction_jitter, slopes.eval.randomization)
     d = degr.eval.randomization
     assert d.slope_tilt_max == (0.0, 0.0) and d.fault_phase and d.exposure_gain_range == R.CAMERA["exposure_gain_range"]
     # enabled=false: every range zero, so the world, the features and the reference are the earlier runs'
-    off = mjx_common.randomization((0.05,), slopes.eval.randomization.replace(enabled=False))
-    assert off == MjxRandomization(friction_jitter=(0.05,), field_cells=off.field_cells) and not off.retimes_reference
+    off, _ = mjx_common.randomization((0.05,), slopes.eval.randomization.replace(enabled=False))
+    assert off == MjxRandomization(field_cells=off.field_cells) and not off.retimes_reference
     # the training drives: the evaluation's camera and slope ranges (no reference timing: a driver has none), so a
     # log made before those ranges existed is not this config's, and one made under it is
     data = slopes.data.to_dict()
     t = slopes.data.randomization
     assert t.slope_tilt_max == R.SLOPE["slope_tilt_max"] and t.blur_sigma_max == R.CAMERA["blur_sigma_max"]
     assert t.ref_delay_max == 0.0 and t.ref_time_scale_range == 0.0
-    assert mjx_common.randomization((0.05,), t, world).randomizes_camera
+    assert mjx_common.randomization((0.05,), t, world)[0].randomizes_camera
     new = ("ref_delay_max", "ref_time_scale_range", "slope_tilt_max", "exposure_gain_range", "exposure_offset_max",
            "blur_sigma_max")
     old_log = dict(data, randomization={k: v for k, v in data["randomization"].items() if k not in new})

@@ -132,10 +132,10 @@ def test_the_slope_tilt_turns_the_ground_planes_inside_its_range_and_none_leaves
     built = ground(p)
     for name in ("geom_pos", "geom_quat"):                        # no tilt: the compiled geometry, bit for bit
         np.testing.assert_array_equal(built[name], getattr(w.model, name))
-    r = MjxRandomization(**SLOPE)
+    r, ranges = MjxRandomization.of(**SLOPE)
     keys = jnp.concatenate([jnp.stack([jax.random.key(2), jax.random.key(2), jax.random.key(3)]),
                             jax.random.split(jax.random.key(0), 200)])
-    tilts = np.asarray(jax.jit(jax.vmap(lambda k: r(p, k).ground_tilt))(keys))
+    tilts = np.asarray(jax.jit(jax.vmap(lambda k: r(p.replace(randomization=ranges), k).ground_tilt))(keys))
     np.testing.assert_array_equal(tilts[0], tilts[1])             # a pure function of the key
     assert not np.array_equal(tilts[0], tilts[2])
     assert np.all(np.abs(tilts) <= np.asarray(SLOPE["slope_tilt_max"]) + 1e-7)
