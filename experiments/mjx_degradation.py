@@ -117,8 +117,9 @@ class DegradationConfig(Config):
     adaptation: AdaptationChoice = AdaptationChoice(law="diagonal")
     sysid_dir: str = "results/sysid"
     with_nominal: bool = True         # also run every controller without the fault
-    controllers: tuple = EXTRA_CONTROLLERS   # run beside the paper's CONTROLLERS in the faulted runs
-    oracles: tuple = ORACLES
+    controllers: tuple = EXTRA_CONTROLLERS   # run beside the paper's CONTROLLERS in the runs of ``extra_runs``
+    oracles: tuple = ORACLES                 # the ceiling, in the faulted runs of ``extra_runs``
+    extra_runs: tuple = ("degraded", "nominal", "degraded_box_limits")
     projection_rho: float = paper_gains.PROJECTION_RHO
 
 
@@ -283,7 +284,8 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
                if any(n in paper_gains.NEVER_WORSE for n in extra) else None)
     on_masks = fault_masks(world, params.replace(degradation=fault), randomize, seeds, n_steps)
     for scen, deg, limits in runs:
-        names = CONTROLLERS + (extra if scen == "degraded" else ())
+        with_extra = scen in config.get("extra_runs", ("degraded",))
+        names = CONTROLLERS + (extra if with_extra else ())
         controllers = mjx_common.controllers(config, A, B, world.dt, names, basis, info, u_limits=limits,
                                              stats=stats_b)
 
@@ -299,7 +301,7 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
         stats, trajs = harness.evaluate(world, params.replace(degradation=deg), controllers, make_ref, seeds, n_steps,
                                         randomize=randomize, stats_fn=stats_fn, label=scen, say=say,
                                         metric="position_rmse")
-        if scen == "degraded" and config.get("oracles") and {"on", "off"} <= set(plant):
+        if with_extra and deg is fault and config.get("oracles") and {"on", "off"} <= set(plant):
             from magic_jax.basis import feature_linear_from_matrices
 
             ow = FaultOracleWorld(world)
@@ -488,24 +490,36 @@ def report_markdown(summary: dict) -> str:
         ""])
 
 
+_RUN_TITLES = {"degraded": "with the fault", "nominal": "without the fault",
+               "degraded_box_limits": "with the fault and the controller-side box"}
+
+
 def _never_worse_text(summary: dict) -> list:
-    """The rows that are not in the paper: reductions against PD and constant Phi, intervals and the ceiling."""
-    deg = summary["scenarios"]["degraded"]
-    if not deg.get("reductions_vs_pd"):
-        return []
-    st = deg["controllers"]
-    worst = {k: max(v["position_rmse_per_run"]) for k, v in st.items()}
-    return ["## Ceiling and the controllers that are not in the paper (with the fault)", "",
-            "`oracle_phi` is the ceiling: a basis that knows the fault state (one-hot [off, on] of each run's own "
-            "fault clock) with dB per state fitted by least squares from the PD runs, theta_0 exact "
-            "(`oracle_phi_theta0_zero`: theta_0 = 0). `constant_phi_proj`, `dnn_phi_aug`, `dnn_phi_white` and the "
-            "`_proj` rows are ours (docs/choices.md). Position-RMSE reductions over the runs with paired bootstrap "
-            "95 % intervals.", "", "Against PD:", "", harness.reductions_table(deg["reductions_vs_pd"], "PD"), "",
-            "Against constant Phi:", "", harness.reductions_table(deg["reductions_vs_constant"]), "",
-            "Worst run's position RMSE: " + ", ".join(f"{k} {v:.3f} m" for k, v in worst.items()), "",
-            "Phi's singular values (as an (n m) x n_theta matrix, median over runs and steps): " + "; ".join(
-                f"{k} {', '.join(f'{x:.3g}' for x in v['phi_singular_values_median'])}" for k, v in st.items()
-                if k.startswith("dnn_phi")), ""]
+    """The rows that are not in the paper, per run (with the fault, without it, with the box): reductions against
+    PD and constant Phi, intervals and the ceiling (in the faulted runs)."""
+    sc = summary["scenarios"]
+    lines = []
+    for scen, title in _RUN_TITLES.items():
+        run = sc.get(scen, {})
+        if not run.get("reductions_vs_pd") or len(run["reductions_vs_pd"]) <= len(CONTROLLERS):
+            continue                 # only the paper's rows ran here
+        st = run["controllers"]
+        worst = {k: max(v["position_rmse_per_run"]) for k, v in st.items()}
+        lines += [f"## Ceiling and the controllers that are not in the paper ({title})", ""]
+        if not lines[:-2]:
+            lines += ["`oracle_phi` is the ceiling (faulted runs only): a basis that knows the fault state (one-hot "
+                      "[off, on] of each run's own fault clock) with dB per state fitted by least squares from the PD "
+                      "runs with the fault, theta_0 exact (`oracle_phi_theta0_zero`: theta_0 = 0). "
+                      "`constant_phi_proj`, `dnn_phi_aug`, `dnn_phi_white` and the `_proj` rows are ours "
+                      "(docs/choices.md). Position-RMSE reductions over the runs with paired bootstrap 95 % intervals.",
+                      ""]
+        lines += ["Against PD:", "", harness.reductions_table(run["reductions_vs_pd"], "PD"), "",
+                  "Against constant Phi:", "", harness.reductions_table(run["reductions_vs_constant"]), "",
+                  "Worst run's position RMSE: " + ", ".join(f"{k} {v:.3f} m" for k, v in worst.items()), "",
+                  "Phi's singular values (as an (n m) x n_theta matrix, median over runs and steps): " + "; ".join(
+                      f"{k} {', '.join(f'{x:.3g}' for x in v['phi_singular_values_median'])}" for k, v in st.items()
+                      if k.startswith("dnn_phi") and "phi_singular_values_median" in v), ""]
+    return lines
 
 
 def main(argv=None):

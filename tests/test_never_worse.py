@@ -268,3 +268,27 @@ def test_basis_statistics_use_only_the_valid_steps_of_the_log():
     np.testing.assert_allclose(st.F_const, regressor_information(constant_phi(), x[keep], e[keep], u[keep]),
                                rtol=1e-5)
     np.testing.assert_allclose(st.F_dnn, st.F_const, rtol=1e-6)
+
+
+def test_degradation_report_gives_the_extra_rows_of_every_run_that_ran_them():
+    """The never-worse section of the degradation report: one per run that carried the extra rows (with the fault,
+    without it), none for a run of the paper's rows only (here the box run)."""
+    import numpy as np
+
+    from experiments import harness, mjx_degradation
+
+    rng = np.random.default_rng(0)
+
+    def run(names):
+        per_run = {n: rng.uniform(0.05, 0.2, 6) for n in names}
+        st = {n: {"position_rmse_per_run": v.tolist()} for n, v in per_run.items()}
+        return {"controllers": st, "reductions_vs_pd": harness.reductions_with_ceiling(per_run, "pd", "oracle_phi"),
+                "reductions_vs_constant": harness.reductions_with_ceiling(per_run, "constant_phi", "oracle_phi")}
+
+    paper = ("pd", "constant_phi", "dnn_phi")
+    extra = (*paper, "constant_phi_proj", "dnn_phi_aug_proj")
+    summary = {"scenarios": {"degraded": run((*extra, "oracle_phi")), "nominal": run(extra),
+                             "degraded_box_limits": run(paper)}}
+    text = "\n".join(mjx_degradation._never_worse_text(summary))
+    assert "(with the fault)" in text and "(without the fault)" in text and "box)" not in text
+    assert text.count("`oracle_phi` is the ceiling") == 1 and text.count("Against constant Phi:") == 2
