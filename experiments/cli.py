@@ -356,7 +356,16 @@ def main(argv=None) -> int:
         if name in GROUPS:
             print(f"== {member} ({len(seeds)} seeds)" if EXPERIMENTS[member].seeded else f"== {member}", flush=True)
         try:
+            from magic_jax.report import compile_seconds
+
+            compile_seconds(reset=True)
+            t_member = time.time()
             run_experiment(member, seeds, overrides[member], out, args.show_config)
+            c = compile_seconds()
+            if not args.show_config:
+                print(f"== {member}: {time.time() - t_member:.1f} s, of which compiling {c['total_s']:.1f} s "
+                      f"({c['xla_compiles']} XLA compiles: trace {c['trace_s']:.1f} s, lowering "
+                      f"{c['lowering_s']:.1f} s, XLA {c['xla_compile_s']:.1f} s)", flush=True)
         except (ValueError, OSError, FloatingPointError) as e:
             # bad input (a config, a checkpoint, a log, an image), an unwritable or full disk, a diverged training:
             # one line naming what is wrong, no traceback (MAGIC_JAX_TRACEBACK=1 shows it)

@@ -74,7 +74,34 @@ def atomic_write_text(path: str, text: str) -> None:
 # them). "throughput" is the sweep's whole timing block (rates, compute and first-call seconds, chunks computed
 # this run, devices); the others are single values (train's history entries carry wall_s and windows_per_s).
 TIMING_KEYS = frozenset({"device", "wall_s", "wall_s_this_run", "wall_time_s", "windows_per_s", "throughput",
-                         "runtime_s", "ms_per_image"})
+                         "runtime_s", "ms_per_image", "compile"})
+
+# JAX's compile events (jax.monitoring), summed per process: what `compile_seconds` reports and every summary.json
+# records under "compile" (since the last ``compile_seconds(reset=True)``: the CLI resets it per experiment).
+_COMPILE_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
+                   "/jax/core/compile/jaxpr_to_mlir_module_duration": "lowering_s",
+                   "/jax/core/compile/backend_compile_duration": "xla_compile_s"}
+_compile = {"trace_s": 0.0, "lowering_s": 0.0, "xla_compile_s": 0.0, "xla_compiles": 0}
+
+
+def _on_compile_event(event: str, duration: float, **_):
+    key = _COMPILE_EVENTS.get(event)
+    if key is not None:
+        _compile[key] += float(duration)
+        if key == "xla_compile_s":
+            _compile["xla_compiles"] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_compile_event)
+
+
+def compile_seconds(reset: bool = False) -> dict:
+    """Seconds this process spent tracing, lowering and XLA-compiling (and the number of XLA compiles) since the
+    last reset, with their sum ``total_s``; ``reset`` starts the count again after reading it."""
+    out = dict(_compile, total_s=_compile["trace_s"] + _compile["lowering_s"] + _compile["xla_compile_s"])
+    if reset:
+        _compile.update(trace_s=0.0, lowering_s=0.0, xla_compile_s=0.0, xla_compiles=0)
+    return out
 
 
 def without_timing(obj, keys=TIMING_KEYS):
@@ -94,7 +121,7 @@ def summary_dict(experiment: str, seeds, config: dict, scenarios: dict) -> dict:
     """
     seeds = [int(s) for s in seeds]
     return {"experiment": experiment, "n_seeds": len(seeds), "seeds": seeds, "device": device_description(),
-            "versions": versions(), "config": config, "scenarios": scenarios}
+            "versions": versions(), "config": config, "scenarios": scenarios, "compile": compile_seconds()}
 
 
 def write_summary(out_dir: str, summary: dict) -> str:
