@@ -1,4 +1,6 @@
 """magic_jax.report: the compile clock every summary.json records."""
+
+
 def test_compile_seconds_counts_a_new_compile_and_resets():
     import jax
     import jax.numpy as jnp
