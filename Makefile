@@ -52,4 +52,4 @@ bench: $(STAMP)
 	MAGIC_JAX_SMALL_OPS=1 $(VPY) -m experiments bench
 
 clean:
-	rm -rf results checkpoints data
+	rm -rf results checkpoints data .cache

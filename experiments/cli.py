@@ -309,6 +309,26 @@ def error_line(e: BaseException) -> str:
     return " ".join(text.split())
 
 
+COMPILATION_CACHE = ".cache/jax"   # per clone; MAGIC_JAX_COMPILATION_CACHE=<dir> moves it, =0 turns it off
+
+
+def enable_compilation_cache() -> str | None:
+    """JAX's persistent compilation cache for every command of this CLI: a rerun (make eval after make train, a
+    sweep after the experiment, a second seed set) loads the compiled closed loops instead of compiling them again.
+    JAX keys each entry by the computation, the JAX/XLA versions and the flags, so a changed program compiles
+    anew; results are unchanged. A cache dir set by JAX_COMPILATION_CACHE_DIR is kept. Returns the dir (None: off)."""
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    path = os.environ.get("MAGIC_JAX_COMPILATION_CACHE", COMPILATION_CACHE)
+    if path.strip().lower() in ("", "0", "off", "false"):
+        return None
+    jax.config.update("jax_compilation_cache_dir", os.path.abspath(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)   # most of make eval's compiles are short
+    return path
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     passthrough = []
@@ -326,6 +346,8 @@ def main(argv=None) -> int:
         print(f"{'bench':18s} runs {', '.join(BENCHMARKS)}")
         print(f"{'tools':18s} {', '.join(TOOLS)} (their own options after --)")
         return 0
+    if name not in ("bench",) and name not in BENCHMARKS:
+        enable_compilation_cache()        # benchmarks time compilation, so they never read a cache
     if name in TOOLS:
         rc = importlib.import_module(f"experiments.{name}").main(passthrough)
         return rc if isinstance(rc, int) else 0   # benchmarks return their records
@@ -364,8 +386,9 @@ def main(argv=None) -> int:
             c = compile_seconds()
             if not args.show_config:
                 print(f"== {member}: {time.time() - t_member:.1f} s, of which compiling {c['total_s']:.1f} s "
-                      f"({c['xla_compiles']} XLA compiles: trace {c['trace_s']:.1f} s, lowering "
-                      f"{c['lowering_s']:.1f} s, XLA {c['xla_compile_s']:.1f} s)", flush=True)
+                      f"({c['xla_compiles']} XLA compiles, {c['cache_hits']} from the compilation cache: trace "
+                      f"{c['trace_s']:.1f} s, lowering {c['lowering_s']:.1f} s, XLA {c['xla_compile_s']:.1f} s)",
+                      flush=True)
         except (ValueError, OSError, FloatingPointError) as e:
             # bad input (a config, a checkpoint, a log, an image), an unwritable or full disk, a diverged training:
             # one line naming what is wrong, no traceback (MAGIC_JAX_TRACEBACK=1 shows it)

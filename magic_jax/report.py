@@ -81,7 +81,7 @@ TIMING_KEYS = frozenset({"device", "wall_s", "wall_s_this_run", "wall_time_s", "
 _COMPILE_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
                    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lowering_s",
                    "/jax/core/compile/backend_compile_duration": "xla_compile_s"}
-_compile = {"trace_s": 0.0, "lowering_s": 0.0, "xla_compile_s": 0.0, "xla_compiles": 0}
+_compile = {"trace_s": 0.0, "lowering_s": 0.0, "xla_compile_s": 0.0, "xla_compiles": 0, "cache_hits": 0}
 
 
 def _on_compile_event(event: str, duration: float, **_):
@@ -92,15 +92,22 @@ def _on_compile_event(event: str, duration: float, **_):
             _compile["xla_compiles"] += 1
 
 
+def _on_event(event: str, **_):
+    if event == "/jax/compilation_cache/cache_hits":
+        _compile["cache_hits"] += 1
+
+
 jax.monitoring.register_event_duration_secs_listener(_on_compile_event)
+jax.monitoring.register_event_listener(_on_event)
 
 
 def compile_seconds(reset: bool = False) -> dict:
-    """Seconds this process spent tracing, lowering and XLA-compiling (and the number of XLA compiles) since the
-    last reset, with their sum ``total_s``; ``reset`` starts the count again after reading it."""
+    """Seconds this process spent tracing, lowering and XLA-compiling (and the number of XLA compiles, and of those
+    loaded from JAX's persistent compilation cache) since the last reset, with their sum ``total_s``; ``reset``
+    starts the count again after reading it."""
     out = dict(_compile, total_s=_compile["trace_s"] + _compile["lowering_s"] + _compile["xla_compile_s"])
     if reset:
-        _compile.update(trace_s=0.0, lowering_s=0.0, xla_compile_s=0.0, xla_compiles=0)
+        _compile.update(trace_s=0.0, lowering_s=0.0, xla_compile_s=0.0, xla_compiles=0, cache_hits=0)
     return out
 
 

@@ -83,3 +83,13 @@ def test_configs_are_typed_frozen_and_round_trip():
         type(cfg).from_dict(dict(cfg.to_dict(), world={"bogus": 1}))
     with pytest.raises(SystemExit, match="mjx_slopes.*u_limits must be tuple or null, got 3"):
         cli.main(["mjx_slopes", "--set", "u_limits=3"])
+
+
+@pytest.mark.parametrize("value", ["0", "off", ""])
+def test_the_compilation_cache_can_be_turned_off(monkeypatch, value):
+    import jax
+
+    monkeypatch.setenv("MAGIC_JAX_COMPILATION_CACHE", value)
+    if jax.config.jax_compilation_cache_dir:
+        pytest.skip("a cache dir is set for this process (JAX_COMPILATION_CACHE_DIR)")
+    assert cli.enable_compilation_cache() is None and not jax.config.jax_compilation_cache_dir
