@@ -80,6 +80,14 @@ class Scene:
         tm = _check_map(terrain_map, len(self.terrain_names))
         return np.asarray(build_feature_map(self.feature_images, tm, tm.shape), np.float32)
 
+    def one_hot(self) -> "Scene":
+        """This scene with each terrain's features replaced by the one-hot of its id (feature images of 1 x 1
+        cells, so a map laid out anew from them stays one-hot): what a ceiling's oracle basis reads."""
+        k = len(self.terrain_names)
+        onehot = np.eye(k, dtype=np.float32)
+        return dataclasses.replace(self, feature_images=onehot.reshape(k, 1, 1, k),
+                                   feature_map=onehot[np.asarray(self.terrain_map)])
+
     @property
     def friction(self) -> np.ndarray:
         return np.array([TERRAINS[n].friction for n in self.terrain_names], np.float32)

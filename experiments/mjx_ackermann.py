@@ -198,12 +198,7 @@ def oracle_eta(config: MjxAckermannConfig, sysid: dict) -> np.ndarray:
 def oracle_world(world: MjxCarWorld, params):
     """(world, params) with one-hot terrain features and one-hot tiles (so the per-seed layout keeps them one-hot):
     the same car, scene, noise and starts, so its runs pair with ``world``'s seed by seed."""
-    scene = world.scene
-    k = len(scene.terrain_names)
-    onehot = np.eye(k, dtype=np.float32)
-    oscene = dataclasses.replace(scene, feature_images=onehot.reshape(k, 1, 1, k),
-                                 feature_map=onehot[np.asarray(scene.terrain_map)])
-    ow = MjxCarWorld(oscene, dt=world.dt)
+    ow = MjxCarWorld(world.scene.one_hot(), dt=world.dt)
     op = ow.default_params()
     return ow, params.replace(feature_map=op.feature_map, tiles=op.tiles)
 
@@ -314,11 +309,11 @@ def run(seeds, config=None, out_dir="results/mjx_ackermann", figures=True, verbo
     pd = stats["pd"]["e_perp_rms"]["median"]
     reductions = {k: harness.reduction_pct(pd, stats[k]["e_perp_rms"]["median"]) for k in controllers if k != "pd"}
     e_runs = {k: np.asarray(v[0]["e_perp_rms"]) for k, v in per_run.items()}
-    ceiling = "oracle_phi" if "oracle_phi" in e_runs else None
     scenarios = {"circle": {"controllers": stats, "e_perp_rms_reduction_pct_vs_pd": reductions,
-                            "reductions_vs_pd": (harness.reductions_with_ceiling(e_runs, "pd", ceiling)
+                            "reductions_vs_pd": (harness.reductions_with_ceiling(e_runs, "pd", "oracle_phi")
                                                  if len(seeds) > 1 else {}),
-                            "reductions_vs_constant": (harness.reductions_with_ceiling(e_runs, "constant_phi", ceiling)
+                            "reductions_vs_constant": (harness.reductions_with_ceiling(e_runs, "constant_phi",
+                                                                                       "oracle_phi")
                                                        if len(seeds) > 1 else {}),
                             "oracle_eta": {n: float(x) for n, x in zip(config.terrains, eta)},
                             "paper": PAPER_CLAIM},

@@ -51,12 +51,7 @@ def slopes_world(scene_cfg: dict, dt: float = TRAIN_DT):
 def oracle_world(world):
     """The same MJX world with each cell's features replaced by the one-hot of its terrain id (the features enter
     only the controller, so its runs pair with ``world``'s seed by seed); returns (world, default params)."""
-    scene = world.scene
-    k = len(scene.terrain_names)
-    onehot = np.eye(k, dtype=np.float32)
-    oscene = dataclasses.replace(scene, feature_images=onehot.reshape(k, 1, 1, k),
-                                 feature_map=onehot[np.asarray(scene.terrain_map)])
-    ow = MjxTrackedWorld(oscene, dt=world.dt)
+    ow = MjxTrackedWorld(world.scene.one_hot(), dt=world.dt)
     return ow, ow.default_params()
 
 
@@ -219,14 +214,6 @@ def randomization_text_added(r: dict) -> str:
         out.append(f"reference start delay up to {r.get('ref_delay_max', 0):g} s and time scale "
                    f"+-{r.get('ref_time_scale_range', 0):g}")
     return "".join(", " + x for x in out)
-
-
-def make_reference(reference, randomize: MjxRandomization | None = None):
-    """The Monte-Carlo's ``make_reference``: the same ``reference`` for every seed
-    (`experiments.harness.fixed_reference`). Each seed's start delay and time scale, where ``randomize`` draws them,
-    are drawn by the randomiser itself (`envs.mjx_randomization.MjxRandomization.reference`, which
-    `magic_jax.rollout.seeded_rollout` calls with the seed's reference key), from ranges in the world's params."""
-    return harness.fixed_reference(reference)
 
 
 bootstrap_reduction = harness.bootstrap_reduction  # (moved to experiments.harness; kept for its callers here)

@@ -275,7 +275,7 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
     if config.get("box_u_limits") is not None and config["box_u_limits"] != config["u_limits"]:
         runs.append(("degraded_box_limits", fault, config["box_u_limits"]))
     randomize, ranges = mjx_common.randomization(e["friction_jitter"], e["randomization"], world)
-    make_ref = mjx_common.make_reference(reference, randomize)
+    make_ref = harness.fixed_reference(reference)
     params = mjx_common.seed_params(base, [f8["center"][0], f8["center"][1], psi0], e["init_noise"]).replace(
         randomization=ranges)
     scenarios, fault_trajs, box_trajs, plant = {}, {}, {}, {}

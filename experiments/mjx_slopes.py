@@ -215,7 +215,7 @@ def sweep_target(config, scenario: str, names, cache: dict):
     if any(n in paper_gains.NEVER_WORSE for n in names) and "stats" not in cache:
         cache["stats"] = mjx_common.basis_statistics(config, basis, info, B)
     controllers = mjx_common.controllers(config, A, B, world.dt, names, basis, info, stats=cache.get("stats"))
-    return (world, params, controllers, mjx_common.make_reference(reference, randomize), n_steps,
+    return (world, params, controllers, harness.fixed_reference(reference), n_steps,
             functools.partial(trajectory_metrics, dt=world.dt), randomize)
 
 
@@ -255,7 +255,7 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
 
     randomize, ranges = mjx_common.randomization(e["friction_jitter"], e["randomization"], world)
     params = params.replace(randomization=ranges)
-    make_ref = mjx_common.make_reference(reference, randomize)
+    make_ref = harness.fixed_reference(reference)
     stats, trajs = harness.evaluate(world, params, controllers, make_ref, seeds, n_steps, randomize=randomize,
                                     stats_fn=stats_fn, label="slopes", say=say, metric="position_rmse")
     oracle_fit = None
@@ -267,7 +267,7 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
                                                   ow)
         oparams = mjx_common.seed_params(obase, [e["start"][0], e["start"][1], 0.0], e["init_noise"]).replace(
             randomization=oranges)
-        ostats, otrajs = harness.evaluate(ow, oparams, ocs, mjx_common.make_reference(reference, orand), seeds,
+        ostats, otrajs = harness.evaluate(ow, oparams, ocs, harness.fixed_reference(reference), seeds,
                                           n_steps, randomize=orand, stats_fn=stats_fn, label="slopes (ceiling)",
                                           say=say, metric="position_rmse")
         stats.update(ostats)

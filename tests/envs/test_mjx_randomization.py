@@ -149,7 +149,7 @@ def test_experiment_randomisation_config_and_the_paired_bootstrap():
 
 def test_the_reference_timing_is_pure_in_the_key_inside_its_ranges_and_zero_ranges_keep_the_reference(world):
     from envs.mjx_randomization import REFERENCE
-    from experiments import mjx_common
+    from experiments import harness
     from magic_jax.reference import PositionGains, PositionReference, line_trajectory
 
     ref = PositionReference(trajectory=line_trajectory(jnp.zeros(2), 0.0, 0.4), gains=PositionGains())
@@ -167,7 +167,7 @@ def test_the_reference_timing_is_pure_in_the_key_inside_its_ranges_and_zero_rang
     same, q = _ranged(world.default_params(), **DEFAULT)
     assert same.reference(ref, q, jax.random.key(1)) is ref
     assert MjxRandomization().reference(ref, p, jax.random.key(1)) is ref
-    assert mjx_common.make_reference(ref, r)(jax.random.key(1)) is ref     # the randomiser retimes, not make_reference
+    assert harness.fixed_reference(ref)(jax.random.key(1)) is ref   # the randomiser retimes, not make_reference
 
 
 
