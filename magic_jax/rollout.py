@@ -50,13 +50,12 @@ def rollout(world, world_params, ctrl_params: ControllerParams, reference, key, 
     obs0 = world.observe(world_params, world_state)
     carry0 = (world_state, init_controller(ctrl_params), reference.init(obs0.pose))
     dt = world.dt
-    control_fn = fast_control if uses_small_ops(world) else control
 
     def step(carry, k):
         ws, cs, rs = carry
         obs = world.observe(world_params, ws)
         ref, rs = reference.step(rs, k, obs.pose, dt)
-        u, cs, info = control_fn(ctrl_params, cs, obs, ref)
+        u, cs, info = step_control(ctrl_params, cs, obs, ref)
         ws = world.step(world_params, ws, u)
         out = Trajectory(pose=obs.pose, v=obs.v, v_ref=ref.v, p_d=ref.p_d, u=u, s=info.s, y=info.y,
                          theta=info.theta, Gamma=info.Gamma, phi=info.phi, phi_theta=info.phi_theta,
@@ -72,20 +71,14 @@ def rollout(world, world_params, ctrl_params: ControllerParams, reference, key, 
 # instead of one matrix-multiply or LAPACK call per seed (`magic_jax.small_ops`): the same equations, rounded
 # differently only by the order of the 2-4 terms of a sum. The world's step is left as written.
 fast_control = small_ops_elementwise(control)
-# MAGIC_JAX_SMALL_OPS (read at import): "1" runs every closed loop's controller through it, "0" none; unset ("auto")
-# runs it where the world says so (``world.small_ops``: the analytic worlds, whose make eval summaries were compared
-# with it off and on, docs/choices.md). The MJX worlds keep lax's products: their step dominates the cost, and the
-# runs where constant Phi loses control are sensitive to float32 rounding.
-SMALL_OPS = os.environ.get("MAGIC_JAX_SMALL_OPS", "auto")
-if SMALL_OPS not in ("0", "1", "auto"):
-    raise ValueError(f"MAGIC_JAX_SMALL_OPS must be 0, 1 or auto, got {SMALL_OPS!r}")
-
-
-def uses_small_ops(world) -> bool:
-    """Whether closed loops in ``world`` run the controller through `magic_jax.small_ops` (see SMALL_OPS)."""
-    if SMALL_OPS != "auto":
-        return SMALL_OPS == "1"
-    return bool(getattr(world, "small_ops", False))
+# Opt-in: MAGIC_JAX_SMALL_OPS=1 (read at import; "0", the default, or "1") runs every closed loop's controller through
+# it. It stays off by default: with it on, make eval's summaries agree to 2.1e-5 relative except one adversarial
+# sim-study run that float32 rounding tips into a lost track (BENCHMARKS.md), and the MJX runs where constant Phi
+# loses control are as sensitive.
+SMALL_OPS = os.environ.get("MAGIC_JAX_SMALL_OPS", "0")
+if SMALL_OPS not in ("0", "1"):
+    raise ValueError(f"MAGIC_JAX_SMALL_OPS must be 0 or 1, got {SMALL_OPS!r}")
+step_control = fast_control if SMALL_OPS == "1" else control
 
 RANDOMIZE_STREAM = 0x5EED   # fold_in tag of the per-seed randomisation key (independent of reset and reference)
 
