@@ -134,8 +134,9 @@ EXPERIMENTS = {
                                 out="results/mjx_ackermann"),
     "train": Experiment("train", "meta-train Phi (Algorithm 1)", seeded=False),
     "sweep": Experiment("sweep", "a grid or random set of config values x seeds for every controller (make sweep)"),
-    "sensitivity": Experiment("sensitivity", "the sim study's reduction against R/Q and the control period (two sweeps)",
-                              out="results/sensitivity"),
+    # its results folder is per target (experiments.sensitivity.default_out)
+    "sensitivity": Experiment("sensitivity", "the sim study's or the MJX slopes' reduction against R/Q and the "
+                              "control period (two sweeps)"),
 }
 GROUPS = {"eval": ("sim_study", "tracked_baseline", "ackermann"), "eval_mjx": ("sysid_mjx", "mjx_slopes", "mjx_degradation",
                                                                                     "mjx_ackermann")}

@@ -106,13 +106,17 @@ def default_out(target: str) -> str:
     return DEFAULT_OUT if target == "sim_study" else f"{DEFAULT_OUT}_{target}"
 
 
-def run(seeds, config=None, out_dir=DEFAULT_OUT, figures=True, verbose=True) -> dict:
+def run(seeds, config=None, out_dir=None, figures=True, verbose=True) -> dict:
     from experiments import gains as paper_gains
     from experiments import sweep
 
     config = resolved(SensitivityConfig.coerce(config))
     _, metric, table, _, dt_path = TARGETS[config.target]
-    out_dir = default_out(config.target) if out_dir == DEFAULT_OUT else out_dir
+    if out_dir is None:
+        from magic_jax.report import check_writable
+
+        out_dir = default_out(config.target)
+        check_writable(out_dir, "--out")
     if not config.periods:
         raise ValueError("periods must hold at least one control period")
     if any(not float(dt) > 0 for dt in config.periods):
