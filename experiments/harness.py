@@ -310,3 +310,22 @@ def sensitivity_digest(path: str) -> dict | None:
         text += (f"no point reaches {an['headline_pct']} %; the largest is {best['reduction_pct']:.1f} % at dt "
                  f"{best['dt']:g} s, R/Q {best['R_over_Q']:.3g}.")
     return {"path": path, "n_seeds": s["n_seeds"], "seeds": s["seeds"], "text": text}
+
+
+def attach_sensitivity(summary: dict, out_dir: str, folder: str) -> None:
+    """Put the digest of the sensitivity results in ``folder`` (beside ``out_dir``, e.g. "sensitivity") into
+    ``summary["sensitivity"]``, where they exist."""
+    sens = sensitivity_digest(os.path.join(os.path.dirname(os.path.abspath(out_dir)), folder, "summary.json"))
+    if sens:
+        summary["sensitivity"] = sens
+
+
+def sensitivity_lines(summary: dict, folder: str, command: str) -> list:
+    """The report's Sensitivity section: the link to ``../folder/report.md``, the command that makes it, and the
+    digest that `attach_sensitivity` put into the summary (or that it was not run)."""
+    sens = summary.get("sensitivity")
+    return ["## Sensitivity", "",
+            "The reduction against R/Q and the control period, with the paper's gains marked: "
+            f"[../{folder}/report.md](../{folder}/report.md) (`{command}`)."
+            + (f" From its summary.json ({sens['n_seeds']} seeds): {sens['text']}" if sens else
+               " Not run for this report."), ""]

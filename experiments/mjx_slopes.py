@@ -293,10 +293,7 @@ def run(seeds, config=None, out_dir="results/mjx_slopes", figures=True, verbose=
                             "paper": {"position_rmse_mean_std": PAPER_RMSE, "improvement_pct": PAPER_IMPROVEMENT_PCT}}}
     summary = summary_dict("mjx_slopes", seeds, cfg_out, scenarios)
     summary["wall_s"] = time.time() - t0
-    sens = harness.sensitivity_digest(os.path.join(os.path.dirname(os.path.abspath(out_dir)), "sensitivity_mjx_slopes",
-                                                   "summary.json"))
-    if sens:
-        summary["sensitivity"] = sens
+    harness.attach_sensitivity(summary, out_dir, "sensitivity_mjx_slopes")
     write_summary(out_dir, summary)
     if figures:
         shown = {k: v for k, v in trajs.items() if k in CONTROLLERS}
@@ -340,12 +337,8 @@ def report_markdown(summary: dict, improvement: float) -> str:
         "![tracking error](tracking_error.png) ![spread](spread.png)", "",
         metrics_table(st, metrics=("position_rmse", "velocity_rmse")), "",
         *_never_worse_text(summary),
-        "## Sensitivity", "",
-        "The reduction against R/Q and the control period, with the paper's gains marked: "
-        "[../sensitivity_mjx_slopes/report.md](../sensitivity_mjx_slopes/report.md) (`python -m experiments "
-        "sensitivity --set target=mjx_slopes`)." + (f" From its summary.json ({summary['sensitivity']['n_seeds']} "
-                                                    f"seeds): {summary['sensitivity']['text']}"
-                                                    if summary.get("sensitivity") else " Not run for this report."), "",
+        *harness.sensitivity_lines(summary, "sensitivity_mjx_slopes",
+                                   "python -m experiments sensitivity --set target=mjx_slopes"),
         "## What differs from the paper", "",
         "- Slip emerges from the MuJoCo contact: " + "; ".join(
             f"{n} mu {TERRAINS[n].friction}, shear {TERRAINS[n].shear} s, resistance {TERRAINS[n].resistance} N s/m"

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import os
 import sys
 
 import jax
@@ -255,9 +254,7 @@ def run(seeds, config=None, out_dir="results/sim_study", figures=True, verbose=T
     if "stats" in cache:
         cfg_out["basis_statistics_rows"] = cache["stats"].rows
     summary = summary_dict("sim_study", seeds, cfg_out, scenarios)
-    sens = harness.sensitivity_digest(os.path.join(os.path.dirname(os.path.abspath(out_dir)), "sensitivity", "summary.json"))
-    if sens:
-        summary["sensitivity"] = sens
+    harness.attach_sensitivity(summary, out_dir, "sensitivity")
     write_summary(out_dir, summary)
     if figures:
         from experiments import sim_figures
@@ -318,12 +315,7 @@ def report_markdown(summary: dict, reductions: dict) -> str:
                 lines.append(f"- {name}: " + "; ".join(f"{t} {', '.join(f'{x:.3g}' for x in v)}"
                                                         for t, v in per.items()))
             lines.append("")
-    sens = summary.get("sensitivity")
-    lines += ["## Sensitivity", "",
-              "The reduction against R/Q and the control period, with the paper's gains marked: "
-              "[../sensitivity/report.md](../sensitivity/report.md) (`make sensitivity`)."
-              + (f" From its summary.json ({sens['n_seeds']} seeds): {sens['text']}" if sens else
-                 " Not run for this report."), ""]
+    lines += harness.sensitivity_lines(summary, "sensitivity", "make sensitivity")
     lines += ["## Controllers that are not in the paper", "",
               "- `oracle_phi`, `oracle_phi_theta0_zero`: the ceiling. The terrain-oracle basis (true eta per terrain, "
               "read from one-hot terrain features), with theta_0 exact and with theta_0 = 0, same law and gains.",
