@@ -347,7 +347,7 @@ def main(argv=None) -> int:
         print(f"{'bench':18s} runs {', '.join(BENCHMARKS)}")
         print(f"{'tools':18s} {', '.join(TOOLS)} (their own options after --)")
         return 0
-    if name not in ("bench",) and name not in BENCHMARKS:
+    if name != "bench" and name not in BENCHMARKS:
         enable_compilation_cache()        # benchmarks time compilation, so they never read a cache
     if name in TOOLS:
         rc = importlib.import_module(f"experiments.{name}").main(passthrough)

@@ -501,12 +501,13 @@ def _never_worse_text(summary: dict) -> list:
     lines = []
     for scen, title in _RUN_TITLES.items():
         run = sc.get(scen, {})
-        if not run.get("reductions_vs_pd") or len(run["reductions_vs_pd"]) <= len(CONTROLLERS):
+        if not run.get("reductions_vs_pd") or set(run["controllers"]) <= set(CONTROLLERS):
             continue                 # only the paper's rows ran here
         st = run["controllers"]
         worst = {k: max(v["position_rmse_per_run"]) for k, v in st.items()}
+        first = not lines
         lines += [f"## Ceiling and the controllers that are not in the paper ({title})", ""]
-        if not lines[:-2]:
+        if first:                    # what the rows are, once, before the first section
             lines += ["`oracle_phi` is the ceiling (faulted runs only): a basis that knows the fault state (one-hot "
                       "[off, on] of each run's own fault clock) with dB per state fitted by least squares from the PD "
                       "runs with the fault, theta_0 exact (`oracle_phi_theta0_zero`: theta_0 = 0). "
