@@ -119,6 +119,14 @@ def velocity_reference_fn(r, n_steps: int, dt: float) -> VelocityReferenceFn:
                                float(r["tau_smooth_s"]), int(n_steps), float(dt))
 
 
+CONTROLLER_LABELS = {"constant_phi": "constant Phi", "dnn_phi": "DNN Phi", "pd": "PD"}
+
+
+def controller_label(name: str) -> str:
+    """How a report names a controller in its text: constant Phi, DNN Phi, PD (else its name)."""
+    return CONTROLLER_LABELS.get(name, name)
+
+
 def reduction_pct(baseline: float, ours: float) -> float:
     """(baseline - ours) / baseline in percent (NaN when either is NaN, e.g. every seed diverged)."""
     return 100.0 * (baseline - ours) / baseline
@@ -291,7 +299,9 @@ def seed_text(seeds) -> str:
 
 
 def sensitivity_digest(path: str) -> dict | None:
-    """What a report says of `experiments.sensitivity`'s results, read from its summary.json (None if absent)."""
+    """What a report says of `experiments.sensitivity`'s results, read from its summary.json (None if absent): the
+    reduction at the paper's point, and where the paper's headline is reached (or the largest reduction; where the
+    paper gives no number, that it gives none)."""
     import json
 
     if not os.path.exists(path):
@@ -300,12 +310,17 @@ def sensitivity_digest(path: str) -> dict | None:
         s = json.load(f)
     an = s["scenarios"]["points"]["analysis"]
     ref, reached, best = an["paper_point"], an["points_reaching_headline"], an["best"]
-    text = f"at the paper's point {ref['reduction_pct']:.1f} %; " if ref else ""
-    if reached:
+    base = an.get("baseline", "constant_phi")
+    vs = "" if base == "constant_phi" else f" (DNN Phi vs {controller_label(base)})"
+    text = f"at the paper's point{vs} {ref['reduction_pct']:.1f} %; " if ref else ""
+    if an["headline_pct"] is None:
+        text += (f"the paper gives no number to hold it against; the largest is {best['reduction_pct']:.1f} % at dt "
+                 f"{best['dt']:g} s, R/Q {best['R_over_Q']:.3g}.")
+    elif reached:
         text += (f"{an['headline_pct']} % is reached at {len(reached)} point(s), e.g. dt {reached[0]['dt']:g} s, "
-                 f"R/Q {reached[0]['R_over_Q']:.3g}, where constant Phi's median error is "
-                 f"{reached[0]['constant_phi']:.3g}" + (f" ({reached[0]['constant_phi_vs_paper_point']:.1f}x its "
-                                                          f"error at the paper's point)." if ref else "."))
+                 f"R/Q {reached[0]['R_over_Q']:.3g}, where {controller_label(base)}'s median error is "
+                 f"{reached[0][base]:.3g}" + (f" ({reached[0][f'{base}_vs_paper_point']:.1f}x its "
+                                              f"error at the paper's point)." if ref else "."))
     else:
         text += (f"no point reaches {an['headline_pct']} %; the largest is {best['reduction_pct']:.1f} % at dt "
                  f"{best['dt']:g} s, R/Q {best['R_over_Q']:.3g}.")
