@@ -358,6 +358,7 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
                    C_y_nominal=float(law.C_y), car=jax.tree.map(float, dataclasses.asdict(params.car)))
     summary = summary_dict("ackermann", seeds, cfg_out, scenarios)
     summary["wall_s"] = time.time() - t0
+    harness.attach_sensitivity(summary, out_dir, "sensitivity_ackermann")
     write_summary(out_dir, summary)
     if figures:
         figure(trajs, per_run, config, os.path.join(out_dir, "trajectories.png"))
@@ -451,6 +452,8 @@ def report_markdown(summary: dict) -> str:
         *_ceiling_text(body["circle"]),
         f"## Speed sweep ({len(body['speed_sweep']['seeds'])} runs per point)", "", *sweep_rows, "",
         "![e_perp and v_y](trajectories.png) ![adaptation](adaptation.png)", "",
+        *harness.sensitivity_lines(summary, "sensitivity_ackermann",
+                                   "python -m experiments sensitivity --set target=ackermann"),
         "## What differs from the paper", "",
         "- The car is the analytic dynamic bicycle with the F1TENTH gym's 1/5-scale constants (the paper gives no "
         "m, I_z, L, C_y); tyre forces saturate at mu F_z; the circle radius, terrain friction and run count are ours.",

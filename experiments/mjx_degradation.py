@@ -97,6 +97,7 @@ class FaultConfig(Config):
 
 @dataclasses.dataclass(frozen=True)
 class DegradationEvalConfig(Config):
+    dt: float = mjx_common.TRAIN_DT    # [s] control period (the paper's 20 Hz)
     init_noise: tuple = (0.05, 0.05, 0.03)
     friction_jitter: tuple = (0.05,)
     # per-seed randomisation (envs.mjx_randomization), the fault's factor, period and phase included
@@ -130,6 +131,90 @@ def default_config() -> DegradationConfig:
 def load_dnn(config: dict, print_fn=print):
     """The slopes-trained basis (training it on the slopes first if no checkpoint exists)."""
     return mjx_common.slopes_basis(config["slopes_config"], print_fn=print_fn)
+
+
+def floor_world(dt: float = mjx_common.TRAIN_DT):
+    """The MJX tracked vehicle on flat concrete (a consistent indoor floor, like CAST) at control period ``dt``."""
+    return MjxTrackedWorld(flat_scene(terrain_names=("concrete",)), dt=float(dt))
+
+
+def figure8_reference(config, dt: float):
+    """(reference, start pose [x, y, psi], n_steps): the figure 8 of ``config.figure8`` followed by position
+    (`eq:v_I_error`, `eq:kinematic_angle` with the config's gains), starting at its centre along its initial
+    heading, for ``laps`` periods at control period ``dt``."""
+    f8 = config["figure8"]
+    n_steps = round(f8["laps"] * f8["period_s"] / dt)
+    traj8 = figure8_trajectory(jnp.asarray(f8["center"], jnp.float32), f8["size"], f8["period_s"])
+    _, v_d0, _ = traj8.desired(0.0)
+    psi0 = float(jnp.arctan2(v_d0[1], v_d0[0]))
+    reference = PositionReference(trajectory=traj8, gains=mjx_common.position_gains(config["gains"]))
+    return reference, [f8["center"][0], f8["center"][1], psi0], n_steps
+
+
+def configured_fault(config):
+    """The right track's fault of ``config.degradation`` (`tab:tracking_error_fault`: -70 % on a 3 s square wave)."""
+    d = config["degradation"]
+    return paper_degradation().replace(factor=jnp.float32(d["factor"]), period=jnp.float32(d["period_s"]),
+                                       duty=jnp.float32(d["duty"]))
+
+
+# the runs of `run` a sweep can name as its scenario: (fault on, which input limits)
+SWEEP_SCENARIOS = {"degraded": (True, "u_limits"), "nominal": (False, "u_limits"),
+                   "degraded_box_limits": (True, "box_u_limits")}
+
+
+def sweep_target(config, scenario: str, names, cache: dict):
+    """What `experiments.sweep` runs at one point (see `experiments.mjx_slopes.sweep_target`): one run of `run`,
+    scenario "degraded" (the paper's headline: the fault on, `tab:tracking_error_fault`), "nominal" (no fault) or
+    "degraded_box_limits" (the fault with the controller-side box ``box_u_limits``).
+
+    The gains, the fault's factor, period and duty, the randomisation's ranges and the per-step noise levels are
+    leaves (`experiments.mjx_slopes.sweep_randomization` for the last two); the control period ``eval.dt`` and
+    the figure 8 change the compiled loop (one sweep per value, as `experiments.sensitivity` does for dt). The
+    ceiling rows (``oracle_phi``) need dB fitted from this run's PD trajectories and are not sweep controllers."""
+    import functools
+    import json
+
+    from magic_jax.rollout import trajectory_metrics
+
+    config = DegradationConfig.coerce(config)
+    base_config = DegradationConfig.coerce(cache.get("sweep_base_config", config))
+    if scenario not in SWEEP_SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r} for mjx_degradation; expected one of {list(SWEEP_SCENARIOS)}")
+    oracles = [n for n in names if n.startswith("oracle_phi")]
+    if oracles:
+        raise ValueError(f"{oracles}: the ceiling needs dB fitted from the PD runs of `run` and is not a sweep "
+                         "controller of mjx_degradation")
+    fault_on, limits_key = SWEEP_SCENARIOS[scenario]
+    limits = config[limits_key]
+    if limits is None and limits_key == "box_u_limits":
+        raise ValueError("scenario 'degraded_box_limits' needs box_u_limits (it is None)")
+    mjx_common.input_limits(limits)     # a bad limit fails here, before the basis
+    wkey = json.dumps(["world", config.eval.dt])
+    if wkey not in cache:
+        w = floor_world(config.eval.dt)
+        cache[wkey] = (w, w.default_params())
+    world, base = cache[wkey]
+    randomize, ranges, levels = mjx_slopes.sweep_randomization(config, base_config, world)
+    nkey = json.dumps(["nominal", config.sysid_dir])
+    if nkey not in cache:
+        cache[nkey] = mjx_common.nominal_model(config["sysid_dir"])
+    A, B, _ = cache[nkey]
+    basis, info = None, None
+    if any(n.startswith("dnn_phi") for n in names):
+        if "basis" not in cache:
+            cache["basis"] = load_dnn(config)
+        basis, info = cache["basis"]
+    if any(n in paper_gains.NEVER_WORSE for n in names) and "stats" not in cache:
+        cache["stats"] = mjx_common.basis_statistics(config["slopes_config"], basis, info, B)
+    reference, start, n_steps = figure8_reference(config, world.dt)
+    deg = configured_fault(config) if fault_on else no_degradation()
+    params = mjx_common.seed_params(base, start, config["eval"]["init_noise"]).replace(
+        randomization=ranges, degradation=deg, **levels)
+    controllers = mjx_common.controllers(config, A, B, world.dt, names, basis, info, u_limits=limits,
+                                         stats=cache.get("stats"))
+    return (world, params, controllers, harness.fixed_reference(reference), n_steps,
+            functools.partial(trajectory_metrics, dt=world.dt), randomize)
 
 
 def _shade_fault(ax, duration, deg):
@@ -254,21 +339,16 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
         mjx_common.input_limits(limits)         # a bad limit fails here, not after loading or training Phi
     say = print if verbose else (lambda *a, **k: None)
     t0 = time.time()
-    world = MjxTrackedWorld(flat_scene(terrain_names=("concrete",)))
+    world = floor_world(config["eval"]["dt"])
     base = world.default_params()
     A, B, vp = mjx_common.nominal_model(config["sysid_dir"])
     basis, info = load_dnn(config, print_fn=lambda s: say(s, flush=True))
     f8 = config["figure8"]
     duration = f8["laps"] * f8["period_s"]
-    n_steps = int(round(duration / world.dt))
-    traj8 = figure8_trajectory(jnp.asarray(f8["center"], jnp.float32), f8["size"], f8["period_s"])
-    _, v_d0, _ = traj8.desired(0.0)
-    psi0 = float(jnp.arctan2(v_d0[1], v_d0[0]))
-    reference = PositionReference(trajectory=traj8, gains=mjx_common.position_gains(config["gains"]))
+    reference, start, n_steps = figure8_reference(config, world.dt)
     e = config["eval"]
     d = config["degradation"]
-    fault = paper_degradation().replace(factor=jnp.float32(d["factor"]), period=jnp.float32(d["period_s"]),
-                                        duty=jnp.float32(d["duty"]))
+    fault = configured_fault(config)
     runs = [("degraded", fault, config["u_limits"])]
     if config["with_nominal"]:
         runs.append(("nominal", no_degradation(), config["u_limits"]))
@@ -276,8 +356,7 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
         runs.append(("degraded_box_limits", fault, config["box_u_limits"]))
     randomize, ranges = mjx_common.randomization(e["friction_jitter"], e["randomization"], world)
     make_ref = harness.fixed_reference(reference)
-    params = mjx_common.seed_params(base, [f8["center"][0], f8["center"][1], psi0], e["init_noise"]).replace(
-        randomization=ranges)
+    params = mjx_common.seed_params(base, start, e["init_noise"]).replace(randomization=ranges)
     scenarios, fault_trajs, box_trajs, plant = {}, {}, {}, {}
     extra = tuple(config.get("controllers", ()))
     stats_b = (mjx_common.basis_statistics(config["slopes_config"], basis, info, B)
@@ -341,6 +420,7 @@ def run(seeds, config=None, out_dir="results/mjx_degradation", figures_on=True, 
                    B_n=np.asarray(B).tolist())
     summary = summary_dict("mjx_degradation", seeds, cfg_out, scenarios)
     summary["wall_s"] = time.time() - t0
+    harness.attach_sensitivity(summary, out_dir, "sensitivity_mjx_degradation")
     write_summary(out_dir, summary)
     if figures_on:
         figures(fault_trajs, world.dt, d, out_dir, len(seeds))
@@ -479,6 +559,8 @@ def report_markdown(summary: dict) -> str:
         "![tracking error](tracking_error.png) ![paths](paths.png) ![spread](spread.png)", "",
         *(["![smallest singular value of the estimated control matrix](sigma_min.png)", ""]
           if "degraded_box_limits" in sc else []),
+        *harness.sensitivity_lines(summary, "sensitivity_mjx_degradation",
+                                   "python -m experiments sensitivity --set target=mjx_degradation"),
         "## What differs from the paper", "",
         "- The paper's figure-8 size and speed, its GVR-Bot gains for this experiment and its input limits are not "
         "given: ours are in the config. The vehicle is our MJCF, not the GVR-Bot; only the fault (70 %, 3 s, right "

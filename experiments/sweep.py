@@ -34,8 +34,10 @@ from experiments.config import Config
 from magic_jax.metrics import seed_statistics
 from magic_jax.report import atomic_write_text, summary_dict, write_summary
 
+# per target: (default scenario, main metric); mjx_degradation's scenarios are its runs (SWEEP_SCENARIOS there)
 TARGETS = {"sim_study": ("in_distribution", "cumulative_error"), "ackermann": ("circle", "e_perp_rms"),
-           "mjx_ackermann": ("circle", "e_perp_rms"), "mjx_slopes": ("slopes", "position_rmse")}
+           "mjx_ackermann": ("circle", "e_perp_rms"), "mjx_slopes": ("slopes", "position_rmse"),
+           "mjx_degradation": ("degraded", "position_rmse")}
 
 
 @dataclasses.dataclass(frozen=True)
