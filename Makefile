@@ -8,7 +8,7 @@ SEED_LIST ?=
 PYTEST_ARGS ?=
 SWEEP_ARGS ?=
 
-.PHONY: test test-fast eval eval-mjx train sweep sensitivity sensitivity-mjx bench clean venv
+.PHONY: test test-fast eval eval-mjx train sweep sensitivity sensitivity-mjx sensitivity-car sensitivity-degradation bench clean venv
 
 $(STAMP): pyproject.toml
 	@test -x $(VPY) || $(PY) -m venv $(VENV)
@@ -43,6 +43,14 @@ sensitivity: $(STAMP)
 # The same for the MJX slopes (results/sensitivity_mjx_slopes; the slopes report links it)
 sensitivity-mjx: $(STAMP)
 	$(VPY) -m experiments sensitivity --set target=mjx_slopes --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
+
+# The analytic Ackermann car (results/sensitivity_ackermann; the paper gives no number, so no headline; its report links it)
+sensitivity-car: $(STAMP)
+	$(VPY) -m experiments sensitivity --set target=ackermann --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
+
+# The MJX track degradation, DNN Phi against PD (results/sensitivity_mjx_degradation; its report links it)
+sensitivity-degradation: $(STAMP)
+	$(VPY) -m experiments sensitivity --set target=mjx_degradation --seeds $(SEEDS) $(if $(SEED_LIST),--seed-list $(SEED_LIST),)
 
 train: $(STAMP)
 	$(VPY) -m experiments train

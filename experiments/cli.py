@@ -135,8 +135,8 @@ EXPERIMENTS = {
     "train": Experiment("train", "meta-train Phi (Algorithm 1)", seeded=False),
     "sweep": Experiment("sweep", "a grid or random set of config values x seeds for every controller (make sweep)"),
     # its results folder is per target (experiments.sensitivity.default_out)
-    "sensitivity": Experiment("sensitivity", "the sim study's or the MJX slopes' reduction against R/Q and the "
-                              "control period (two sweeps)"),
+    "sensitivity": Experiment("sensitivity", "an experiment's reduction (sim study, MJX slopes, analytic car, MJX "
+                              "track degradation) against R/Q and the control period (two sweeps)"),
 }
 GROUPS = {"eval": ("sim_study", "tracked_baseline", "ackermann"), "eval_mjx": ("sysid_mjx", "mjx_slopes", "mjx_degradation",
                                                                                     "mjx_ackermann")}
