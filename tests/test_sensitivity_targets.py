@@ -16,6 +16,7 @@ from experiments.sensitivity import (
     report_markdown,
     resolved,
 )
+from magic_jax.rollout import seed_world_and_reference
 
 
 def _decade_either_side(axis, value):
@@ -228,3 +229,55 @@ def test_the_degradation_sweep_target_refuses_what_it_cannot_run(stubbed):
         _build({"gains.R": [5.0]}, controllers=("pd", "oracle_phi"))
     with pytest.raises(ValueError, match="needs box_u_limits"):
         _build({"gains.R": [5.0]}, scenario="degraded_box_limits", fixed={"box_u_limits": None})
+
+
+class _Captured(Exception):
+    pass
+
+
+def test_a_degradation_sweep_point_runs_what_the_experiment_runs(stubbed, monkeypatch, tmp_path):
+    """At the paper's point the sweep target hands the closed loop what `mjx_degradation.run` hands it for its
+    faulted run: the same world, world params, controller params per controller, reference, randomiser and run
+    length (a sweep point is then that run alone, tests/test_sweep.py). No closed loop is compiled: ``run`` is
+    stopped at its first evaluation. docs/sweep.md gives both runs' per-seed numbers with the trained basis."""
+    from experiments import mjx_degradation
+
+    captured = {}
+
+    def capture(world, params, controllers, make_ref, seeds, n_steps, *, randomize=None, label="", **kw):
+        captured.update(world=world, params=params, controllers=controllers, make_ref=make_ref, n_steps=n_steps,
+                        randomize=randomize, label=label)
+        raise _Captured
+
+    monkeypatch.setattr(harness, "evaluate", capture)
+    with pytest.raises(_Captured):
+        mjx_degradation.run([0, 1], mjx_degradation.default_config().replace(controllers=()),
+                            out_dir=str(tmp_path), figures_on=False, verbose=False)
+    assert captured["label"] == "degraded"
+    world, wps, cps, make_ref, n_steps, _, randomize, _ = _build({"gains.R": [gains.table("slopes").R]},
+                                                                 controllers=mjx_degradation.CONTROLLERS)
+    assert n_steps == captured["n_steps"]
+    assert world.dt == captured["world"].dt and world.substeps == captured["world"].substeps
+
+    def same(a, b, what):
+        la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+        assert jax.tree.structure(a) == jax.tree.structure(b) and len(la) == len(lb), what
+        for x, y in zip(la, lb):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=what)
+
+    # each seed's world and reference as the rollout draws them (the sweep writes the per-step noise levels into
+    # the params, the run's randomiser copies them from its ranges: the seeded params agree, the ranges do not)
+    for key in harness.seed_keys([0, 7]):
+        wp_s, ref_s = seed_world_and_reference(wps[0], make_ref, key, randomize)
+        wp_r, ref_r = seed_world_and_reference(captured["params"], captured["make_ref"], key, captured["randomize"])
+        same(wp_s.replace(randomization=None), wp_r.replace(randomization=None), "seeded world params")
+        same(ref_s, ref_r, "seeded reference")
+        assert float(wp_s.degradation.factor) != pytest.approx(0.7)        # the fault's factor is drawn per seed
+        assert float(np.asarray(wp_s.pose_noise_std).max()) > 0             # and the noise levels are on
+    assert set(captured["controllers"]) == set(mjx_degradation.CONTROLLERS)
+    for name in mjx_degradation.CONTROLLERS:
+        same(cps[name][0], captured["controllers"][name], name)
+    # and the check can fail: another point's controllers differ from the run's
+    *_, cps_other, _, _, _, _, _ = _build({"gains.R": [0.5]}, controllers=("pd",))
+    with pytest.raises(AssertionError):
+        same(cps_other["pd"][0], captured["controllers"]["pd"], "pd at R 0.5")
