@@ -301,8 +301,15 @@ def report_markdown(summary: dict) -> str:
         parts = [f"dt {r['dt']:g} s, R/Q {r['R_over_Q']:.3g} ({bl} {r[base]:.3g}"
                  + (f", {r[f'{base}_vs_paper_point']:.1f}x its error at the paper's point" if ref else "")
                  + f"; DNN Phi {r['dnn_phi']:.3g})" for r in reached]
-        lines.append(f"The paper's {an['headline_pct']} % is reached at: " + "; ".join(parts) + ". There the "
-                     "reduction is large partly because the baseline is worse, which the absolute errors show.")
+        ratios = [r.get(f"{base}_vs_paper_point") for r in reached]
+        if ref is not None and all(x is not None and abs(x - 1.0) <= 0.05 for x in ratios):
+            why = (f" There {bl}'s error is within 5 % of its error at the paper's point"
+                   + (" (PD does not adapt: Q and R do not change it)" if base == "pd" else "")
+                   + ", so the reduction follows DNN Phi's own error.")
+        else:
+            why = (" There the reduction is large partly because the baseline is worse, which the absolute errors "
+                   "show.")
+        lines.append(f"The paper's {an['headline_pct']} % is reached at: " + "; ".join(parts) + "." + why)
     else:
         lines.append(f"No point reaches the paper's {an['headline_pct']} %; the largest reduction is "
                      f"{b['reduction_pct']:.1f} % at dt {b['dt']:g} s, R/Q {b['R_over_Q']:.3g} ({bl} "

@@ -123,6 +123,13 @@ def test_the_degradation_reduction_is_against_pds_median_and_the_report_names_pd
     assert "DNN Phi vs PD, reduction of the median position rmse" in text
     assert "| dt [s] | Q | R | R/Q | PD | DNN Phi | constant Phi | reduction [%] | PD / paper point |" in text
     assert "At the paper's point the reduction is 25.0 % (paper: 31.0 %)" in text
+    # PD's error is the same at both points: the region is DNN Phi's own, not a worse baseline
+    assert "PD's error is within 5 % of its error at the paper's point (PD does not adapt" in text
+    assert "partly because the baseline is worse" not in text
+    rows[1]["pd"] = 0.2                                    # a baseline worse there: the other reading
+    rows[1]["pd_vs_paper_point"] = 2.0
+    assert "partly because the baseline is worse" in report_markdown(summary)
+    rows[1]["pd"], rows[1]["pd_vs_paper_point"] = 0.10, 1.0
     assert "--set target=mjx_degradation" in text and "tab:control_coeffs_slopes" in text
     with open(tmp_path / "summary.json", "w") as f:
         json.dump(summary, f)
