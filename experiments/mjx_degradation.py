@@ -15,6 +15,9 @@ runs are repeated with a controller-side box |u_v| <= 1 m/s, |u_omega| <= 3 rad/
 runs constant Phi loses control under the box (its estimate of the switching plant passes close to singular,
 where it asks for u outside the box) and tracks well without it; the report gives both, with the diagnostics.
 
+`sweep_target` runs the same runs as sweep points (`make sweep`; `make sensitivity-degradation`: DNN Phi's reduction
+against PD over R/Q and the control period ``eval.dt``, linked from the report).
+
     python -m experiments mjx_degradation [--seeds 40 | --seed-list 3,5] [--set a.b=value] [--out DIR]
 """
 from __future__ import annotations
