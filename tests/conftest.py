@@ -1,8 +1,42 @@
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-# CLI calls inside tests compile afresh and write no persistent cache into the checkout (experiments.cli)
+# CLI calls inside tests write no persistent cache into the checkout (experiments.cli): without the test run's
+# cache below they compile afresh
 os.environ.setdefault("MAGIC_JAX_COMPILATION_CACHE", "0")
 import jax  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")
+
+# One JAX persistent compilation cache per test run, in a fresh temporary folder that the run removes at its end:
+# shared by both xdist workers and by every subprocess a test starts (CLI runs, the float64 run), so the many
+# tests that build the same closed loop compile it once. No test reads a cache that an earlier run or the checkout
+# left. A cached executable is the compiled program itself, so no result changes. MAGIC_JAX_TEST_CACHE=0: off.
+TEST_CACHE_ENV = "MAGIC_JAX_TEST_CACHE_DIR"
+MIN_COMPILE_S = "0.1"
+
+
+def _use_cache(path: str) -> None:
+    os.environ.update({"MAGIC_JAX_COMPILATION_CACHE": path, "JAX_COMPILATION_CACHE_DIR": path,
+                       "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": MIN_COMPILE_S})
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(MIN_COMPILE_S))
+
+
+def pytest_configure(config):
+    if os.environ.get("MAGIC_JAX_TEST_CACHE", "1").strip().lower() in ("0", "off", "false", ""):
+        return
+    path = os.environ.get(TEST_CACHE_ENV)
+    if path is None:   # the controller (or a run without xdist): workers inherit the folder through the environment
+        path = tempfile.mkdtemp(prefix="magic-jax-test-cache-")
+        os.environ[TEST_CACHE_ENV] = path
+        config._magic_jax_test_cache = path
+    _use_cache(path)
+
+
+def pytest_unconfigure(config):
+    path = getattr(config, "_magic_jax_test_cache", None)
+    if path is not None:
+        shutil.rmtree(path, ignore_errors=True)

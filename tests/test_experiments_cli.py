@@ -90,6 +90,9 @@ def test_the_compilation_cache_can_be_turned_off(monkeypatch, value):
     import jax
 
     monkeypatch.setenv("MAGIC_JAX_COMPILATION_CACHE", value)
-    if jax.config.jax_compilation_cache_dir:
-        pytest.skip("a cache dir is set for this process (JAX_COMPILATION_CACHE_DIR)")
-    assert cli.enable_compilation_cache() is None and not jax.config.jax_compilation_cache_dir
+    kept = jax.config.jax_compilation_cache_dir     # the test run's own cache (tests/conftest.py), put back after
+    jax.config.update("jax_compilation_cache_dir", None)
+    try:
+        assert cli.enable_compilation_cache() is None and not jax.config.jax_compilation_cache_dir
+    finally:
+        jax.config.update("jax_compilation_cache_dir", kept)
