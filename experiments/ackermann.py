@@ -472,8 +472,9 @@ ORACLE_TEXT = ("B = (mu / mu_nominal) B_n per terrain (exact for the linear tyre
 
 
 def _ceiling_text(circle: dict, oracle_text: str = ORACLE_TEXT) -> list:
-    """The ceiling's section: RMS e_perp reductions vs PD and vs constant Phi, bootstrap intervals, shares."""
-    if not circle.get("reductions_vs_pd"):
+    """The ceiling's section: RMS e_perp reductions vs PD and vs constant Phi, bootstrap intervals, shares (none
+    without the ceiling's rows, ``oracles=[]``, or with one run)."""
+    if not circle.get("reductions_vs_pd") or "oracle_phi" not in circle["controllers"]:
         return []
     return ["## Ceiling (not in the paper)", "",
             f"`oracle_phi`: a basis that knows the terrain under the car (one-hot features), {oracle_text}, "

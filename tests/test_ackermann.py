@@ -278,3 +278,24 @@ def test_following_the_path_holds_3_m_s_on_grass_where_chasing_p_d_t_runs_away()
         assert (u_v <= speed + 1e-3).all()                               # never speeds up
         assert (cross.max(1) < 0.5 * R).all()
         assert (cross[:, 200:].max(1) < late_bound).all()               # after 10 s
+
+
+def test_the_report_has_a_ceiling_section_only_where_the_ceiling_ran():
+    """``oracles=[]`` leaves the ceiling's rows out of the summary: the report then has no ceiling section (it used
+    to fail with a KeyError on 'oracle_phi'); with the rows it has one, with the ceiling's reductions."""
+    from experiments.ackermann import _ceiling_text
+    from experiments.harness import reductions_with_ceiling
+
+    rng = np.random.default_rng(0)
+    runs = {"pd": 0.3 + 0.01 * rng.random(6), "constant_phi": 0.08 + 0.01 * rng.random(6),
+            "dnn_phi": 0.07 + 0.01 * rng.random(6), "oracle_phi": 0.05 + 0.01 * rng.random(6)}
+
+    def circle(names):
+        per = {n: runs[n] for n in names}
+        return {"controllers": {n: {"e_perp_rms": {"median": float(np.median(v))}} for n, v in per.items()},
+                "reductions_vs_pd": reductions_with_ceiling(per, "pd", "oracle_phi", n_boot=200),
+                "reductions_vs_constant": reductions_with_ceiling(per, "constant_phi", "oracle_phi", n_boot=200)}
+
+    assert _ceiling_text(circle(["pd", "constant_phi", "dnn_phi"])) == []
+    text = "\n".join(_ceiling_text(circle(list(runs))))
+    assert text.startswith("## Ceiling") and "oracle_phi" in text and "Against constant Phi" in text
