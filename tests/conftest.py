@@ -6,6 +6,12 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # CLI calls inside tests write no persistent cache into the checkout (experiments.cli): without the test run's
 # cache below they compile afresh
 os.environ.setdefault("MAGIC_JAX_COMPILATION_CACHE", "0")
+# The suite compiles with LLVM's backend optimisations off (jax_disable_most_optimizations; XLA's graph passes, fusion
+# included, still run), in this process and in every subprocess it starts: most of the suite's time is compiling
+# small closed loops, and this cut the whole suite from 9m56s to 8m13s on the 2-core CPU (2026-12-18). What is
+# computed is the same up to float rounding; the suite passes both ways. JAX_DISABLE_MOST_OPTIMIZATIONS=0 compiles as
+# the experiments do.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 import jax  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")
