@@ -46,6 +46,7 @@ from magic_jax.meta_learning import TrainConfig
 from magic_jax.metrics import seed_statistics
 from magic_jax.reference import PositionGains, PositionReference, circle_trajectory
 from magic_jax.report import atomic_write_text, metrics_table, summary_dict, write_summary
+from magic_jax.rollout import FixedReference
 
 CONTROLLERS = ("pd", "constant_phi", "dnn_phi")
 # the ceiling (not in the paper, docs/choices.md): a basis that knows the terrain under the car, B = (mu / mu_nominal)
@@ -257,16 +258,18 @@ def circle_start(config, params, speed: float):
                           init_speed=jnp.float32(speed), init_noise=jnp.asarray(config.init_noise, jnp.float32))
 
 
-def circle_sweep_target(config, world, params, controllers: dict, names, randomize):
-    """The common tail of both cars' ``sweep_target``: the named controllers, the circle at ``config.speed``, the run
-    length, the on-device metrics and the per-seed layout."""
+def circle_sweep_target(config, world, params, controllers: dict, names, randomize,
+                        fixed_reference=harness.fixed_reference):
+    """The common tail of both cars' ``sweep_target``: the named controllers, the circle at ``config.speed`` (made
+    a reference maker by ``fixed_reference``, as the car's ``run`` makes it), the run length, the on-device metrics
+    and the per-seed layout."""
     unknown = [n for n in names if n not in controllers]
     if unknown:
         raise ValueError(f"unknown controllers {unknown}; the car has {list(controllers)}")
     _, ref = circle_reference(config, config.speed)
     n_steps = int(round(config.duration_s / config.dt))
     return (world, circle_start(config, params, config.speed), {n: controllers[n] for n in names},
-            harness.fixed_reference(ref), n_steps, sweep_metrics, randomize)
+            fixed_reference(ref), n_steps, sweep_metrics, randomize)
 
 
 def sweep_metrics(traj) -> dict:
@@ -296,7 +299,7 @@ def sweep_target(config, scenario: str, names, cache: dict):
     basis, info = cache["basis"]
     law = nominal_law(config, params.car)
     return circle_sweep_target(config, world, params, make_controllers(config, law, basis, info), names,
-                               BoundaryLayout(config.layout_angle_deg, config.layout_shift_m))
+                               BoundaryLayout(config.layout_angle_deg, config.layout_shift_m), FixedReference)
 
 
 def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=True) -> dict:
@@ -322,7 +325,8 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
             per_run[name] = (m, e)
             return {**{k: seed_statistics(v) for k, v in m.items()}, **harness.step_counts(traj)}
 
-        stats, trajs = harness.evaluate(world, p, controllers, harness.fixed_reference(ref), run_seeds, n_steps,
+        # the circle as an argument of the compiled loop: every speed of the sweep shares one compilation
+        stats, trajs = harness.evaluate(world, p, controllers, FixedReference(ref), run_seeds, n_steps,
                                         randomize=BoundaryLayout(config.layout_angle_deg, config.layout_shift_m),
                                         stats_fn=stats_fn, label=f"circle {speed} m/s{label}", say=say,
                                         metric="e_perp_rms", keep=keep)

@@ -52,7 +52,10 @@ def controller_statistics(traj, dt: float, metrics: dict | None = None, seeds=No
 
 def fixed_reference(reference):
     """``make_reference`` for a reference that is the same for every seed (make it once per run, so the runs of
-    every controller share one compiled closed loop)."""
+    every controller share one compiled closed loop). The reference is baked into that loop: one compilation per
+    reference. `magic_jax.rollout.FixedReference` passes it as an argument instead, so references of equal shapes
+    share one compilation (the analytic car's speeds); the MJX experiments keep this closure, whose constants XLA
+    folds differently (their summaries have not been compared with the other form)."""
     return lambda key: reference
 
 

@@ -83,6 +83,20 @@ step_control = fast_control if SMALL_OPS == "1" else control
 RANDOMIZE_STREAM = 0x5EED   # fold_in tag of the per-seed randomisation key (independent of reset and reference)
 
 
+@struct.dataclass
+class FixedReference:
+    """``make_reference`` for a reference that is the same for every seed, held as a pytree: ``run_monte_carlo``
+    passes it to the compiled closed loop as an argument, so runs of references with the same structure and
+    shapes (the car's circle at each speed of its sweep) share one compilation. A closure over the reference
+    (``lambda key: reference``) is part of the compiled program instead, one compilation per reference."""
+
+    reference: Any
+
+    def __call__(self, key):
+        del key
+        return self.reference
+
+
 def monte_carlo(world, world_params, ctrl_params: ControllerParams, make_reference: Callable[[jax.Array], Any],
                 keys, n_steps: int, randomize: Callable | None = None) -> Trajectory:
     """vmap of ``rollout`` over keys; each key gives the start pose and noise (reset), ``make_reference(key)``
@@ -220,7 +234,11 @@ def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_ref
     """
     keys = check_keys(keys)
     keys = validate_rollout_inputs(world, world_params, ctrl_params, make_reference(keys[0]), keys, n_steps)
-    traj = _jitted_monte_carlo(world, make_reference, randomize, int(n_steps))(world_params, ctrl_params, keys)
+    if isinstance(make_reference, FixedReference):      # the reference is an argument of the compiled loop
+        traj = _jitted_monte_carlo(world, FixedReference, randomize, int(n_steps))(world_params, ctrl_params, keys,
+                                                                                   make_reference)
+    else:
+        traj = _jitted_monte_carlo(world, make_reference, randomize, int(n_steps))(world_params, ctrl_params, keys)
     if check:
         check_finite(traj)
     return traj
@@ -230,10 +248,15 @@ _CACHE: dict = {}
 
 
 def _jitted_monte_carlo(world, make_reference, randomize, n_steps):
+    """The compiled closed loop of ``run_monte_carlo``; ``make_reference`` is the class ``FixedReference`` for the
+    loop that takes the reference as its fourth argument."""
     key = (world, make_reference, randomize, n_steps)
     if key not in _CACHE:
-        _CACHE[key] = jax.jit(lambda wp, cp, keys: monte_carlo(world, wp, cp, make_reference, keys, n_steps,
-                                                               randomize))
+        if make_reference is FixedReference:
+            _CACHE[key] = jax.jit(lambda wp, cp, keys, ref: monte_carlo(world, wp, cp, ref, keys, n_steps, randomize))
+        else:
+            _CACHE[key] = jax.jit(lambda wp, cp, keys: monte_carlo(world, wp, cp, make_reference, keys, n_steps,
+                                                                   randomize))
     return _CACHE[key]
 
 

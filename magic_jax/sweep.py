@@ -30,7 +30,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from magic_jax.report import atomic_write_bytes
-from magic_jax.rollout import seeded_rollout
+from magic_jax.rollout import FixedReference, seeded_rollout
 
 TRAJECTORY_MEMORY_FACTOR = 3.0   # live bytes per run over its trajectory's bytes (carries, gradients-free temporaries)
 
@@ -139,11 +139,15 @@ def _chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batched, 
 
 
 def _make_chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batched, wp_batched, mesh):
+    """``make_reference`` is the class ``FixedReference`` for a call that takes the reference as its argument
+    ``ref`` (`magic_jax.rollout.FixedReference`), else the reference maker the call closes over (``ref`` None)."""
     runs = NamedSharding(mesh, PartitionSpec("runs"))
 
-    def call(wp, cp, keys, point_idx, seed_idx):
+    def call(wp, cp, keys, point_idx, seed_idx, ref):
+        make_ref = ref if make_reference is FixedReference else make_reference
+
         def one(i, j):
-            traj = seeded_rollout(world, _take(wp, wp_batched, i), _take(cp, cp_batched, i), make_reference,
+            traj = seeded_rollout(world, _take(wp, wp_batched, i), _take(cp, cp_batched, i), make_ref,
                                   keys[j], n_steps, randomize)
             return metric_fn(traj)
 
@@ -267,8 +271,10 @@ def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, k
     runs_per_chunk = chunk_points * n_seeds
     padded = -(-runs_per_chunk // n_dev) * n_dev
     flat = np.arange(padded) % runs_per_chunk
-    call, runs_sharding = _chunk_fn(world, make_reference, int(n_steps), metric_fn, randomize, cp_batched,
-                                    wp_batched, mesh)
+    fixed = isinstance(make_reference, FixedReference)   # the reference is an argument of the compiled call
+    call, runs_sharding = _chunk_fn(world, FixedReference if fixed else make_reference, int(n_steps), metric_fn,
+                                    randomize, cp_batched, wp_batched, mesh)
+    ref_arg = make_reference if fixed else None
     point_idx = jax.device_put(jnp.asarray(flat // n_seeds, jnp.int32), runs_sharding)
     seed_idx = jax.device_put(jnp.asarray(flat % n_seeds, jnp.int32), runs_sharding)
 
@@ -282,7 +288,7 @@ def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, k
             t0 = time.perf_counter()
             cp_c = _pad_points(cp_stack, cp_batched, n_points, chunk_points, start)
             wp_c = _pad_points(wp_stack, wp_batched, n_points, chunk_points, start)
-            out = _to_host(call(wp_c, cp_c, keys, point_idx, seed_idx))
+            out = _to_host(call(wp_c, cp_c, keys, point_idx, seed_idx, ref_arg))
             got = {k: v[:runs_per_chunk].reshape(chunk_points, n_seeds)[:n_here] for k, v in out.items()}
             dt_c = time.perf_counter() - t0
             first_call_s = dt_c if first_call_s is None else first_call_s
