@@ -298,7 +298,7 @@ def report_markdown(summary: dict) -> str:
         lines.append(f"At the paper's point the reduction is {ref['reduction_pct']:.1f} % (paper: "
                      f"{an['headline_pct']} %).")
     if reached:
-        parts = [f"dt {r['dt']:g} s, R/Q {r['R_over_Q']:.3g} ({bl} {r[base]:.3g}"
+        parts = [f"dt {r['dt']:g} s, Q {r['Q']:g}, R {r['R']:g} (R/Q {r['R_over_Q']:.3g}; {bl} {r[base]:.3g}"
                  + (f", {r[f'{base}_vs_paper_point']:.1f}x its error at the paper's point" if ref else "")
                  + f"; DNN Phi {r['dnn_phi']:.3g})" for r in reached]
         ratios = [r.get(f"{base}_vs_paper_point") for r in reached]

@@ -123,6 +123,7 @@ def test_the_degradation_reduction_is_against_pds_median_and_the_report_names_pd
     assert "DNN Phi vs PD, reduction of the median position rmse" in text
     assert "| dt [s] | Q | R | R/Q | PD | DNN Phi | constant Phi | reduction [%] | PD / paper point |" in text
     assert "At the paper's point the reduction is 25.0 % (paper: 31.0 %)" in text
+    assert "reached at: dt 0.05 s, Q 1, R 0.5 (R/Q 0.5; PD 0.1" in text              # each point by its Q and R
     # PD's error is the same at both points: the region is DNN Phi's own, not a worse baseline
     assert "PD's error is within 5 % of its error at the paper's point (PD does not adapt" in text
     assert "partly because the baseline is worse" not in text
