@@ -234,11 +234,13 @@ def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_ref
     """
     keys = check_keys(keys)
     keys = validate_rollout_inputs(world, world_params, ctrl_params, make_reference(keys[0]), keys, n_steps)
+    classes = node_classes((world_params, ctrl_params))
     if isinstance(make_reference, FixedReference):      # the reference is an argument of the compiled loop
-        traj = _jitted_monte_carlo(world, FixedReference, randomize, int(n_steps))(world_params, ctrl_params, keys,
-                                                                                   make_reference)
+        traj = _jitted_monte_carlo(world, FixedReference, randomize, int(n_steps), classes)(
+            world_params, ctrl_params, keys, make_reference)
     else:
-        traj = _jitted_monte_carlo(world, make_reference, randomize, int(n_steps))(world_params, ctrl_params, keys)
+        traj = _jitted_monte_carlo(world, make_reference, randomize, int(n_steps), classes)(world_params, ctrl_params,
+                                                                                            keys)
     if check:
         check_finite(traj)
     return traj
@@ -247,10 +249,30 @@ def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_ref
 _CACHE: dict = {}
 
 
-def _jitted_monte_carlo(world, make_reference, randomize, n_steps):
+def node_classes(tree) -> tuple:
+    """The classes of every node of ``tree``'s structure, in order. JAX's treedef equality does not tell a flax
+    dataclass from a subclass with the same fields (JAX 0.10.2: ``jax.tree.structure(A(x)) ==
+    jax.tree.structure(B(x))`` for ``class B(A)``, although their hashes differ), so a jitted function's cache can,
+    rarely, hand the program traced for one such class to the other (a control law whose subclass changes a method
+    only: seen as a flaky test). Keying each compiled loop by these classes too gives every set of classes its own
+    jitted function."""
+    out = []
+
+    def walk(t):
+        data = t.node_data()
+        if data is not None:
+            out.append(data[0])
+        for c in t.children():
+            walk(c)
+
+    walk(jax.tree.structure(tree))
+    return tuple(out)
+
+
+def _jitted_monte_carlo(world, make_reference, randomize, n_steps, classes=()):
     """The compiled closed loop of ``run_monte_carlo``; ``make_reference`` is the class ``FixedReference`` for the
-    loop that takes the reference as its fourth argument."""
-    key = (world, make_reference, randomize, n_steps)
+    loop that takes the reference as its fourth argument; ``classes``: the params' node classes (`node_classes`)."""
+    key = (world, make_reference, randomize, n_steps, classes)
     if key not in _CACHE:
         if make_reference is FixedReference:
             _CACHE[key] = jax.jit(lambda wp, cp, keys, ref: monte_carlo(world, wp, cp, ref, keys, n_steps, randomize))

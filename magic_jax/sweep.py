@@ -30,7 +30,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from magic_jax.report import atomic_write_bytes
-from magic_jax.rollout import FixedReference, seeded_rollout
+from magic_jax.rollout import FixedReference, node_classes, seeded_rollout
 
 TRAJECTORY_MEMORY_FACTOR = 3.0   # live bytes per run over its trajectory's bytes (carries, gradients-free temporaries)
 
@@ -125,7 +125,7 @@ def _chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batched, 
     are swept, mesh), so repeated sweeps and every chunk of one reuse one compilation per shape."""
     key = (world, make_reference, n_steps, metric_fn, randomize, jax.tree.structure(cp_batched),
            tuple(jax.tree.leaves(cp_batched)), jax.tree.structure(wp_batched), tuple(jax.tree.leaves(wp_batched)),
-           mesh)
+           node_classes((cp_batched, wp_batched)), mesh)   # treedef equality ignores dataclass subclasses
     try:
         hit = _CHUNK_CACHE.pop(key)
     except TypeError:      # an unhashable part (e.g. a make_reference object without __hash__): no caching
