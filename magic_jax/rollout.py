@@ -97,6 +97,19 @@ class FixedReference:
         return self.reference
 
 
+def reference_parts(make_reference):
+    """(static, argument) of ``make_reference`` for a compiled closed loop: a ``FixedReference`` is passed to it as an
+    argument and keyed by its class; any other maker is part of the program (keyed by itself; argument None)."""
+    if isinstance(make_reference, FixedReference):
+        return FixedReference, make_reference
+    return make_reference, None
+
+
+def reference_maker(static, argument):
+    """The ``make_reference`` inside a compiled loop, from the ``reference_parts`` it was built from and called with."""
+    return argument if static is FixedReference else static
+
+
 def monte_carlo(world, world_params, ctrl_params: ControllerParams, make_reference: Callable[[jax.Array], Any],
                 keys, n_steps: int, randomize: Callable | None = None) -> Trajectory:
     """vmap of ``rollout`` over keys; each key gives the start pose and noise (reset), ``make_reference(key)``
@@ -234,13 +247,9 @@ def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_ref
     """
     keys = check_keys(keys)
     keys = validate_rollout_inputs(world, world_params, ctrl_params, make_reference(keys[0]), keys, n_steps)
-    classes = node_classes((world_params, ctrl_params))
-    if isinstance(make_reference, FixedReference):      # the reference is an argument of the compiled loop
-        traj = _jitted_monte_carlo(world, FixedReference, randomize, int(n_steps), classes)(
-            world_params, ctrl_params, keys, make_reference)
-    else:
-        traj = _jitted_monte_carlo(world, make_reference, randomize, int(n_steps), classes)(world_params, ctrl_params,
-                                                                                            keys)
+    static, argument = reference_parts(make_reference)
+    traj = _jitted_monte_carlo(world, static, randomize, int(n_steps), node_classes((world_params, ctrl_params)))(
+        world_params, ctrl_params, keys, argument)
     if check:
         check_finite(traj)
     return traj
@@ -269,16 +278,16 @@ def node_classes(tree) -> tuple:
     return tuple(out)
 
 
-def _jitted_monte_carlo(world, make_reference, randomize, n_steps, classes=()):
-    """The compiled closed loop of ``run_monte_carlo``; ``make_reference`` is the class ``FixedReference`` for the
-    loop that takes the reference as its fourth argument; ``classes``: the params' node classes (`node_classes`)."""
-    key = (world, make_reference, randomize, n_steps, classes)
+def _jitted_monte_carlo(world, static_reference, randomize, n_steps, classes):
+    """The compiled closed loop of ``run_monte_carlo``, called as (world params, controller params, keys, the
+    reference argument); ``static_reference`` and that argument come from `reference_parts`, ``classes`` from
+    `node_classes` of the params."""
+    key = (world, static_reference, randomize, n_steps, classes)
     if key not in _CACHE:
-        if make_reference is FixedReference:
-            _CACHE[key] = jax.jit(lambda wp, cp, keys, ref: monte_carlo(world, wp, cp, ref, keys, n_steps, randomize))
-        else:
-            _CACHE[key] = jax.jit(lambda wp, cp, keys: monte_carlo(world, wp, cp, make_reference, keys, n_steps,
-                                                                   randomize))
+        def loop(wp, cp, keys, ref):
+            return monte_carlo(world, wp, cp, reference_maker(static_reference, ref), keys, n_steps, randomize)
+
+        _CACHE[key] = jax.jit(loop)
     return _CACHE[key]
 
 

@@ -30,7 +30,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from magic_jax.report import atomic_write_bytes
-from magic_jax.rollout import FixedReference, node_classes, seeded_rollout
+from magic_jax.rollout import node_classes, reference_maker, reference_parts, seeded_rollout
 
 TRAJECTORY_MEMORY_FACTOR = 3.0   # live bytes per run over its trajectory's bytes (carries, gradients-free temporaries)
 
@@ -139,12 +139,12 @@ def _chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batched, 
 
 
 def _make_chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batched, wp_batched, mesh):
-    """``make_reference`` is the class ``FixedReference`` for a call that takes the reference as its argument
-    ``ref`` (`magic_jax.rollout.FixedReference`), else the reference maker the call closes over (``ref`` None)."""
+    """``make_reference`` is the static part of `magic_jax.rollout.reference_parts`; the call's ``ref`` its
+    argument."""
     runs = NamedSharding(mesh, PartitionSpec("runs"))
 
     def call(wp, cp, keys, point_idx, seed_idx, ref):
-        make_ref = ref if make_reference is FixedReference else make_reference
+        make_ref = reference_maker(make_reference, ref)
 
         def one(i, j):
             traj = seeded_rollout(world, _take(wp, wp_batched, i), _take(cp, cp_batched, i), make_ref,
@@ -271,10 +271,8 @@ def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, k
     runs_per_chunk = chunk_points * n_seeds
     padded = -(-runs_per_chunk // n_dev) * n_dev
     flat = np.arange(padded) % runs_per_chunk
-    fixed = isinstance(make_reference, FixedReference)   # the reference is an argument of the compiled call
-    call, runs_sharding = _chunk_fn(world, FixedReference if fixed else make_reference, int(n_steps), metric_fn,
-                                    randomize, cp_batched, wp_batched, mesh)
-    ref_arg = make_reference if fixed else None
+    static_ref, ref_arg = reference_parts(make_reference)   # a FixedReference is an argument of the compiled call
+    call, runs_sharding = _chunk_fn(world, static_ref, int(n_steps), metric_fn, randomize, cp_batched, wp_batched, mesh)
     point_idx = jax.device_put(jnp.asarray(flat // n_seeds, jnp.int32), runs_sharding)
     seed_idx = jax.device_put(jnp.asarray(flat % n_seeds, jnp.int32), runs_sharding)
 
