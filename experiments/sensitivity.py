@@ -33,7 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from experiments import sim_study
+from experiments import ackermann, sim_study
 from experiments.config import Config
 from experiments.harness import controller_label, reduction_pct
 from magic_jax.report import atomic_write_text, summary_dict, write_summary
@@ -54,16 +54,10 @@ class Target(NamedTuple):
     claim: str = ""
 
 
-def _ackermann_claim() -> str:
-    from experiments import ackermann
-
-    return ackermann.PAPER_CLAIM
-
-
 TARGETS = {"sim_study": Target("in_distribution", "cumulative_error", "sim", sim_study.PAPER_REDUCTION_PCT, "world.dt"),
            "mjx_slopes": Target("slopes", "position_rmse", "slopes", 53.0, "eval.dt"),  # mjx_slopes.PAPER_IMPROVEMENT_PCT
            # sec:experiments_traxxas gives no number (fig:trajectories_traxxas only)
-           "ackermann": Target("circle", "e_perp_rms", "ackermann", None, "dt", claim=_ackermann_claim()),
+           "ackermann": Target("circle", "e_perp_rms", "ackermann", None, "dt", claim=ackermann.PAPER_CLAIM),
            # tab:tracking_error_fault: DNN Phi 31 % better than nonlinear PD (mjx_degradation.PAPER_IMPROVEMENT_PCT)
            "mjx_degradation": Target("degraded", "position_rmse", "slopes", 31.0, "eval.dt", baseline="pd")}
 
