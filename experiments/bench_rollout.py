@@ -404,7 +404,8 @@ def main(argv=None) -> list:
     batches = args.batches or ",".join(map(str, CPU_BATCHES if backend == "cpu" else GPU_BATCHES))
     peaks = measured_peaks()
     common = {"device": device_description(), "backend": backend, "cpu_count": os.cpu_count(),
-              "jax": jax.__version__, "numpy": np.__version__}
+              "jax": jax.__version__, "numpy": np.__version__, "jax_devices": jax.device_count(),
+              "env": {k: os.environ.get(k) for k in ("MAGIC_JAX_SMALL_OPS", "MAGIC_JAX_CPU_DEVICES")}}
     records = [{"bench": "peaks", **peaks, **common, "load_avg_1m": os.getloadavg()[0]}]
     print(json.dumps(records[0]), flush=True)
     for phi in [x for x in args.phi.split(",") if x]:

@@ -275,6 +275,7 @@ def run_benchmarks(only: str | None = None, out_dir: str = "results/bench") -> l
             raise ValueError(f"unknown benchmark {name!r}; expected one of {BENCHMARKS}")
     summary = {"command": "python -m experiments bench" + (f" --only {only}" if only else ""),
                "device": device_description(), "cpu_count": os.cpu_count(), "versions": versions(),
+               "env": {k: os.environ.get(k) for k in ("MAGIC_JAX_SMALL_OPS", "MAGIC_JAX_CPU_DEVICES", "XLA_FLAGS")},
                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "benchmarks": {}}
     for name in names:
         try:

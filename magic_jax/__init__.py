@@ -1,0 +1,42 @@
+"""MAGIC-VFM in JAX.
+
+Opt-in, read at import: ``MAGIC_JAX_CPU_DEVICES`` ("auto": one JAX CPU device per core this process may use; a
+number N >= 1: N devices; unset or "0": JAX's default, one) splits the JAX CPU backend into that many devices, so
+that closed loops (`magic_jax.rollout.monte_carlo`, `magic_jax.sweep.run_sweep`) shard their runs over the cores:
+XLA's CPU backend runs one device's program on about one core. It must be read before JAX starts its backends;
+set after that, it raises. It does nothing where JAX's default device is not the CPU. Splitting changes the
+batch each device computes, and with it float32 rounding (as the batch size does), so it stays off by default.
+"""
+from __future__ import annotations
+
+import os
+
+
+def _cpu_devices_setting(value: str | None) -> int:
+    """The device count ``MAGIC_JAX_CPU_DEVICES`` asks for (0: leave JAX's default)."""
+    if value is None or value.strip() in ("", "0"):
+        return 0
+    if value.strip() == "auto":
+        return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    try:
+        n = int(value)
+    except ValueError:
+        n = -1
+    if n < 1:
+        raise ValueError(f"MAGIC_JAX_CPU_DEVICES must be 'auto', 0 or a positive device count, got {value!r}")
+    return n
+
+
+def _apply_cpu_devices() -> None:
+    n = _cpu_devices_setting(os.environ.get("MAGIC_JAX_CPU_DEVICES"))
+    if n == 0:
+        return
+    import jax
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError as e:
+        raise RuntimeError(f"MAGIC_JAX_CPU_DEVICES={os.environ['MAGIC_JAX_CPU_DEVICES']} needs to be read before "
+                           f"JAX runs anything: import magic_jax before the first JAX computation ({e})") from None
+
+
+_apply_cpu_devices()

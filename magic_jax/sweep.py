@@ -111,8 +111,9 @@ def _run_bytes(world, world_params, ctrl_params, make_reference, n_steps: int) -
 
 def default_mesh(devices=None) -> Mesh:
     """1-D mesh ``("runs",)`` over ``devices`` (default: every device JAX sees, all hosts included)."""
-    devices = jax.devices() if devices is None else list(devices)
-    return Mesh(np.asarray(devices), ("runs",))
+    from magic_jax.rollout import runs_mesh
+
+    return runs_mesh(devices)
 
 
 _CHUNK_CACHE: dict = {}

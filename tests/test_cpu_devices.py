@@ -1,0 +1,113 @@
+"""``MAGIC_JAX_CPU_DEVICES`` (`magic_jax`): the setting is parsed or refused clearly, and a Monte-Carlo run on
+several CPU devices shards its runs over them and computes what one device computes.
+
+The device count must be set before JAX starts its backends, so the multi-device runs are subprocesses."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import magic_jax
+from magic_jax.rollout import run_monte_carlo, shard_runs
+from tests.helpers import velocity_reference_fn, world_and_controller
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DT, T = 0.05, 100
+
+
+@pytest.mark.parametrize("value, expected", [(None, 0), ("", 0), ("0", 0), (" 3 ", 3), ("1", 1)])
+def test_the_setting_is_parsed(value, expected):
+    assert magic_jax._cpu_devices_setting(value) == expected
+
+
+def test_auto_is_the_cores_this_process_may_use():
+    n = magic_jax._cpu_devices_setting("auto")
+    assert n >= 1
+    if hasattr(os, "sched_getaffinity"):
+        assert n == len(os.sched_getaffinity(0))
+
+
+@pytest.mark.parametrize("value", ["-2", "two", "1.5", "all"])
+def test_a_bad_setting_is_a_clear_error(value):
+    with pytest.raises(ValueError, match="MAGIC_JAX_CPU_DEVICES"):
+        magic_jax._cpu_devices_setting(value)
+
+
+def test_on_one_device_shard_runs_changes_nothing():
+    import jax
+    import jax.numpy as jnp
+
+    if jax.device_count() != 1:
+        pytest.skip("this process sees several devices")
+    x = jnp.arange(8.0)
+    assert shard_runs(x) is x
+
+
+def _run(env_extra: dict, code: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, JAX_PLATFORMS="cpu", **env_extra)
+    env.pop("XLA_FLAGS", None)
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, env=env,
+                          cwd=ROOT, timeout=300)
+
+
+SCRIPT = f"""
+    import json, sys
+    sys.path.insert(0, {ROOT!r})
+    import magic_jax
+    import jax, jax.numpy as jnp, numpy as np
+    from magic_jax.rollout import run_monte_carlo
+    from tests.helpers import velocity_reference_fn, world_and_controller
+    world, wp, cp = world_and_controller(eta=0.7, dt={DT})
+    wp = wp.replace(obs_noise_std=jnp.array([0.01, 0.01]))
+    out = {{"devices": jax.device_count()}}
+    for n in (8, 6):
+        traj = run_monte_carlo(world, wp, cp, velocity_reference_fn({T}, {DT}), jax.random.split(jax.random.key(0), n),
+                               {T})
+        out[n] = {{"devices_used": len(traj.v.sharding.device_set), "v": np.asarray(traj.v).tolist(),
+                  "theta": np.asarray(traj.theta).tolist()}}
+    print(json.dumps(out))
+"""
+
+
+def test_runs_are_sharded_over_four_cpu_devices_and_equal_one_device():
+    world, wp, cp = world_and_controller(eta=0.7, dt=DT)
+    import jax
+    import jax.numpy as jnp
+
+    wp = wp.replace(obs_noise_std=jnp.array([0.01, 0.01]))
+    res = _run({"MAGIC_JAX_CPU_DEVICES": "4"}, SCRIPT)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["devices"] == 4
+    assert out["8"]["devices_used"] == 4       # 8 runs: two per device
+    assert out["6"]["devices_used"] == 1       # 4 does not divide 6: one device runs them all
+    for n in (8, 6):
+        single = run_monte_carlo(world, wp, cp, velocity_reference_fn(T, DT), jax.random.split(jax.random.key(0), n), T)
+        for name in ("v", "theta"):
+            got, want = np.asarray(out[str(n)][name], np.float32), np.asarray(getattr(single, name))
+            assert np.all(np.isfinite(got))
+            # The same per-seed program on a smaller batch: equal to float32 rounding (bitwise here on this world).
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6, err_msg=f"{n} runs, {name}")
+
+
+def test_a_setting_that_comes_too_late_says_so():
+    code = f"""
+        import os, sys
+        sys.path.insert(0, {ROOT!r})
+        import jax, jax.numpy as jnp
+        jnp.zeros(1).block_until_ready()        # the backends start here
+        os.environ["MAGIC_JAX_CPU_DEVICES"] = "2"
+        import magic_jax
+    """
+    res = _run({}, code)
+    assert res.returncode != 0
+    assert "MAGIC_JAX_CPU_DEVICES=2 needs to be read before JAX runs anything" in res.stderr
+
+
+def test_a_bad_setting_fails_at_import():
+    res = _run({"MAGIC_JAX_CPU_DEVICES": "many"}, f"import sys; sys.path.insert(0, {ROOT!r}); import magic_jax")
+    assert res.returncode != 0 and "MAGIC_JAX_CPU_DEVICES must be 'auto'" in res.stderr
