@@ -33,6 +33,12 @@ from magic_jax.report import atomic_write_bytes
 from magic_jax.rollout import node_classes, reference_maker, reference_parts, seeded_rollout
 
 TRAJECTORY_MEMORY_FACTOR = 3.0   # live bytes per run over its trajectory's bytes (carries, gradients-free temporaries)
+# On several CPU devices (MAGIC_JAX_CPU_DEVICES, `magic_jax`), automatic chunks hold at most this many runs per device:
+# a closed-loop step's intermediates (the DNN basis's 2 x 200 hidden units per run, the features, the adaptation's
+# matrices) then stay in a core's cache. Measured on the 2-core CPU, 2 devices, the bench's DNN-Phi sweep: 4.9e5
+# closed-loop steps/s at 120 runs per device, 3.3e5 at 1 280 (the 2 GiB budget's chunk); BENCHMARKS.md, Sweeps.
+# On one CPU device the largest chunk is fastest (its matmuls use every core), so the cap applies only to several.
+CPU_RUNS_PER_DEVICE = 128
 
 
 # ------------------------------------------------------------------------------------------- batching
@@ -221,7 +227,8 @@ def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, k
     """Per-run metrics {name: (points, seeds)} of every point of ``ctrl_params`` (a list, one per point) on
     ``world_params`` (one pytree for all points, or a list with one per point) over ``keys``.
 
-    ``chunk_points``: points per jitted call; None chooses it from ``memory_budget_bytes``; 0 runs every point in
+    ``chunk_points``: points per jitted call; None chooses it from ``memory_budget_bytes`` (and, on several CPU devices, at most
+    ``CPU_RUNS_PER_DEVICE`` runs per device); 0 runs every point in
     one call and raises ValueError if that does not fit the budget. ``progress(done_runs, total_runs, info)`` is
     called after every chunk. Returns (metrics, timing): timing holds wall and compute seconds, the first call's
     seconds (compile included), chunking and run counts.
@@ -257,6 +264,8 @@ def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, k
                              f"the memory budget of {memory_budget_bytes / 2**20:.0f} MiB; raise the budget or use "
                              f"fewer seeds")
         chunk_points = min(n_points, fit)
+        if n_dev > 1 and all(d.platform == "cpu" for d in mesh.devices.flat):
+            chunk_points = min(chunk_points, max(1, CPU_RUNS_PER_DEVICE * n_dev // n_seeds))
     elif chunk_points == 0:
         if fit < n_points:
             raise ValueError(f"{n_points} points x {n_seeds} seeds in one call need about "

@@ -111,3 +111,41 @@ def test_a_setting_that_comes_too_late_says_so():
 def test_a_bad_setting_fails_at_import():
     res = _run({"MAGIC_JAX_CPU_DEVICES": "many"}, f"import sys; sys.path.insert(0, {ROOT!r}); import magic_jax")
     assert res.returncode != 0 and "MAGIC_JAX_CPU_DEVICES must be 'auto'" in res.stderr
+
+
+SWEEP_SCRIPT = f"""
+    import json, sys
+    sys.path.insert(0, {ROOT!r})
+    import magic_jax
+    import jax, jax.numpy as jnp, numpy as np
+    import magic_jax.sweep as sweep
+    from magic_jax.rollout import trajectory_metrics
+    from tests.helpers import velocity_reference_fn, world_and_controller
+    sweep.CPU_RUNS_PER_DEVICE = 2            # 4 devices x 2 runs: a chunk holds 8 runs, i.e. 2 points of 3 seeds
+    world, wp, _ = world_and_controller(eta=0.7, dt={DT})
+    cps = [world_and_controller(eta=0.7, dt={DT}, R=r)[2] for r in (0.1, 1.0, 10.0, 30.0, 100.0)]
+    keys = jax.random.split(jax.random.key(0), 3)
+    out, timing = sweep.run_sweep(world, wp, cps, velocity_reference_fn({T}, {DT}), keys, {T},
+                                  lambda tr: trajectory_metrics(tr, {DT}))
+    print(json.dumps({{"timing": {{k: timing[k] for k in ("devices", "chunk_points", "chunks")}},
+                      "metrics": {{k: np.asarray(v).tolist() for k, v in out.items()}}}}))
+"""
+
+
+def test_automatic_sweep_chunks_on_several_cpu_devices_are_capped_and_change_no_run():
+    import jax
+
+    from magic_jax.rollout import trajectory_metrics
+    from magic_jax.sweep import run_sweep
+
+    res = _run({"MAGIC_JAX_CPU_DEVICES": "4"}, SWEEP_SCRIPT)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["timing"] == {"devices": 4, "chunk_points": 2, "chunks": 3}
+    world, wp, _ = world_and_controller(eta=0.7, dt=DT)
+    cps = [world_and_controller(eta=0.7, dt=DT, R=r)[2] for r in (0.1, 1.0, 10.0, 30.0, 100.0)]
+    single, timing = run_sweep(world, wp, cps, velocity_reference_fn(T, DT), jax.random.split(jax.random.key(0), 3),
+                               T, lambda tr: trajectory_metrics(tr, DT))
+    assert timing["chunks"] == 1                 # one device: chunks from the memory budget alone
+    for k, want in single.items():
+        np.testing.assert_allclose(np.asarray(out["metrics"][k], np.float32), want, rtol=1e-5, err_msg=k)
