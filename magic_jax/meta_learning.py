@@ -42,6 +42,7 @@ from flax import struct
 
 from magic_jax import networks
 from magic_jax.basis import regressor
+from magic_jax.sharding import shard_leading
 
 FORMULATIONS = ("prefix", "direct")
 
@@ -599,7 +600,9 @@ def minibatch_cost(params, basis_template, arrays: LogArrays, train_offset, trai
         k_chunk, k_win = jax.random.split(key)
         chunks = sample_chunks(k_chunk, train_offset, train_length, config.chunks_per_step, spec.chunk_len)
         w = sample_windows_in_chunks(k_win, chunks.length, K, spec.l_min, spec.l_max)
-        data = gather(arrays, chunks.traj, chunks.start, spec.chunk_pad)
+        # Data parallel where JAX sees several devices that divide chunks_per_step: each computes the basis and the
+        # prefix sums of its chunks; XLA gathers the (small) block sums the windows read and sums the gradient.
+        data = jax.tree.map(shard_leading, gather(arrays, chunks.traj, chunks.start, spec.chunk_pad))
         J, _ = prefix_window_costs(basis, data, w, config.prefix_block, spec.l_max, config.lambda_r, theta_r)
     summary = cost_summary(J, w.length, spec.n)
     return summary["loss"], summary

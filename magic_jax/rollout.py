@@ -16,9 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from magic_jax.control import ControllerParams, control, init_controller
+from magic_jax.sharding import shard_leading
 from magic_jax.small_ops import small_ops_elementwise
 from magic_jax.metrics import (cumulative_error, position_rmse, velocity_rmse, velocity_rmse_angular,
                                velocity_rmse_linear)
@@ -120,28 +120,12 @@ def monte_carlo(world, world_params, ctrl_params: ControllerParams, make_referen
     (``seed_world_and_reference``).
 
     Where JAX sees several devices (GPUs, or CPU devices: ``MAGIC_JAX_CPU_DEVICES``, `magic_jax`) and they divide
-    the number of keys, the runs are split over them (``shard_runs``); each seed's computation is unchanged.
+    the number of keys, the runs are split over them (`magic_jax.sharding.shard_leading`); each seed's computation
+    is unchanged.
     """
-    keys = shard_runs(keys)
+    keys = shard_leading(keys)
     return jax.vmap(lambda key: seeded_rollout(world, world_params, ctrl_params, make_reference, key, n_steps,
                                                randomize))(keys)
-
-
-def runs_mesh(devices=None) -> Mesh:
-    """1-D mesh ``("runs",)`` over ``devices`` (default: every device JAX sees, all hosts included)."""
-    devices = jax.devices() if devices is None else list(devices)
-    return Mesh(np.asarray(devices), ("runs",))
-
-
-def shard_runs(x, mesh: Mesh | None = None):
-    """``x`` (leading axis: runs) split along that axis over ``mesh`` (default ``runs_mesh()``) when it has several
-    devices and they divide the runs; else ``x`` unchanged. Under jit a sharding constraint, so everything vmapped
-    over the runs is computed where its runs are."""
-    mesh = runs_mesh() if mesh is None else mesh
-    n = int(mesh.devices.size)
-    if n == 1 or x.shape[0] % n:
-        return x
-    return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, PartitionSpec("runs")))
 
 
 def seeded_rollout(world, world_params, ctrl_params: ControllerParams, make_reference: Callable[[jax.Array], Any],

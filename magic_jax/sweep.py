@@ -30,6 +30,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from magic_jax.report import atomic_write_bytes
+from magic_jax.sharding import device_mesh
 from magic_jax.rollout import node_classes, reference_maker, reference_parts, seeded_rollout
 
 TRAJECTORY_MEMORY_FACTOR = 3.0   # live bytes per run over its trajectory's bytes (carries, gradients-free temporaries)
@@ -117,9 +118,7 @@ def _run_bytes(world, world_params, ctrl_params, make_reference, n_steps: int) -
 
 def default_mesh(devices=None) -> Mesh:
     """1-D mesh ``("runs",)`` over ``devices`` (default: every device JAX sees, all hosts included)."""
-    from magic_jax.rollout import runs_mesh
-
-    return runs_mesh(devices)
+    return device_mesh(devices)
 
 
 _CHUNK_CACHE: dict = {}

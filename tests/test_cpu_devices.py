@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import magic_jax
-from magic_jax.rollout import run_monte_carlo, shard_runs
+from magic_jax.rollout import run_monte_carlo
+from magic_jax.sharding import shard_leading
 from tests.helpers import velocity_reference_fn, world_and_controller
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -37,14 +38,14 @@ def test_a_bad_setting_is_a_clear_error(value):
         magic_jax._cpu_devices_setting(value)
 
 
-def test_on_one_device_shard_runs_changes_nothing():
+def test_on_one_device_shard_leading_changes_nothing():
     import jax
     import jax.numpy as jnp
 
     if jax.device_count() != 1:
         pytest.skip("this process sees several devices")
     x = jnp.arange(8.0)
-    assert shard_runs(x) is x
+    assert shard_leading(x) is x
 
 
 def _run(env_extra: dict, code: str) -> subprocess.CompletedProcess:
@@ -149,3 +150,53 @@ def test_automatic_sweep_chunks_on_several_cpu_devices_are_capped_and_change_no_
     assert timing["chunks"] == 1                 # one device: chunks from the memory budget alone
     for k, want in single.items():
         np.testing.assert_allclose(np.asarray(out["metrics"][k], np.float32), want, rtol=1e-5, err_msg=k)
+
+
+TRAIN_SCRIPT = f"""
+    import json, sys
+    sys.path.insert(0, {ROOT!r})
+    import magic_jax
+    import jax, numpy as np
+    import magic_jax.meta_learning as ml
+    from tests.test_cpu_devices import train_small
+    assert jax.device_count() == 4
+    original, constrained = ml.shard_leading, []
+
+    def spy(x, mesh=None):          # records, at trace time, whether the chunk arrays got a sharding constraint
+        out = original(x, mesh)
+        constrained.append(out is not x)
+        return out
+
+    ml.shard_leading = spy
+    out = train_small()
+    print(json.dumps(dict(out, constrained=constrained)))
+"""
+
+
+def train_small() -> dict:
+    """20 meta-training steps on a small synthetic log (4 chunks per step): the loss curve and the final weights."""
+    import jax
+
+    from magic_jax import dataset, meta_learning as ml
+
+    log, _, _ = dataset.synthetic_log(jax.random.key(3), num_trajectories=3, num_steps=1500, feature_dim=5)
+    cfg = ml.TrainConfig(steps=20, hidden=(32, 32), window_min_s=1.2, window_max_s=6.0, chunk_s=12.0,
+                         chunks_per_step=4, batch_windows=32, val_windows=64, log_every=5, eval_every=10,
+                         checkpoint_every=10)
+    res = ml.train(cfg, log)
+    return {"loss": [float(h["loss"]) for h in res.history if "loss" in h],
+            "weights": [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(res.basis.params)]}
+
+
+def test_meta_training_on_four_cpu_devices_is_data_parallel_with_the_same_loss_curve():
+    """The chunks of every step are split over the devices (`magic_jax.meta_learning.minibatch_cost`); the sums over
+    chunks and windows are then reduced in another order, so the curve agrees to float32 tolerance, not bitwise."""
+    res = _run({"MAGIC_JAX_CPU_DEVICES": "4"}, TRAIN_SCRIPT)
+    assert res.returncode == 0, res.stderr[-3000:]
+    sharded = json.loads(res.stdout.strip().splitlines()[-1])
+    assert sharded["constrained"] and all(sharded["constrained"])   # 4 chunks per step over 4 devices
+    single = train_small()
+    assert len(single["loss"]) >= 4 and len(sharded["loss"]) == len(single["loss"])
+    np.testing.assert_allclose(sharded["loss"], single["loss"], rtol=1e-4)
+    for a, b in zip(sharded["weights"], single["weights"]):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
