@@ -141,7 +141,8 @@ EXPERIMENTS = {
 GROUPS = {"eval": ("sim_study", "tracked_baseline", "ackermann"), "eval_mjx": ("sysid_mjx", "mjx_slopes", "mjx_degradation",
                                                                                     "mjx_ackermann")}
 BENCHMARKS = ("bench_rollout", "bench_training", "bench_encoder", "bench_mjx")
-TOOLS = BENCHMARKS + ("vfm_analysis", "make_terrains", "convert_dino")
+# bench_scaling (one device against all) is left out of make bench: on one device it is a 79-million-step sweep
+TOOLS = BENCHMARKS + ("bench_scaling", "vfm_analysis", "make_terrains", "convert_dino")
 
 
 class _Parser(argparse.ArgumentParser):

@@ -1,0 +1,37 @@
+"""`experiments.bench_scaling` on 4 CPU devices (``MAGIC_JAX_CPU_DEVICES=4``): the sweep on one device and on all
+agree, and the data-parallel meta-training follows the one-device loss curve. Speeds on 4 devices sharing this
+machine's cores mean nothing; the command is what runs on several GPUs."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_scaling_bench_runs_on_four_cpu_devices():
+    env = dict(os.environ, JAX_PLATFORMS="cpu", MAGIC_JAX_CPU_DEVICES="4")
+    env.pop("XLA_FLAGS", None)
+    cmd = [sys.executable, "-m", "experiments.bench_scaling", "--points", "6", "--seeds", "2", "--steps", "40",
+           "--runs-per-device", "2", "--train-steps", "3", "--train-k", "16", "--train-log-steps", "6000"]
+    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=400)
+    assert p.returncode == 0, p.stderr[-3000:]
+    rows = {r["bench"]: r for r in map(json.loads, p.stdout.strip().splitlines())}
+    sweep, train = rows["sweep_scaling"], rows["train_scaling"]
+    assert sweep["devices"] == 4 and sweep["one"]["n_devices"] == 1 and sweep["all"]["n_devices"] == 4
+    assert sweep["one"]["chunks"] == 6 and sweep["all"]["chunks"] == 2      # 1 point (2 runs) per device per chunk
+    assert sweep["one"]["finite"] and sweep["all"]["finite"]
+    assert isinstance(sweep["bit_identical"], bool) and sweep["max_rel_difference"] < 1e-5
+    assert train["one"]["n_devices"] == 1 and train["all"]["n_devices"] == 4
+    assert train["loss_max_rel_difference"] < 1e-4
+    assert train["loss_first_last"][1] < train["loss_first_last"][0]
+
+
+@pytest.mark.parametrize("arg", ["--points=0", "--seeds=-1", "--train-k=0"])
+def test_bad_sizes_are_clear_errors(arg):
+    from experiments import bench_scaling
+
+    with pytest.raises(ValueError, match="must be >= 1"):
+        bench_scaling.main([arg, "--skip-train", "--skip-sweep"])
