@@ -357,13 +357,10 @@ def bench_pair(problem: Problem, batch: int, repeats: int, numpy: bool, peaks: d
     return rows
 
 
-def bench_sweep(points: int, seeds: int, steps: int, budget_gib: float, common: dict) -> dict:
-    """`magic_jax.sweep.run_sweep` of ``points`` DNN-Phi controllers (Q from 0.1 to 10, log-spaced) x ``seeds`` seeds,
-    twice: the first call compiles, the second (other Q values, same shapes) reuses the compiled chunks."""
-    from magic_jax.sweep import run_sweep
-
+def dnn_sweep(points: int, seeds: int, steps: int):
+    """The benches' DNN-Phi sweep: (problem, keys, metric_fn, controllers) with ``controllers(lo, hi)`` the
+    ``points`` controllers of Q log-spaced from lo to hi (times the identity) and the metric the cumulative error."""
     problem = Problem("dnn", steps)
-    keys = problem.keys(seeds)
     dt = problem.world.dt
 
     def metric_fn(traj):
@@ -373,6 +370,15 @@ def bench_sweep(points: int, seeds: int, steps: int, budget_gib: float, common: 
         return [problem.cp.replace(adaptation=problem.cp.adaptation.replace(Q=q * jnp.eye(4)))
                 for q in np.geomspace(lo, hi, points)]
 
+    return problem, problem.keys(seeds), metric_fn, controllers
+
+
+def bench_sweep(points: int, seeds: int, steps: int, budget_gib: float, common: dict) -> dict:
+    """`magic_jax.sweep.run_sweep` of ``points`` DNN-Phi controllers (Q from 0.1 to 10, log-spaced) x ``seeds`` seeds,
+    twice: the first call compiles, the second (other Q values, same shapes) reuses the compiled chunks."""
+    from magic_jax.sweep import run_sweep
+
+    problem, keys, metric_fn, controllers = dnn_sweep(points, seeds, steps)
     out = {"bench": "sweep", "phi": "dnn", "points": points, "seeds": seeds, "steps": steps, **common}
     for label, cps in (("first", controllers(0.1, 10.0)), ("again", controllers(0.2, 20.0))):
         t0 = time.perf_counter()

@@ -46,21 +46,11 @@ def _common() -> dict:
 
 def bench_sweep_scaling(points: int, seeds: int, steps: int, runs_per_device: int) -> dict:
     """The sweep on the first device and on all (see the module docstring); one record."""
-    from experiments.bench_rollout import Problem
-    from magic_jax.metrics import cumulative_error
+    from experiments.bench_rollout import dnn_sweep
     from magic_jax.sharding import device_mesh
     from magic_jax.sweep import run_sweep
 
-    problem = Problem("dnn", steps)
-    keys = problem.keys(seeds)
-    dt = problem.world.dt
-
-    def metric_fn(traj):
-        return {"cumulative_error": cumulative_error(traj.v, traj.v_ref, dt)}
-
-    def controllers(lo, hi):
-        return [problem.cp.replace(adaptation=problem.cp.adaptation.replace(Q=q * jnp.eye(4)))
-                for q in np.geomspace(lo, hi, points)]
+    problem, keys, metric_fn, controllers = dnn_sweep(points, seeds, steps)
 
     per_chunk = max(1, runs_per_device // seeds)      # points per device per chunk
     runs = {}
