@@ -10,11 +10,11 @@ runs, so every device runs the same program on the same shapes and the metrics m
 reports whether they are. Each mesh runs the sweep twice (the first call compiles; the second, with other Q values,
 is the timed one). Scaling efficiency = steps/s on N devices / (N x steps/s on one).
 
-Training: meta-training steps (`magic_jax.meta_learning.run_steps`, prefix formulation, each step's chunks sharded
-over the devices, `magic_jax.sharding`) on a synthetic log of the simulation study's shape, in two subprocesses, one
-restricted to one device (``CUDA_VISIBLE_DEVICES=0``, ``MAGIC_JAX_CPU_DEVICES=1``) and one with every device: steps/s
-of the last of three equal calls of ``--train-steps``/3 steps (the first ones compile) and the largest relative difference of the
-per-step losses.
+Training: meta-training steps (`experiments.bench_training.JaxRunner`: the default config, prefix formulation, each
+step's chunks sharded over the devices, `magic_jax.sharding`) on a synthetic log of the simulation study's shape, in
+two subprocesses, one restricted to one device (``CUDA_VISIBLE_DEVICES=0``, ``MAGIC_JAX_CPU_DEVICES=1``) and one with
+every device: steps/s of the last of three equal calls of ``--train-steps``/3 steps (the first ones compile) and the
+largest relative difference of the per-step losses.
 
 On a CPU, ``MAGIC_JAX_CPU_DEVICES=4`` gives 4 devices (`magic_jax`). Every result is one JSON line.
 """
@@ -28,7 +28,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 
@@ -84,30 +83,25 @@ def bench_sweep_scaling(points: int, seeds: int, steps: int, runs_per_device: in
 
 
 def train_worker(train_steps: int, k: int, log_steps: int) -> dict:
-    """``train_steps`` meta-training steps on the devices this process sees; per-step losses and the rate of the
-    last of three equal calls (the first compiles; the second may too, for the shardings its input state now has)."""
+    """``train_steps`` meta-training steps on the devices this process sees, as three equal calls of
+    `experiments.bench_training.JaxRunner`: per-step losses and the rate of the last call (the first compiles; the
+    second may too, for the shardings its input state now has)."""
+    from experiments.bench_training import JaxRunner
     from magic_jax import dataset, meta_learning as ml
 
     log, _, _ = dataset.synthetic_log(jax.random.key(0), num_trajectories=1, num_steps=log_steps, feature_dim=384)
-    cfg = ml.TrainConfig(batch_windows=k, steps=train_steps)
-    prep = ml.prepare(cfg, log)
-    k_init, _, k_train = jax.random.split(jax.random.key(cfg.seed), 3)
-    basis = ml.init_basis(cfg, prep, k_init)
-    optimizer = ml.make_optimizer(cfg)
-    state = ml.TrainState(basis.params, optimizer.init(basis.params), jnp.zeros((), jnp.int32))
-    run = ml.make_train_steps(cfg, prep, basis, optimizer, k_train)
-    third = max(1, train_steps // 3)
-    losses, times = [], []
-    for _ in range(3):          # compile; again (the state now carries the step's output shardings); timed
+    cfg = ml.TrainConfig()
+    runner = JaxRunner(cfg, ml.prepare(cfg, log), k, "prefix", steps_per_call=max(1, train_steps // 3))
+    losses, times = [np.asarray(runner.metrics["loss"])], [runner.extra["first_call_s"]]   # the first call compiled
+    for _ in range(2):
         t0 = time.perf_counter()
-        state, m = run(state, prep.arrays, prep.train_offset, prep.train_length, third)
-        jax.block_until_ready(state)
+        runner()
         times.append(time.perf_counter() - t0)
-        losses.append(np.asarray(m["loss"]))
-    timed = times[-1]
-    loss = np.concatenate(losses)
-    return {"n_devices": jax.device_count(), "steps": 3 * third, "calls_s": times, "timed_steps": third,
-            "steps_per_s": third / timed, "windows_per_s": k * third / timed, "loss": loss.tolist()}
+        losses.append(np.asarray(runner.metrics["loss"]))
+    per_call = runner.steps_per_call
+    return {"n_devices": jax.device_count(), "steps": per_call * len(times), "calls_s": times, "timed_steps": per_call,
+            "steps_per_s": per_call / times[-1], "windows_per_s": k * per_call / times[-1],
+            "loss": np.concatenate(losses).tolist()}
 
 
 def bench_train_scaling(train_steps: int, k: int, log_steps: int) -> dict:

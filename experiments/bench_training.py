@@ -154,9 +154,11 @@ def _rates(K: int, times: list, steps_per_call: int) -> dict:
 
 
 class JaxRunner:
-    """One formulation's jitted training steps (``steps_per_call`` per call), compiled on construction."""
+    """One formulation's jitted training steps (``steps_per_call`` per call), compiled on construction; ``metrics``
+    holds the last call's per-step metrics."""
 
-    def __init__(self, config: ml.TrainConfig, prep: ml.Prepared, K: int, formulation: str):
+    def __init__(self, config: ml.TrainConfig, prep: ml.Prepared, K: int, formulation: str,
+                 steps_per_call: int | None = None):
         self.name, self.K, self.prep = f"jax_{formulation}", K, prep
         cfg = config.replace(batch_windows=K, formulation=formulation)
         k_init, k_train = jax.random.split(jax.random.key(0))
@@ -164,8 +166,10 @@ class JaxRunner:
         opt = ml.make_optimizer(cfg)
         self.state = ml.TrainState(basis.params, opt.init(basis.params), jnp.zeros((), jnp.int32))
         self.run = ml.make_train_steps(cfg, prep, basis, opt, k_train)
-        # steps per jit call: enough to hide dispatch, one when a step takes seconds
-        self.steps_per_call = 1 if (formulation == "direct" and K > 1000) else 10
+        # steps per jit call (default): enough to hide dispatch, one when a step takes seconds
+        if steps_per_call is None:
+            steps_per_call = 1 if (formulation == "direct" and K > 1000) else 10
+        self.steps_per_call = int(steps_per_call)
         self.extra = {"phi_evals_per_step": (cfg.chunks_per_step * prep.chunk_pad if formulation == "prefix"
                                              else K * prep.l_max)}
         t0 = time.perf_counter()
@@ -173,9 +177,9 @@ class JaxRunner:
         self.extra["first_call_s"] = time.perf_counter() - t0
 
     def __call__(self):
-        self.state, m = self.run(self.state, self.prep.arrays, self.prep.train_offset, self.prep.train_length,
-                                 n_steps=self.steps_per_call)
-        jax.block_until_ready(m)
+        self.state, self.metrics = self.run(self.state, self.prep.arrays, self.prep.train_offset,
+                                            self.prep.train_length, n_steps=self.steps_per_call)
+        jax.block_until_ready(self.metrics)
 
 
 class NumpyRunner:
