@@ -30,8 +30,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from magic_jax.report import atomic_write_bytes
-from magic_jax.sharding import device_mesh
 from magic_jax.rollout import node_classes, reference_maker, reference_parts, seeded_rollout
+from magic_jax.sharding import AXIS, device_mesh
 
 TRAJECTORY_MEMORY_FACTOR = 3.0   # live bytes per run over its trajectory's bytes (carries, gradients-free temporaries)
 # On several CPU devices (MAGIC_JAX_CPU_DEVICES, `magic_jax`), automatic chunks hold at most this many runs per device:
@@ -116,9 +116,7 @@ def _run_bytes(world, world_params, ctrl_params, make_reference, n_steps: int) -
     return int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(out)))
 
 
-def default_mesh(devices=None) -> Mesh:
-    """1-D mesh ``("runs",)`` over ``devices`` (default: every device JAX sees, all hosts included)."""
-    return device_mesh(devices)
+default_mesh = device_mesh   # 1-D mesh over every device JAX sees (`magic_jax.sharding`), all hosts included
 
 
 _CHUNK_CACHE: dict = {}
@@ -147,7 +145,7 @@ def _chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batched, 
 def _make_chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batched, wp_batched, mesh):
     """``make_reference`` is the static part of `magic_jax.rollout.reference_parts`; the call's ``ref`` its
     argument."""
-    runs = NamedSharding(mesh, PartitionSpec("runs"))
+    runs = NamedSharding(mesh, PartitionSpec(AXIS))
 
     def call(wp, cp, keys, point_idx, seed_idx, ref):
         make_ref = reference_maker(make_reference, ref)
@@ -226,9 +224,9 @@ def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, k
     """Per-run metrics {name: (points, seeds)} of every point of ``ctrl_params`` (a list, one per point) on
     ``world_params`` (one pytree for all points, or a list with one per point) over ``keys``.
 
-    ``chunk_points``: points per jitted call; None chooses it from ``memory_budget_bytes`` (and, on several CPU devices, at most
-    ``CPU_RUNS_PER_DEVICE`` runs per device); 0 runs every point in
-    one call and raises ValueError if that does not fit the budget. ``progress(done_runs, total_runs, info)`` is
+    ``chunk_points``: points per jitted call; None chooses it from ``memory_budget_bytes`` (and, on several CPU
+    devices, at most ``CPU_RUNS_PER_DEVICE`` runs per device); 0 runs every point in one call and raises ValueError
+    if that does not fit the budget. ``progress(done_runs, total_runs, info)`` is
     called after every chunk. Returns (metrics, timing): timing holds wall and compute seconds, the first call's
     seconds (compile included), chunking and run counts.
     """
