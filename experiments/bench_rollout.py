@@ -394,7 +394,7 @@ def bench_sweep(points: int, seeds: int, steps: int, budget_gib: float, common: 
 
 
 def main(argv=None) -> list:
-    from magic_jax.report import device_description, versions
+    from magic_jax.report import device_description, speed_settings
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batches", default=None, help=f"default: {CPU_BATCHES} on CPU; {GPU_BATCHES} on GPU")
@@ -411,7 +411,7 @@ def main(argv=None) -> list:
     peaks = measured_peaks()
     common = {"device": device_description(), "backend": backend, "cpu_count": os.cpu_count(),
               "jax": jax.__version__, "numpy": np.__version__, "jax_devices": jax.device_count(),
-              "env": {k: os.environ.get(k) for k in ("MAGIC_JAX_SMALL_OPS", "MAGIC_JAX_CPU_DEVICES")}}
+              "env": speed_settings()}
     records = [{"bench": "peaks", **peaks, **common, "load_avg_1m": os.getloadavg()[0]}]
     print(json.dumps(records[0]), flush=True)
     for phi in [x for x in args.phi.split(",") if x]:

@@ -267,7 +267,7 @@ def run_benchmarks(only: str | None = None, out_dir: str = "results/bench") -> l
     import contextlib
     import os
 
-    from magic_jax.report import atomic_write_text, device_description, versions
+    from magic_jax.report import atomic_write_text, device_description, speed_settings, versions
 
     failed = []
     names = [m for m in (only or ",".join(BENCHMARKS)).split(",") if m]
@@ -276,7 +276,7 @@ def run_benchmarks(only: str | None = None, out_dir: str = "results/bench") -> l
             raise ValueError(f"unknown benchmark {name!r}; expected one of {BENCHMARKS}")
     summary = {"command": "python -m experiments bench" + (f" --only {only}" if only else ""),
                "device": device_description(), "cpu_count": os.cpu_count(), "versions": versions(),
-               "env": {k: os.environ.get(k) for k in ("MAGIC_JAX_SMALL_OPS", "MAGIC_JAX_CPU_DEVICES", "XLA_FLAGS")},
+               "env": speed_settings(),
                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "benchmarks": {}}
     for name in names:
         try:

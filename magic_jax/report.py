@@ -22,6 +22,14 @@ def versions() -> dict:
     return out
 
 
+SPEED_SETTINGS = ("MAGIC_JAX_SMALL_OPS", "MAGIC_JAX_CPU_DEVICES", "XLA_FLAGS")
+
+
+def speed_settings() -> dict:
+    """The environment variables that change speed (and, at float32 rounding, results), as this process sees them."""
+    return {k: os.environ.get(k) for k in SPEED_SETTINGS}
+
+
 def device_description() -> str:
     d = jax.devices()[0]
     return f"{d.platform}:{getattr(d, 'device_kind', '')} x{jax.device_count()} ({platform.processor() or platform.machine()})"
