@@ -6,8 +6,10 @@
 Sweep: `magic_jax.sweep.run_sweep` of ``--points`` DNN-Phi controllers (the bench's closed loop,
 `experiments.bench_rollout.Problem`, Q log-spaced) x ``--seeds`` seeds, through its ``mesh`` argument: first a mesh
 of the first device, then one of every device. Both runs give each device chunks of the same ``--runs-per-device``
-runs, so every device runs the same program on the same shapes and the metrics must be bit-identical; the bench
-reports whether they are. Each mesh runs the sweep twice (the first call compiles; the second, with other Q values,
+runs, so every device runs the same program on the same shapes; the bench reports whether the metrics are
+bit-identical. They are with ``MAGIC_JAX_SMALL_OPS=1`` (as ``make bench`` and the GPU batch run it; checked on 4 CPU
+devices by ``tests/test_bench_scaling.py``). With the controller's products as written (the default) they are not:
+XLA compiles the partitioned program's adaptation step differently (BENCHMARKS.md, "Scaling"). Each mesh runs the sweep twice (the first call compiles; the second, with other Q values,
 is the timed one). Scaling efficiency = steps/s on N devices / (N x steps/s on one).
 
 Training: meta-training steps (`experiments.bench_training.JaxRunner`: the default config, prefix formulation, each
@@ -37,10 +39,10 @@ def _emit(row: dict) -> dict:
 
 
 def _common() -> dict:
-    from magic_jax.report import device_description
+    from magic_jax.report import device_description, speed_settings
 
     return {"device": device_description(), "backend": jax.default_backend(), "devices": jax.device_count(),
-            "jax": jax.__version__}
+            "jax": jax.__version__, "settings": speed_settings()}
 
 
 def bench_sweep_scaling(points: int, seeds: int, steps: int, runs_per_device: int) -> dict:

@@ -12,18 +12,21 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def test_scaling_bench_runs_on_four_cpu_devices():
-    env = dict(os.environ, JAX_PLATFORMS="cpu", MAGIC_JAX_CPU_DEVICES="4")
+    # MAGIC_JAX_SMALL_OPS=1, as make bench and the GPU batch run it: then the sweep on 4 devices is bit-identical to
+    # one device. (With the products as written, this size gives 3 of 32 runs 1.2e-7 apart: BENCHMARKS.md.)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", MAGIC_JAX_CPU_DEVICES="4", MAGIC_JAX_SMALL_OPS="1")
     env.pop("XLA_FLAGS", None)
-    cmd = [sys.executable, "-m", "experiments.bench_scaling", "--points", "6", "--seeds", "2", "--steps", "40",
-           "--runs-per-device", "2", "--train-steps", "3", "--train-k", "16", "--train-log-steps", "6000"]
+    cmd = [sys.executable, "-m", "experiments.bench_scaling", "--points", "8", "--seeds", "4", "--steps", "100",
+           "--runs-per-device", "8", "--train-steps", "3", "--train-k", "16", "--train-log-steps", "6000"]
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=400)
     assert p.returncode == 0, p.stderr[-3000:]
     rows = {r["bench"]: r for r in map(json.loads, p.stdout.strip().splitlines())}
     sweep, train = rows["sweep_scaling"], rows["train_scaling"]
     assert sweep["devices"] == 4 and sweep["one"]["n_devices"] == 1 and sweep["all"]["n_devices"] == 4
-    assert sweep["one"]["chunks"] == 6 and sweep["all"]["chunks"] == 2      # 1 point (2 runs) per device per chunk
+    assert sweep["one"]["chunks"] == 4 and sweep["all"]["chunks"] == 1      # 2 points (8 runs) per device per chunk
     assert sweep["one"]["finite"] and sweep["all"]["finite"]
-    assert isinstance(sweep["bit_identical"], bool) and sweep["max_rel_difference"] < 1e-5
+    assert sweep["settings"]["MAGIC_JAX_SMALL_OPS"] == "1"
+    assert sweep["bit_identical"] and sweep["max_rel_difference"] == 0.0
     assert train["one"]["n_devices"] == 1 and train["all"]["n_devices"] == 4
     assert train["loss_max_rel_difference"] < 1e-4
     assert train["loss_first_last"][1] < train["loss_first_last"][0]
