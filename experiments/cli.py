@@ -376,7 +376,12 @@ def main(argv=None) -> int:
     except ValueError as e:
         sys.exit(f"python -m experiments {name}: {e}")
     t0 = time.time()
-    for member in members:
+    for k, member in enumerate(members):
+        if k:
+            # each experiment's compiled programs go before the next one's come (their code's memory maps add up)
+            from magic_jax import release_compiled
+
+            release_compiled()
         out = args.out if name not in GROUPS or args.out is None else f"{args.out}/{member}"
         if name in GROUPS:
             print(f"== {member} ({len(seeds)} seeds)" if EXPERIMENTS[member].seeded else f"== {member}", flush=True)

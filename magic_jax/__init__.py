@@ -40,3 +40,23 @@ def _apply_cpu_devices() -> None:
 
 
 _apply_cpu_devices()
+
+
+def release_compiled() -> None:
+    """Drop every compiled program this process holds: the project's caches of jitted closed loops
+    (`magic_jax.rollout`), sweep chunks (`magic_jax.sweep`) and basis initialisers (`magic_jax.networks`), and JAX's
+    own (``jax.clear_caches``). Results do not change: a program needed again is compiled again (or read from the
+    persistent compilation cache). On the CPU every compiled program keeps memory maps of its machine code, and a
+    process may hold at most ``vm.max_map_count`` (65 530 by default) of them, so a process that runs several
+    experiments (``python -m experiments eval_mjx``) calls this between them."""
+    import gc
+
+    import jax
+
+    from magic_jax import networks, rollout, sweep
+
+    rollout._CACHE.clear()
+    sweep._CHUNK_CACHE.clear()
+    networks._initialiser.cache_clear()
+    jax.clear_caches()
+    gc.collect()
