@@ -9,8 +9,9 @@ of the first device, then one of every device. Both runs give each device chunks
 runs, so every device runs the same program on the same shapes; the bench reports whether the metrics are
 bit-identical. They are with ``MAGIC_JAX_SMALL_OPS=1`` (as ``make bench`` and the GPU batch run it; checked on 4 CPU
 devices by ``tests/test_bench_scaling.py``). With the controller's products as written (the default) they are not:
-XLA compiles the partitioned program's adaptation step differently (BENCHMARKS.md, "Scaling"). Each mesh runs the sweep twice (the first call compiles; the second, with other Q values,
-is the timed one). Scaling efficiency = steps/s on N devices / (N x steps/s on one).
+XLA compiles the partitioned program's adaptation step differently (BENCHMARKS.md, "Scaling"). Each mesh runs the
+sweep twice (the first call compiles; the second, with other Q values, is the timed one). Scaling efficiency =
+steps/s on N devices / (N x steps/s on one).
 
 Training: meta-training steps (`experiments.bench_training.JaxRunner`: the default config, prefix formulation, each
 step's chunks sharded over the devices, `magic_jax.sharding`) on a synthetic log of the simulation study's shape, in
