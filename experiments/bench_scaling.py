@@ -43,7 +43,7 @@ def _common() -> dict:
     from magic_jax.report import device_description, speed_settings
 
     return {"device": device_description(), "backend": jax.default_backend(), "devices": jax.device_count(),
-            "jax": jax.__version__, "settings": speed_settings()}
+            "jax": jax.__version__, "env": speed_settings()}
 
 
 def bench_sweep_scaling(points: int, seeds: int, steps: int, runs_per_device: int) -> dict:

@@ -25,7 +25,7 @@ def test_scaling_bench_runs_on_four_cpu_devices():
     assert sweep["devices"] == 4 and sweep["one"]["n_devices"] == 1 and sweep["all"]["n_devices"] == 4
     assert sweep["one"]["chunks"] == 4 and sweep["all"]["chunks"] == 1      # 2 points (8 runs) per device per chunk
     assert sweep["one"]["finite"] and sweep["all"]["finite"]
-    assert sweep["settings"]["MAGIC_JAX_SMALL_OPS"] == "1"
+    assert sweep["env"]["MAGIC_JAX_SMALL_OPS"] == "1"
     assert sweep["bit_identical"] and sweep["max_rel_difference"] == 0.0
     assert train["one"]["n_devices"] == 1 and train["all"]["n_devices"] == 4
     assert train["loss_max_rel_difference"] < 1e-4
