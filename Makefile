@@ -58,8 +58,10 @@ train: $(STAMP)
 # MAGIC_JAX_SMALL_OPS=1: the controller's tiny products as fused elementwise code (magic_jax/small_ops.py; opt-in)
 # MAGIC_JAX_CPU_DEVICES=auto: one JAX CPU device per core, closed loops sharded over them (magic_jax/__init__.py;
 # opt-in; no effect on a GPU)
+# MAGIC_JAX_YNN_FUSIONS=0: XLA's CPU backend keeps products and reductions out of its YNNPACK library fusions
+# (magic_jax/__init__.py; opt-in; no effect on a GPU)
 bench: $(STAMP)
-	MAGIC_JAX_SMALL_OPS=1 MAGIC_JAX_CPU_DEVICES=auto $(VPY) -m experiments bench
+	MAGIC_JAX_SMALL_OPS=1 MAGIC_JAX_CPU_DEVICES=auto MAGIC_JAX_YNN_FUSIONS=0 $(VPY) -m experiments bench
 
 clean:
 	rm -rf results checkpoints data .cache

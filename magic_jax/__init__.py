@@ -6,6 +6,14 @@ that closed loops (`magic_jax.rollout.monte_carlo`, `magic_jax.sweep.run_sweep`)
 XLA's CPU backend runs one device's program on about one core. It must be read before JAX starts its backends;
 set after that, it raises. It does nothing where JAX's default device is not the CPU. Splitting changes the
 batch each device computes, and with it float32 rounding (as the batch size does), so it stays off by default.
+
+Opt-in, read at import: ``MAGIC_JAX_YNN_FUSIONS`` ("1" or unset: XLA's default; "0": off) decides whether XLA's
+CPU backend hands matrix products and reductions to its YNNPACK library fusions. With them (JAX 0.10's default)
+every small reduction of the vmapped controller (the 2-4-term sums of `magic_jax.small_ops`) is one library call
+per step, slower than XLA's own loop: at 1 024 seeds off runs the DNN-Phi closed loop about 1.5x faster on one CPU
+device and 1.7x on two (BENCHMARKS.md). It reorders float32 sums, so results move at rounding level and it stays
+at XLA's default unless asked for. Off appends ``--xla_cpu_experimental_ynn_fusion_type=`` (no fusion types) to
+``XLA_FLAGS``, which XLA reads when its backends start: set after that, it raises.
 """
 from __future__ import annotations
 
@@ -39,6 +47,39 @@ def _apply_cpu_devices() -> None:
                            f"JAX runs anything: import magic_jax before the first JAX computation ({e})") from None
 
 
+YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
+
+
+def _jax_backends_started() -> bool:
+    from jax._src import xla_bridge
+
+    return xla_bridge.backends_are_initialized()
+
+
+def _ynn_fusions_setting(value: str | None) -> bool:
+    """Whether ``MAGIC_JAX_YNN_FUSIONS`` leaves XLA's YNNPACK fusions on (XLA's default) or turns them off."""
+    if value is None or value.strip() in ("", "1"):
+        return True
+    if value.strip() == "0":
+        return False
+    raise ValueError(f"MAGIC_JAX_YNN_FUSIONS must be 0 (off) or 1 (XLA's default), got {value!r}")
+
+
+def _apply_ynn_fusions() -> None:
+    if _ynn_fusions_setting(os.environ.get("MAGIC_JAX_YNN_FUSIONS")):
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if YNN_FLAG in flags:  # the caller's own XLA_FLAGS say it already; they win
+        return
+    import sys
+
+    if "jax" in sys.modules and _jax_backends_started():
+        raise RuntimeError("MAGIC_JAX_YNN_FUSIONS=0 needs to be read before JAX runs anything (XLA reads XLA_FLAGS "
+                           "when its backends start): import magic_jax before the first JAX computation")
+    os.environ["XLA_FLAGS"] = f"{flags} {YNN_FLAG}=".strip()
+
+
+_apply_ynn_fusions()
 _apply_cpu_devices()
 
 

@@ -22,7 +22,7 @@ def versions() -> dict:
     return out
 
 
-SPEED_SETTINGS = ("MAGIC_JAX_SMALL_OPS", "MAGIC_JAX_CPU_DEVICES", "XLA_FLAGS")
+SPEED_SETTINGS = ("MAGIC_JAX_SMALL_OPS", "MAGIC_JAX_CPU_DEVICES", "MAGIC_JAX_YNN_FUSIONS", "XLA_FLAGS")
 
 
 def speed_settings() -> dict:
