@@ -108,10 +108,17 @@ def triangular_solve_unrolled(a, b, *, left_side, lower, transpose_a, conjugate_
     return x if left_side else jnp.swapaxes(x, -1, -2)
 
 
+def _type(aval):
+    """What a rewritten jaxpr must keep of an input or output: shape, dtype and weak type. Not the sharding: traced
+    under a mesh (`magic_jax.sweep`'s chunks), the original's avals name that abstract mesh and the re-traced ones
+    do not, and comparing them whole had every nested jaxpr fall back to the original."""
+    return aval.shape, aval.dtype, aval.weak_type
+
+
 def _rewrite_closed(cj: jcore.ClosedJaxpr) -> jcore.ClosedJaxpr:
-    avals = [jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype) for v in cj.jaxpr.invars]
+    avals = [jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype, weak_type=v.aval.weak_type) for v in cj.jaxpr.invars]
     new = jax.make_jaxpr(lambda *args: _eval(cj.jaxpr, cj.consts, *args))(*avals)
-    if [v.aval for v in new.jaxpr.outvars] != [v.aval for v in cj.jaxpr.outvars]:
+    if [_type(v.aval) for v in new.jaxpr.outvars] != [_type(v.aval) for v in cj.jaxpr.outvars]:
         return cj  # keep the original when the rewrite would change an output type (never expected)
     return new
 

@@ -64,3 +64,35 @@ def test_rewritten_function_equals_original_under_vmap_and_keeps_large_matmuls()
     hlo = jax.jit(jax.vmap(small_ops_elementwise(f))).lower(A, b, z).as_text()
     assert "lapack" not in hlo and "triangular_solve" not in hlo
     assert hlo.count("dot_general") == 1   # only the 42 x 200 layer
+
+
+def _primitives(jaxpr) -> set:
+    """Every primitive name of a jaxpr, nested jaxprs (pjit, custom_linear_solve, scan, cond) included."""
+    names = set()
+    for eqn in jaxpr.eqns:
+        names.add(eqn.primitive.name)
+        for p in eqn.params.values():
+            for sub in (p if isinstance(p, (tuple, list)) else [p]):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    names |= _primitives(inner)
+    return names
+
+
+def test_the_rewrite_holds_for_runs_sharded_over_a_mesh():
+    """`magic_jax.sweep` traces its chunks on inputs sharded over a mesh; their avals then name the mesh. The rewrite
+    once compared avals whole, found them changed, and kept every solve as written (a LAPACK call per run)."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("runs",))   # as `magic_jax.sweep` makes it
+    runs = NamedSharding(mesh, PartitionSpec("runs"))
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(8, 4, 4)).astype(np.float32) + 4 * np.eye(4, dtype=np.float32)
+    b = rng.normal(size=(8, 4)).astype(np.float32)
+    idx = jax.device_put(np.arange(8), runs)       # as a sweep chunk: run indices sharded, the points gathered
+    solve = small_ops_elementwise(lambda m, v: jnp.linalg.solve(m, v) + m @ v)
+    f = jax.jit(lambda a, b, i: jax.vmap(lambda i: solve(a[i], b[i]))(i), out_shardings=runs)
+    prims = _primitives(f.trace(a, b, idx).jaxpr.jaxpr)
+    assert not prims & {"lu", "triangular_solve", "dot_general"}, prims
+    np.testing.assert_allclose(f(a, b, idx), np.linalg.solve(a, b[..., None])[..., 0] + np.einsum("bij,bj->bi", a, b),
+                               rtol=1e-5, atol=1e-5)
