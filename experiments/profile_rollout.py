@@ -2,14 +2,23 @@
 over time vmapped over seeds, on the bench's DNN-Phi problem (`experiments.bench_rollout.Problem`).
 
     python -m experiments.profile_rollout [--batch 1024] [--steps 200] [--as-written]
+    python -m experiments.profile_rollout --fusions [--batch 1024] [--steps 200] [--top 12]
 
 Prints one JSON line per piece: seconds per closed-loop step per seed (best of 3 after compiling).
+
+``--fusions`` instead runs the bench's whole closed loop (`Problem.jax_metrics`, as `make bench` times it) once under
+``jax.profiler.trace`` and attributes its CPU time to the optimised program's thunks, grouped by what XLA made of
+them: its own fusions and dots, library fusions (YNNPACK, ``__ynn_fusion``) of a matrix product or of a reduction
+(read from the fusion's ``op_name``), or custom calls (LAPACK). One JSON line: microseconds per seed-step per group,
+and the top thunks. It shows what ``MAGIC_JAX_YNN_FUSIONS`` and ``MAGIC_JAX_SMALL_OPS`` change.
 """
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import os
+import re
 import time
 
 import jax
@@ -103,13 +112,76 @@ def pieces(problem: Problem, batch: int, steps: int, small_ops: bool = True) -> 
     return out
 
 
+CONTROL_FLOW = ("while", "conditional", "call")   # their trace events hold their bodies' events: not counted
+
+
+def fusion_kinds(hlo_text: str) -> dict:
+    """{instruction name: kind} of the thunks of an optimised HLO module's text: "library dot" / "library reduce" /
+    "library other" for YNNPACK fusions (by their ``op_name``), "xla fusion", "xla dot", "custom call <target>"
+    (LAPACK, ...), or "xla <opcode>"; control flow is left out (its events nest its bodies')."""
+    kinds = {}
+    for line in hlo_text.splitlines():
+        m = re.match(r"\s*(?:ROOT )?%?([\w.-]+) = .*? ([a-z-]+)\(", line)
+        if not m or m.group(2) in CONTROL_FLOW:
+            continue
+        name, opcode = m.groups()
+        if opcode == "fusion" and ('"__ynn_fusion"' in line or "__xnn_fusion" in line):
+            op = re.search(r'op_name="([^"]*)"', line)
+            op = op.group(1).rsplit("/", 1)[-1] if op else ""
+            kinds[name] = ("library dot" if op.startswith("dot") else
+                           "library reduce" if op.startswith("reduce") else "library other")
+        elif opcode == "custom-call":
+            target = re.search(r'custom_call_target="([^"]*)"', line)
+            kinds[name] = f"custom call {target.group(1) if target else '?'}"
+        else:
+            kinds[name] = f"xla {opcode}"
+    return kinds
+
+
+def fusion_profile(problem: Problem, batch: int, top: int = 12) -> dict:
+    """CPU time of one bench call per kind of thunk (`fusion_kinds`) and the top thunks, in microseconds per
+    seed-step (summed over threads and devices, so it can exceed the wall time)."""
+    import tempfile
+
+    from experiments.profile_compile import compile_events
+
+    f, keys = problem.jax_metrics(), problem.keys(batch)
+    args = (problem.wp, problem.cp, keys)
+    kinds = fusion_kinds(f.lower(*args).compile().as_text())
+    jax.block_until_ready(f(*args))
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d, create_perfetto_trace=True):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            wall = time.perf_counter() - t0
+        events = compile_events(d)
+    per = 1e6 / (batch * problem.steps)
+    groups = collections.Counter()
+    timed = {name: sec for name, (sec, _) in events.items() if name in kinds}
+    for name, sec in timed.items():
+        groups[kinds[name]] += sec * per
+    ranked = sorted(timed.items(), key=lambda kv: -kv[1])[:top]
+    return {"batch": batch, "steps": problem.steps, "wall_us_per_seed_step": wall * per,
+            "fusions": sum(k in ("xla fusion", "library dot", "library reduce", "library other") for k in kinds.values()),
+            "us_per_seed_step": dict(sorted(groups.items(), key=lambda kv: -kv[1])),
+            "top": [{"fusion": n, "kind": kinds[n], "us_per_seed_step": sec * per} for n, sec in ranked]}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--batch", type=int, default=1024)
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--phi", default="dnn")
     p.add_argument("--as-written", action="store_true", help="without magic_jax.small_ops (the loop before it)")
+    p.add_argument("--fusions", action="store_true", help="time the whole bench loop by fusion (module docstring)")
+    p.add_argument("--top", type=int, default=12)
     a = p.parse_args(argv)
+    if a.fusions:
+        from magic_jax.report import speed_settings
+
+        print(json.dumps({**fusion_profile(Problem(a.phi, a.steps), a.batch, a.top), "phi": a.phi,
+                          "env": speed_settings(), "load_avg_1m": os.getloadavg()[0]}), flush=True)
+        return
     res = pieces(Problem(a.phi, a.steps), a.batch, a.steps, small_ops=not a.as_written)
     for k, v in res.items():
         print(json.dumps({"piece": k, "phi": a.phi, "batch": a.batch, "small_ops": not a.as_written, **v,
