@@ -147,12 +147,13 @@ def fusion_profile(problem: Problem, batch: int, top: int = 12) -> dict:
 
     f, keys = problem.jax_metrics(), problem.keys(batch)
     args = (problem.wp, problem.cp, keys)
-    kinds = fusion_kinds(f.lower(*args).compile().as_text())
-    jax.block_until_ready(f(*args))
+    compiled = f.lower(*args).compile()
+    kinds = fusion_kinds(compiled.as_text())
+    jax.block_until_ready(compiled(*args))
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d, create_perfetto_trace=True):
             t0 = time.perf_counter()
-            jax.block_until_ready(f(*args))
+            jax.block_until_ready(compiled(*args))
             wall = time.perf_counter() - t0
         events = compile_events(d)
     per = 1e6 / (batch * problem.steps)
