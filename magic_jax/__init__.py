@@ -65,18 +65,24 @@ def _ynn_fusions_setting(value: str | None) -> bool:
     raise ValueError(f"MAGIC_JAX_YNN_FUSIONS must be 0 (off) or 1 (XLA's default), got {value!r}")
 
 
+def ynn_off_xla_flags(flags: str) -> str:
+    """``flags`` (XLA_FLAGS) with the YNN fusions off: the flag appended, unless the caller's flags set it already
+    (theirs win)."""
+    return flags if YNN_FLAG in flags else f"{flags} {YNN_FLAG}=".strip()
+
+
 def _apply_ynn_fusions() -> None:
     if _ynn_fusions_setting(os.environ.get("MAGIC_JAX_YNN_FUSIONS")):
         return
     flags = os.environ.get("XLA_FLAGS", "")
-    if YNN_FLAG in flags:  # the caller's own XLA_FLAGS say it already; they win
+    if ynn_off_xla_flags(flags) == flags:
         return
     import sys
 
     if "jax" in sys.modules and _jax_backends_started():
         raise RuntimeError("MAGIC_JAX_YNN_FUSIONS=0 needs to be read before JAX runs anything (XLA reads XLA_FLAGS "
                            "when its backends start): import magic_jax before the first JAX computation")
-    os.environ["XLA_FLAGS"] = f"{flags} {YNN_FLAG}=".strip()
+    os.environ["XLA_FLAGS"] = ynn_off_xla_flags(flags)
 
 
 _apply_ynn_fusions()

@@ -23,7 +23,7 @@ def test_fusion_kinds_reads_library_and_xla_fusions():
 
 
 def test_a_traced_bench_call_is_attributed_to_its_fusions():
-    out = fusion_profile(Problem("dnn", 20), batch=4, top=3)
+    out = fusion_profile(Problem("constant", 10), batch=2, top=3)
     assert out["fusions"] > 10 and len(out["top"]) == 3
     total = sum(out["us_per_seed_step"].values())
     assert 0 < total

@@ -65,10 +65,12 @@ def test_off_sets_the_flag_and_xla_makes_no_ynn_fusion():
 
 def test_the_callers_own_xla_flags_are_kept_and_win():
     own = f"--xla_cpu_enable_fast_math=false {magic_jax.YNN_FLAG}=dot"
-    out = _probe({"MAGIC_JAX_YNN_FUSIONS": "0", "XLA_FLAGS": own})
-    assert out["flags"] == own
-    other = _probe({"MAGIC_JAX_YNN_FUSIONS": "0", "XLA_FLAGS": "--xla_cpu_enable_fast_math=false"})
-    assert other["flags"] == f"--xla_cpu_enable_fast_math=false {magic_jax.YNN_FLAG}="
+    assert magic_jax.ynn_off_xla_flags(own) == own
+    assert magic_jax.ynn_off_xla_flags("") == magic_jax.YNN_FLAG + "="
+    # end to end: other flags are kept and the setting's flag is appended before JAX starts
+    out = _probe({"MAGIC_JAX_YNN_FUSIONS": "0", "XLA_FLAGS": "--xla_cpu_enable_fast_math=false"})
+    assert out["flags"] == f"--xla_cpu_enable_fast_math=false {magic_jax.YNN_FLAG}="
+    assert not out["ynn"]
 
 
 def test_a_setting_that_comes_too_late_says_so():
