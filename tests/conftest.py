@@ -46,3 +46,9 @@ def pytest_unconfigure(config):
     path = getattr(config, "_magic_jax_test_cache", None)
     if path is not None:
         shutil.rmtree(path, ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked slow run first (a stable sort keeps every other order): under ``-n 2`` the long ones then start
+    early and the short ones fill in around them, so the two workers finish closer together."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
