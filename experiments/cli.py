@@ -235,6 +235,16 @@ def tool_args(argv, doc: str, out_default, flag: str, flag_help: str):
 # bench_training (5-16 min on the 2-core CPU) is left out so that make bench stays under 10 min there; run
 # ``python -m experiments bench_training`` for it.
 BENCH_ARGS = {"bench_training": ["--skip-train"]}
+# On several JAX CPU devices (MAGIC_JAX_CPU_DEVICES, which make bench sets) bench_training's data-parallel step at
+# K = 4 096 hangs: every thread waits on a futex at 0 % CPU (found 2026-12-18; with one device it finishes, 3.2e4
+# windows/s). Until that is found, make bench measures K = 70 alone there.
+MULTI_CPU_DEVICE_ARGS = {"bench_training": ["--ks", "70"]}
+
+
+def bench_args(name: str, platform: str, device_count: int) -> list:
+    """What ``make bench`` passes to benchmark ``name`` on ``device_count`` devices of ``platform``."""
+    extra = MULTI_CPU_DEVICE_ARGS.get(name, []) if platform == "cpu" and device_count > 1 else []
+    return [*BENCH_ARGS.get(name, []), *extra]
 
 
 class _JsonLines:
@@ -269,6 +279,8 @@ def run_benchmarks(only: str | None = None, out_dir: str = "results/bench") -> l
 
     from magic_jax.report import atomic_write_text, device_description, speed_settings, versions
 
+    import jax   # after magic_jax, whose settings are read at its import
+
     failed = []
     names = [m for m in (only or ",".join(BENCHMARKS)).split(",") if m]
     for name in names:
@@ -286,7 +298,7 @@ def run_benchmarks(only: str | None = None, out_dir: str = "results/bench") -> l
             summary["benchmarks"][name] = {"error": f"not available ({e})"}
             continue
         print(f"# {name}", flush=True)
-        args = BENCH_ARGS.get(name, [])
+        args = bench_args(name, jax.default_backend(), jax.device_count())
         entry = {"command": " ".join(["python -m experiments", name, *(["--", *args] if args else [])]),
                  "load_avg_before": list(os.getloadavg())}
         t0, sink = time.perf_counter(), _JsonLines(sys.stdout)

@@ -34,3 +34,12 @@ def test_the_table_names_the_run_and_its_settings():
 def test_a_summary_without_the_closed_loop_bench_is_a_clear_error():
     with pytest.raises(ValueError, match="no bench_rollout records"):
         closed_loop_rows({"benchmarks": {"bench_training": {}}})
+
+
+def test_make_bench_measures_training_at_k_70_alone_on_several_cpu_devices():
+    from experiments.cli import bench_args
+
+    assert bench_args("bench_training", "cpu", 1) == ["--skip-train"]
+    assert bench_args("bench_training", "cpu", 2) == ["--skip-train", "--ks", "70"]
+    assert bench_args("bench_training", "gpu", 4) == ["--skip-train"]
+    assert bench_args("bench_rollout", "cpu", 2) == []
