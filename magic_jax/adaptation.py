@@ -49,14 +49,19 @@ DISCRETISATIONS = ("exact", "euler")
 
 @struct.dataclass
 class AdaptationConfig:
-    """Static choices (not traced): which law, which sign of the quadratic term, which discretisation."""
+    """Static choices (not traced): which law, which sign of the quadratic term, which discretisation; and whether
+    theta_hat and Gamma adapt at all (``enabled``).
+
+    ``enabled`` is a leaf, a boolean scalar switched by a `jax.lax.cond` (``adaptation_step``): a controller that
+    holds its theta (PD, the held DNN Phi) and one that adapts are then one compiled closed loop, not two. The
+    control-matrix projection (`magic_jax.control.project_control_matrix`) is switched the same way, by whether
+    AdaptationGains.projection_rho is finite.
+    """
 
     law: str = struct.field(pytree_node=False, default="full")
     gamma_sign: int = struct.field(pytree_node=False, default=-1)
     discretisation: str = struct.field(pytree_node=False, default="exact")
-    enabled: bool = struct.field(pytree_node=False, default=True)
-    # the control-matrix projection (`magic_jax.control.project_control_matrix`) with AdaptationGains.projection_rho
-    project: bool = struct.field(pytree_node=False, default=False)
+    enabled: jnp.ndarray = True   # () bool
 
 
 @struct.dataclass
@@ -68,7 +73,7 @@ class AdaptationGains:
     R: jnp.ndarray       # (n, n) symmetric positive definite
     lam: jnp.ndarray     # () damping lambda >= 0
     gamma_max: jnp.ndarray = jnp.inf  # () bound on Gamma's eigenvalues (inf: unbounded)
-    # rho of the control-matrix projection (used when AdaptationConfig.project; `project_theta`)
+    # rho of the control-matrix projection (`project_theta`; inf: no projection)
     projection_rho: jnp.ndarray = jnp.inf
 
 
@@ -259,7 +264,12 @@ def adaptation_step(state: AdaptationState, H_pred, y, H_track, s, dt, gains: Ad
       H_pred, y: regressor and measured residual of the last interval (prediction term).
       H_track, s: regressor of the current input and the tracking error (tracking term).
     """
-    if not config.enabled:
-        return state
     step = exact_step if config.discretisation == "exact" else euler_step
-    return step(state, H_pred, y, H_track, s, dt, gains, config, theta_prior)
+
+    def adapt(state):
+        new = step(state, H_pred, y, H_track, s, dt, gains, config, theta_prior)
+        return jax.tree.map(lambda n, o: jnp.asarray(n, o.dtype), new, state)   # the state's dtypes (a cond's)
+
+    # disabled (PD, a held theta): the state as it was. The flag is not batched over seeds, so under vmap this
+    # stays a real branch.
+    return jax.lax.cond(jnp.asarray(config.enabled, bool), adapt, lambda state: state, state)

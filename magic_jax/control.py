@@ -22,7 +22,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from magic_jax.adaptation import (AdaptationConfig, AdaptationGains, AdaptationState, adaptation_step,
@@ -109,7 +108,7 @@ def make_composite_controller(law, dt, basis, gamma0, Q, R, lam, theta0=None, th
         u_min=as_float(u_min), u_max=as_float(u_max),
         lpf_alpha=as_float(lpf_alpha),
         config=AdaptationConfig(law=law_name, gamma_sign=int(gamma_sign), discretisation=discretisation,
-                                enabled=adapt, project=bool(np.isfinite(projection_rho))),
+                                enabled=jnp.asarray(bool(adapt))),
     )
 
 
@@ -139,14 +138,21 @@ def project_control_matrix(params: ControllerParams, state: ControllerState, phi
     """The control-matrix projection (docs/choices.md, "never worse than constant Phi"): before B_hat is used,
     theta_hat is projected (`magic_jax.adaptation.project_theta`, metric Gamma^-1) onto this step's convex set
     {theta : ||B_n^-1 Phi(x_k, E_k) theta||_F <= rho}, so sigma_min(B_hat) >= (1 - rho) sigma_min(B_n) at every
-    step. Static: off (nothing traced) unless the controller was made with a finite ``projection_rho``
-    (``config.project``); the value of rho is a leaf, so sweeps can vary it."""
-    if not (params.config.enabled and params.config.project):
+    step. On where ``projection_rho`` is finite and the controller adapts, by a `jax.lax.cond` on those leaves (not
+    batched over seeds, so a real branch): controllers with and without it are one compiled loop, and sweeps can
+    vary rho. A law whose B_n is not square has no projection (validation refuses a finite rho for it)."""
+    n, m = B_n.shape
+    if n != m:
         return state
-    a = state.adaptation
-    S = control_matrix_projection_scale(B_n, phi)
-    theta = project_theta(a.theta, a.Gamma, S, params.adaptation.projection_rho)
-    return state.replace(adaptation=a.replace(theta=theta.astype(a.theta.dtype)))
+    rho = params.adaptation.projection_rho
+
+    def project(a):
+        S = control_matrix_projection_scale(B_n, phi)
+        theta = project_theta(a.theta, a.Gamma, S, rho)
+        return a.replace(theta=theta.astype(a.theta.dtype))
+
+    on = jnp.asarray(params.config.enabled, bool) & jnp.isfinite(rho)
+    return state.replace(adaptation=jax.lax.cond(on, project, lambda a: a, state.adaptation))
 
 
 def control(params: ControllerParams, state: ControllerState, obs: Obs, ref):

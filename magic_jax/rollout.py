@@ -137,6 +137,27 @@ def seeded_rollout(world, world_params, ctrl_params: ControllerParams, make_refe
     return rollout(world, wp, ctrl_params, reference, k_world, n_steps)
 
 
+def reference_key(key):
+    """The key a seed's reference is drawn from (``make_reference(reference_key(key))``): the second half of
+    ``split(key)``, independent of the reset's first half and of the randomisation's ``fold_in`` stream."""
+    return jax.random.split(key)[1]
+
+
+def draw_references(make_reference: Callable[[jax.Array], Any], keys):
+    """Every seed's reference, ``make_reference(reference_key(key))`` for each of ``keys``, stacked on a leading
+    axis: what ``seeded_rollout`` draws inside the loop, drawn beforehand (`run_monte_carlo`)."""
+    return jax.vmap(lambda key: make_reference(reference_key(key)))(shard_leading(keys))
+
+
+def drawn_reference_rollout(world, world_params, ctrl_params: ControllerParams, reference, key, n_steps: int,
+                            randomize: Callable | None = None) -> Trajectory:
+    """``seeded_rollout`` of the seed whose key is ``key``, with its reference already drawn (``draw_references``;
+    only for a ``randomize`` without a ``reference`` method, which would redraw it from the seed's world)."""
+    k_world, _ = jax.random.split(key)
+    wp = world_params if randomize is None else randomize(world_params, jax.random.fold_in(key, RANDOMIZE_STREAM))
+    return rollout(world, wp, ctrl_params, reference, k_world, n_steps)
+
+
 def seed_world_and_reference(world_params, make_reference: Callable[[jax.Array], Any], key,
                              randomize: Callable | None = None):
     """(world params, reference) of the seed whose key is ``key``, as ``seeded_rollout`` runs them: the world
@@ -145,7 +166,7 @@ def seed_world_and_reference(world_params, make_reference: Callable[[jax.Array],
     ``reference(reference, world_params, key)`` method then redraws that reference from the seed's (randomised)
     world params and k_ref, so the reference's per-seed quantities can be drawn from ranges that are leaves of the
     world params (and swept like them)."""
-    _, k_ref = jax.random.split(key)
+    k_ref = reference_key(key)
     wp = world_params if randomize is None else randomize(world_params, jax.random.fold_in(key, RANDOMIZE_STREAM))
     reference = make_reference(k_ref)
     retime = getattr(randomize, "reference", None)
@@ -247,15 +268,26 @@ def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_ref
     """Validate the inputs, run ``monte_carlo`` under jit, and (if ``check``) fail loudly on NaN/inf.
 
     This is the entry point for users and for every experiment, analytic or MJX: bad gains or parameters
-    raise ``ValueError`` naming the field before anything is traced (``validate_rollout_inputs``). Compiled
-    closed loops are kept in one cache keyed by (world, make_reference, randomize, n_steps), so calls that
-    differ only in gains, bases or keys reuse them.
+    raise ``ValueError`` naming the field before anything is traced (``validate_rollout_inputs``). The seeds'
+    references are drawn first, in a program of their own (``draw_references``), unless ``make_reference`` is a
+    ``FixedReference`` (passed as it is) or ``randomize`` redraws them from each seed's world (then they are drawn
+    inside the loop, ``monte_carlo``); either way each run is ``seeded_rollout``'s. Compiled closed loops are
+    kept in one cache keyed by (world, randomize, n_steps, the params' classes; and the reference maker where it
+    is drawn inside), so calls that differ only in gains, bases, keys or the reference's values reuse them.
     """
     keys = check_keys(keys)
     keys = validate_rollout_inputs(world, world_params, ctrl_params, make_reference(keys[0]), keys, n_steps)
     static, argument = reference_parts(make_reference)
-    traj = _jitted_monte_carlo(world, static, randomize, int(n_steps), node_classes((world_params, ctrl_params)))(
-        world_params, ctrl_params, keys, argument)
+    classes = node_classes((world_params, ctrl_params))
+    if static is not FixedReference and getattr(randomize, "reference", None) is None:
+        # The seeds' references, drawn in a program of their own that every controller run on these keys shares;
+        # the closed loop then compiles only the runs (a quarter fewer fusions). Same values as drawn inside it.
+        references = _jitted_draw_references(make_reference)(keys)
+        traj = _jitted_drawn_monte_carlo(world, randomize, int(n_steps), classes)(
+            world_params, ctrl_params, keys, references)
+    else:
+        traj = _jitted_monte_carlo(world, static, randomize, int(n_steps), classes)(
+            world_params, ctrl_params, keys, argument)
     if check:
         check_finite(traj)
     return traj
@@ -292,6 +324,36 @@ def _jitted_monte_carlo(world, static_reference, randomize, n_steps, classes):
     if key not in _CACHE:
         def loop(wp, cp, keys, ref):
             return monte_carlo(world, wp, cp, reference_maker(static_reference, ref), keys, n_steps, randomize)
+
+        _CACHE[key] = jax.jit(loop)
+    return _CACHE[key]
+
+
+def drawn_monte_carlo(world, world_params, ctrl_params: ControllerParams, references, keys, n_steps: int,
+                      randomize: Callable | None = None) -> Trajectory:
+    """``monte_carlo`` with the seeds' references drawn beforehand (``draw_references(make_reference, keys)``, one
+    per key on the leading axis): each run is ``drawn_reference_rollout``, the same run as ``seeded_rollout``."""
+    keys = shard_leading(keys)
+    references = jax.tree.map(shard_leading, references)
+    return jax.vmap(lambda key, reference: drawn_reference_rollout(world, world_params, ctrl_params, reference, key,
+                                                                   n_steps, randomize))(keys, references)
+
+
+def _jitted_draw_references(make_reference):
+    """``draw_references`` of ``make_reference``, compiled once per maker (and batch of keys)."""
+    key = ("draw", make_reference)
+    if key not in _CACHE:
+        _CACHE[key] = jax.jit(lambda keys: draw_references(make_reference, keys))
+    return _CACHE[key]
+
+
+def _jitted_drawn_monte_carlo(world, randomize, n_steps, classes):
+    """The compiled closed loop of ``run_monte_carlo`` for references drawn beforehand, called as (world params,
+    controller params, keys, references); one per (world, randomize, n_steps, classes), whatever drew them."""
+    key = ("drawn", world, randomize, n_steps, classes)
+    if key not in _CACHE:
+        def loop(wp, cp, keys, references):
+            return drawn_monte_carlo(world, wp, cp, references, keys, n_steps, randomize)
 
         _CACHE[key] = jax.jit(loop)
     return _CACHE[key]

@@ -103,11 +103,15 @@ def validate_controller(params) -> None:
     check_positive("adaptation.gamma_max", check_scalar("adaptation.gamma_max", g.gamma_max, allow_inf=True),
                    allow_inf=True)
     rho = check_scalar("adaptation.projection_rho", g.projection_rho, allow_inf=True)
-    if params.config.project and not 0 < rho < 1:
+    project = bool(np.isfinite(rho))
+    if project and not 0 < rho < 1:
         raise ValueError(f"adaptation.projection_rho must be in (0, 1) when the projection is on, got {rho}")
-    if params.config.project and n != m:
+    if project and n != m:
         raise ValueError(f"the control-matrix projection needs a square B_n; the law's B_n is {(n, m)}")
     c = params.config
+    enabled = np.asarray(c.enabled)
+    if enabled.shape != () or enabled.dtype != bool:
+        raise ValueError(f"config.enabled must be a boolean (True: adapt), got {c.enabled!r}")
     if c.law not in LAWS:
         raise ValueError(f"config.law must be one of {LAWS}, got {c.law!r}")
     if c.discretisation not in DISCRETISATIONS:
