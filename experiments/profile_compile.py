@@ -1,4 +1,5 @@
-"""Where one closed loop's compile time goes: trace, lowering and XLA's compile of one `tracked_baseline` loop, the
+"""Where one closed loop's compile time goes: trace, lowering and XLA's compile of one `tracked_baseline` loop (as
+`magic_jax.rollout.run_monte_carlo` compiles it, the seeds' references drawn beforehand), the
 optimised module's size (fusions, while loops), and XLA's own compile stages from a profiler trace.
 
     python -m experiments.profile_compile [--controller constant_phi_full] [--seeds 40] [--top 12]
@@ -43,10 +44,11 @@ def profile(controller: str, seeds: int, top: int) -> dict:
         raise ValueError(f"controller must be one of {sorted(controllers)}, got {controller!r}")
     cp = controllers[controller]
     keys = jax.random.split(jax.random.key(0), seeds)
-    static, argument = rollout.reference_parts(make_reference)
-    loop = rollout._jitted_monte_carlo(world, static, None, n_steps, rollout.node_classes((wp, cp)))
+    # the loop run_monte_carlo compiles: the seeds' references drawn beforehand, in a program of their own
+    references, _ = rollout._jitted_draw_references(make_reference)(keys)
+    loop = rollout._jitted_drawn_monte_carlo(world, None, n_steps, rollout.node_classes((wp, cp)))
     t0 = time.perf_counter()
-    traced = loop.trace(wp, cp, keys, argument)
+    traced = loop.trace(wp, cp, keys, references)
     t1 = time.perf_counter()
     lowered = traced.lower()
     t2 = time.perf_counter()

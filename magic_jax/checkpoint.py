@@ -224,7 +224,7 @@ def load_basis(directory: str, *, world=None, law=None, n: int | None = None, m:
         step = max(steps) if step is None else int(step)
         if step not in steps:
             raise ValueError(f"checkpoint directory {directory!r} has no step {step} (steps: {sorted(steps)})")
-        template = networks.basis_from_architecture(arch)
+        template = networks.basis_from_architecture(arch, abstract=True)   # shapes only: nothing compiled
         abstract_model = jax.tree.map(ocp.utils.to_shape_dtype_struct, model_pytree(
             template, np.zeros(arch["n_theta"], np.float32), np.zeros(arch["n_theta"], np.float32)))
         try:

@@ -22,6 +22,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from magic_jax.adaptation import (AdaptationConfig, AdaptationGains, AdaptationState, adaptation_step,
@@ -75,13 +76,23 @@ class ControlInfo:
 
 
 def as_matrix(x, size):
-    """A scalar (times I), a vector (its diagonal) or a matrix, as a (size, size) matrix of the default float."""
-    x = as_float(x)
+    """A scalar (times I), a vector (its diagonal) or a matrix, as a (size, size) matrix of the default float.
+
+    Concrete values are built in NumPy (the same numbers: a product with 0 or 1, or a copy), so making a controller
+    compiles nothing; traced ones (a controller made under jit) in JAX."""
+    if isinstance(x, jax.core.Tracer):
+        x = as_float(x)
+        xp = jnp
+    else:
+        x = np.asarray(as_float(x))
+        xp = np
     if x.ndim == 0:
-        return x * jnp.eye(size)
-    if x.ndim == 1:
-        return jnp.diag(x)
-    return x
+        out = x * xp.eye(size, dtype=x.dtype)
+    elif x.ndim == 1:
+        out = xp.diag(x)
+    else:
+        out = x
+    return jnp.asarray(out)
 
 
 def make_composite_controller(law, dt, basis, gamma0, Q, R, lam, theta0=None, theta_prior=None, *,

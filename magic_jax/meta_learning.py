@@ -516,10 +516,17 @@ class ValidationSet(NamedTuple):
 def make_validation_set(config: TrainConfig, prep: Prepared, key) -> ValidationSet:
     """The held-out segments as chunks and ``val_windows`` fixed windows drawn from them (Algorithm 1)."""
     c_val = _round_up(int(prep.val_length.max()), config.prefix_block)
-    N = prep.val_offset.shape[0]
-    chunks = gather(prep.arrays, jnp.arange(N), prep.val_offset, c_val)
-    w = sample_windows(key, jnp.zeros_like(prep.val_offset), prep.val_length, config.val_windows,
-                       prep.l_min, prep.l_max)
+    return _validation_set(prep.arrays, prep.val_offset, prep.val_length, key, c_val, int(config.val_windows),
+                           int(prep.l_min), int(prep.l_max))
+
+
+@functools.partial(jax.jit, static_argnums=(4, 5, 6, 7))
+def _validation_set(arrays: LogArrays, val_offset, val_length, key, c_val: int, num: int, l_min: int,
+                    l_max: int) -> ValidationSet:
+    """``make_validation_set``'s slicing and sampling, in one program (integer draws and copies: the values are the
+    ones computed op by op)."""
+    chunks = gather(arrays, jnp.arange(val_offset.shape[0]), val_offset, c_val)
+    w = sample_windows(key, jnp.zeros_like(val_offset), val_length, num, l_min, l_max)
     return ValidationSet(chunks, ChunkWindows(w.traj, w.start, w.length))
 
 

@@ -101,10 +101,13 @@ def init_mlp_basis(
     x_std=None,
     e_mean=None,
     e_std=None,
+    abstract: bool = False,
 ) -> MLPBasis:
     """A freshly initialised MLP basis (flax default init, then projected onto the spectral bound).
 
-    Normalisation statistics default to mean 0, std 1 (no normalisation).
+    Normalisation statistics default to mean 0, std 1 (no normalisation). ``abstract``: the weights' shapes and
+    dtypes only (`jax.ShapeDtypeStruct` leaves from `jax.eval_shape`; nothing is compiled), e.g. a template that a
+    checkpoint is restored into.
     """
     for name, value in (("n", n), ("m", m), ("n_theta", n_theta), ("x_dim", x_dim)):
         if int(value) < 1:
@@ -121,7 +124,7 @@ def init_mlp_basis(
         ("x_mean", x_mean, x_dim, 0.0), ("x_std", x_std, x_dim, 1.0),
         ("e_mean", e_mean, feature_dim, 0.0), ("e_std", e_std, feature_dim, 1.0),
     ):
-        arr = jnp.full((dim,), default, jnp.float32) if value is None else jnp.asarray(value, jnp.float32)
+        arr = jnp.asarray(np.full((dim,), default, np.float32) if value is None else value, jnp.float32)
         if arr.shape != (dim,):
             raise ValueError(f"{name} must have shape ({dim},), got {arr.shape}")
         stats[name] = arr
@@ -130,7 +133,8 @@ def init_mlp_basis(
             raise ValueError(f"{name} must be positive")
     init = _initialiser(hidden, n * m * n_theta, activation, x_dim + feature_dim,
                         None if spectral_bound is None else float(spectral_bound))
-    return MLPBasis(params=init(key), n=int(n), m=int(m), n_theta=int(n_theta), hidden=hidden,
+    return MLPBasis(params=jax.eval_shape(init, key) if abstract else init(key), n=int(n), m=int(m),
+                    n_theta=int(n_theta), hidden=hidden,
                     activation=activation, **stats)
 
 
@@ -222,13 +226,14 @@ def architecture(basis: MLPBasis) -> dict:
     }
 
 
-def basis_from_architecture(arch: dict, key: jax.Array | None = None) -> MLPBasis:
-    """An MLPBasis with the shapes given by `architecture` (weights from `key`, or zeros-key init)."""
+def basis_from_architecture(arch: dict, key: jax.Array | None = None, abstract: bool = False) -> MLPBasis:
+    """An MLPBasis with the shapes given by `architecture` (weights from `key`, or zeros-key init; ``abstract``:
+    their shapes and dtypes only, as `init_mlp_basis`)."""
     if arch.get("type") != "mlp":
         raise ValueError(f"architecture type must be 'mlp', got {arch.get('type')!r}")
     return init_mlp_basis(
         jax.random.key(0) if key is None else key,
         n=arch["n"], m=arch["m"], n_theta=arch["n_theta"], x_dim=arch["x_dim"],
         feature_dim=arch["feature_dim"], hidden=tuple(arch["hidden"]), activation=arch["activation"],
-        spectral_bound=None,
+        spectral_bound=None, abstract=abstract,
     )

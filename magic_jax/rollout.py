@@ -268,7 +268,8 @@ def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_ref
     """Validate the inputs, run ``monte_carlo`` under jit, and (if ``check``) fail loudly on NaN/inf.
 
     This is the entry point for users and for every experiment, analytic or MJX: bad gains or parameters
-    raise ``ValueError`` naming the field before anything is traced (``validate_rollout_inputs``). The seeds'
+    raise ``ValueError`` naming the field before anything is traced (``validate_rollout_inputs``; a drawn
+    reference's values are checked once drawn, before the loop runs). The seeds'
     references are drawn first, in a program of their own (``draw_references``), unless ``make_reference`` is a
     ``FixedReference`` (passed as it is) or ``randomize`` redraws them from each seed's world (then they are drawn
     inside the loop, ``monte_carlo``); either way each run is ``seeded_rollout``'s. Compiled closed loops are
@@ -276,16 +277,20 @@ def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_ref
     is drawn inside), so calls that differ only in gains, bases, keys or the reference's values reuse them.
     """
     keys = check_keys(keys)
-    keys = validate_rollout_inputs(world, world_params, ctrl_params, make_reference(keys[0]), keys, n_steps)
     static, argument = reference_parts(make_reference)
     classes = node_classes((world_params, ctrl_params))
     if static is not FixedReference and getattr(randomize, "reference", None) is None:
         # The seeds' references, drawn in a program of their own that every controller run on these keys shares;
         # the closed loop then compiles only the runs (a quarter fewer fusions). Same values as drawn inside it.
-        references = _jitted_draw_references(make_reference)(keys)
+        keys = validate_rollout_inputs(world, world_params, ctrl_params, None, keys, n_steps)
+        references, first = _jitted_draw_references(make_reference)(keys)
+        from magic_jax.validation import validate_reference
+
+        validate_reference(first)     # the first seed's, as the other path checks make_reference(keys[0])
         traj = _jitted_drawn_monte_carlo(world, randomize, int(n_steps), classes)(
             world_params, ctrl_params, keys, references)
     else:
+        keys = validate_rollout_inputs(world, world_params, ctrl_params, make_reference(keys[0]), keys, n_steps)
         traj = _jitted_monte_carlo(world, static, randomize, int(n_steps), classes)(
             world_params, ctrl_params, keys, argument)
     if check:
@@ -340,10 +345,15 @@ def drawn_monte_carlo(world, world_params, ctrl_params: ControllerParams, refere
 
 
 def _jitted_draw_references(make_reference):
-    """``draw_references`` of ``make_reference``, compiled once per maker (and batch of keys)."""
+    """(``draw_references`` of ``make_reference``, the first seed's reference), compiled once per maker (and batch
+    of keys); the first is what ``run_monte_carlo`` validates."""
     key = ("draw", make_reference)
     if key not in _CACHE:
-        _CACHE[key] = jax.jit(lambda keys: draw_references(make_reference, keys))
+        def draw(keys):
+            references = draw_references(make_reference, keys)
+            return references, jax.tree.map(lambda x: x[0], references)
+
+        _CACHE[key] = jax.jit(draw)
     return _CACHE[key]
 
 
