@@ -84,7 +84,7 @@ def as_matrix(x, size):
         x = as_float(x)
         xp = jnp
     else:
-        x = np.asarray(as_float(x))
+        x = np.asarray(x).astype(jnp.result_type(float))   # as_float's dtype, cast on the host
         xp = np
     if x.ndim == 0:
         out = x * xp.eye(size, dtype=x.dtype)

@@ -66,3 +66,28 @@ def test_enabled_must_be_one_boolean(bad):
     _, _, cp = world_and_controller()
     with pytest.raises(ValueError, match="config.enabled must be a boolean"):
         validate_controller(cp.replace(config=cp.config.replace(enabled=bad)))
+
+
+
+def test_concrete_gains_are_built_on_the_host_with_the_values_jax_gives():
+    from magic_jax.control import as_matrix
+
+    diag, scaled = as_matrix(np.arange(1.0, 8.0), 7), as_matrix(-0.3, 7)
+    np.testing.assert_array_equal(np.asarray(diag), np.asarray(jnp.diag(jnp.arange(1.0, 8.0, dtype=jnp.float32))))
+    np.testing.assert_array_equal(np.asarray(scaled), np.asarray(jnp.float32(-0.3) * jnp.eye(7)))
+    np.testing.assert_array_equal(np.signbit(np.asarray(scaled)), np.signbit(np.asarray(jnp.float32(-0.3) * jnp.eye(7))))
+    assert diag.dtype == scaled.dtype == jnp.float32
+    traced = jax.jit(lambda g: as_matrix(g, 3))(jnp.float32(0.5))      # under jit: JAX's own ops
+    np.testing.assert_array_equal(np.asarray(traced), 0.5 * np.eye(3, dtype=np.float32))
+
+
+def test_a_checkpoint_template_holds_the_shapes_of_a_real_initialisation_and_no_values():
+    from magic_jax.networks import init_mlp_basis
+
+    kw = dict(n=2, m=2, n_theta=4, x_dim=2, feature_dim=3, hidden=(8, 8))
+    abstract = init_mlp_basis(jax.random.key(5), abstract=True, **kw)
+    real = init_mlp_basis(jax.random.key(5), **kw)
+    assert jax.tree.structure(abstract) == jax.tree.structure(real)
+    assert all(isinstance(a, jax.ShapeDtypeStruct) for a in jax.tree.leaves(abstract.params))
+    for a, r in zip(jax.tree.leaves(abstract), jax.tree.leaves(real), strict=True):
+        assert (a.shape, a.dtype) == (r.shape, r.dtype)
