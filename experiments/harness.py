@@ -106,6 +106,8 @@ class VelocityReferenceFn:
     tau_smooth: float
     n_steps: int
     dt: float
+    # a random reference per seed: run_monte_carlo draws them in a program of their own (magic_jax.rollout.draws_apart)
+    draw_apart = True
 
     def __call__(self, key):
         from magic_jax.reference import random_velocity_reference

@@ -137,6 +137,17 @@ def seeded_rollout(world, world_params, ctrl_params: ControllerParams, make_refe
     return rollout(world, wp, ctrl_params, reference, k_world, n_steps)
 
 
+def draws_apart(make_reference, randomize=None) -> bool:
+    """Whether ``run_monte_carlo`` draws the seeds' references in a program of their own (``draw_references``):
+    for a maker that says so (``draw_apart = True``: a random reference per seed, such as
+    `experiments.harness.VelocityReferenceFn`), unless ``randomize`` redraws the reference from each seed's world
+    (a ``reference`` method). Any other maker stays inside the closed loop. There a reference that does not depend
+    on the key is a constant of the program, which XLA folds; the MJX car's closure reference rounds differently
+    (float32, amplified by its ceiling runs) when it becomes an argument, so that is not done behind its back."""
+    return (bool(getattr(make_reference, "draw_apart", False)) and not isinstance(make_reference, FixedReference)
+            and getattr(randomize, "reference", None) is None)
+
+
 def reference_key(key):
     """The key a seed's reference is drawn from (``make_reference(reference_key(key))``): the second half of
     ``split(key)``, independent of the reset's first half and of the randomisation's ``fold_in`` stream."""
@@ -269,17 +280,17 @@ def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_ref
 
     This is the entry point for users and for every experiment, analytic or MJX: bad gains or parameters
     raise ``ValueError`` naming the field before anything is traced (``validate_rollout_inputs``; a drawn
-    reference's values are checked once drawn, before the loop runs). The seeds'
-    references are drawn first, in a program of their own (``draw_references``), unless ``make_reference`` is a
-    ``FixedReference`` (passed as it is) or ``randomize`` redraws them from each seed's world (then they are drawn
-    inside the loop, ``monte_carlo``); either way each run is ``seeded_rollout``'s. Compiled closed loops are
+    reference's values are checked once drawn, before the loop runs). For a maker with ``draw_apart = True`` the
+    seeds' references are drawn first, in a program of their own (``draw_references``, see ``draws_apart``);
+    otherwise they are drawn inside the loop (``monte_carlo``; a ``FixedReference`` is passed as an argument).
+    Either way each run is ``seeded_rollout``'s. Compiled closed loops are
     kept in one cache keyed by (world, randomize, n_steps, the params' classes; and the reference maker where it
     is drawn inside), so calls that differ only in gains, bases, keys or the reference's values reuse them.
     """
     keys = check_keys(keys)
     static, argument = reference_parts(make_reference)
     classes = node_classes((world_params, ctrl_params))
-    if static is not FixedReference and getattr(randomize, "reference", None) is None:
+    if draws_apart(make_reference, randomize):
         # The seeds' references, drawn in a program of their own that every controller run on these keys shares;
         # the closed loop then compiles only the runs (a quarter fewer fusions). Same values as drawn inside it.
         keys = validate_rollout_inputs(world, world_params, ctrl_params, None, keys, n_steps)

@@ -30,6 +30,7 @@ def test_adaptive_held_and_projected_controllers_share_one_program_and_match_the
     held = cp.replace(config=cp.config.replace(enabled=jnp.asarray(False)))
     projected = cp.replace(adaptation=cp.adaptation.replace(projection_rho=jnp.float32(0.05)))
     make_ref = velocity_reference_fn(T, world.dt, v_range=(0.2, 1.0))
+    make_ref.draw_apart = True              # as experiments.harness.VelocityReferenceFn says
     keys = jax.random.split(jax.random.key(3), 4)
     inline = jax.jit(lambda wp, cp, keys: monte_carlo(world, wp, cp, make_ref, keys, T))
     trajs = {}
@@ -50,6 +51,31 @@ def test_adaptive_held_and_projected_controllers_share_one_program_and_match_the
     assert scale.max() <= 0.05 * (1 + 1e-4)
     assert np.linalg.norm(np.linalg.solve(B_n, np.asarray(trajs["adaptive"].phi_theta, np.float64)),
                           axis=(-2, -1)).max() > 0.05     # the set is one the adaptive controller leaves
+
+
+def test_only_makers_that_ask_are_drawn_apart():
+    from experiments.harness import VelocityReferenceFn
+    from magic_jax.rollout import FixedReference, draws_apart
+
+    world, wp, cp = world_and_controller()
+    closure = velocity_reference_fn(T, world.dt)            # a plain maker stays inside the loop, as before
+    assert not draws_apart(closure)
+    assert draws_apart(VelocityReferenceFn((0.0, 1.0), (-0.5, 0.5), (2.0, 6.0), 0.5, T, world.dt))
+    assert not draws_apart(FixedReference(closure(jax.random.key(0))))
+
+    class Redraw:
+        def __call__(self, params, key):
+            return params
+
+        def reference(self, reference, params, key):
+            return reference
+
+    closure.draw_apart = True
+    assert not draws_apart(closure, Redraw())   # a randomisation that redraws the reference keeps it inside
+    del closure.draw_apart
+    before = {k for k in rollout._CACHE if k[0] == "drawn"}
+    run_monte_carlo(world, wp, cp, closure, jax.random.split(jax.random.key(1), 2), T)
+    assert {k for k in rollout._CACHE if k[0] == "drawn"} == before
 
 
 def test_a_switched_off_controller_holds_its_state_in_one_eager_step_too():
