@@ -115,7 +115,7 @@ def pieces(problem: Problem, batch: int, steps: int, small_ops: bool = True) -> 
 CONTROL_FLOW = ("while", "conditional", "call")   # their trace events hold their bodies' events: not counted
 
 
-def fusion_kinds(hlo_text: str) -> dict:
+def thunk_kinds(hlo_text: str) -> dict:
     """{instruction name: kind} of the thunks of an optimised HLO module's text: "library dot" / "library reduce" /
     "library other" for YNNPACK fusions (by their ``op_name``), "xla fusion", "xla dot", "custom call <target>"
     (LAPACK, ...), or "xla <opcode>"; control flow is left out (its events nest its bodies')."""
@@ -139,7 +139,7 @@ def fusion_kinds(hlo_text: str) -> dict:
 
 
 def fusion_profile(problem: Problem, batch: int, top: int = 12) -> dict:
-    """CPU time of one bench call per kind of thunk (`fusion_kinds`) and the top thunks, in microseconds per
+    """CPU time of one bench call per kind of thunk (`thunk_kinds`) and the top thunks, in microseconds per
     seed-step (summed over threads and devices, so it can exceed the wall time)."""
     import tempfile
 
@@ -148,7 +148,7 @@ def fusion_profile(problem: Problem, batch: int, top: int = 12) -> dict:
     f, keys = problem.jax_metrics(), problem.keys(batch)
     args = (problem.wp, problem.cp, keys)
     compiled = f.lower(*args).compile()
-    kinds = fusion_kinds(compiled.as_text())
+    kinds = thunk_kinds(compiled.as_text())
     jax.block_until_ready(compiled(*args))
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d, create_perfetto_trace=True):

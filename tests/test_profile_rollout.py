@@ -3,7 +3,7 @@ dots, library reductions), and a traced bench call attributes its time to fusion
 import os
 
 from experiments.bench_rollout import Problem
-from experiments.profile_rollout import fusion_kinds, fusion_profile
+from experiments.profile_rollout import thunk_kinds, fusion_profile
 
 HLO = """
   %ynn_fusion.21 = f32[1024,200]{1,0} fusion(%a, %b), kind=kCustom, calls=%fc.21, metadata={op_name="jit(run)/vmap()/while/body/closed_call/dot_general" stack_frame_id=626}, backend_config={"outer_dimension_partitions":[],"fusion_config":{"kind":"__ynn_fusion"}}
@@ -16,8 +16,8 @@ HLO = """
 """
 
 
-def test_fusion_kinds_reads_library_and_xla_fusions():
-    assert fusion_kinds(HLO) == {"ynn_fusion.21": "library dot", "ynn_fusion.7": "library reduce",
+def test_thunk_kinds_reads_library_and_xla_fusions():
+    assert thunk_kinds(HLO) == {"ynn_fusion.21": "library dot", "ynn_fusion.7": "library reduce",
                                  "add_maximum_fusion": "xla fusion", "dot.58": "xla dot",
                                  "custom-call.41": "custom call lapack_strsm_ffi", "tuple.1": "xla tuple"}
 
