@@ -49,8 +49,8 @@ DISCRETISATIONS = ("exact", "euler")
 
 @struct.dataclass
 class AdaptationConfig:
-    """Static choices (not traced): which law, which sign of the quadratic term, which discretisation; and whether
-    theta_hat and Gamma adapt at all (``enabled``).
+    """Which law, which sign of the quadratic term, which discretisation (static: not traced), and whether
+    theta_hat and Gamma adapt at all (``enabled``, traced).
 
     ``enabled`` is a leaf, a boolean scalar switched by a `jax.lax.cond` (``adaptation_step``): a controller that
     holds its theta (PD, the held DNN Phi) and one that adapts are then one compiled closed loop, not two. The

@@ -144,8 +144,7 @@ def draws_apart(make_reference, randomize=None) -> bool:
     (a ``reference`` method). Any other maker stays inside the closed loop. There a reference that does not depend
     on the key is a constant of the program, which XLA folds; the MJX car's closure reference rounds differently
     (float32, amplified by its ceiling runs) when it becomes an argument, so that is not done behind its back."""
-    return (bool(getattr(make_reference, "draw_apart", False)) and not isinstance(make_reference, FixedReference)
-            and getattr(randomize, "reference", None) is None)
+    return bool(getattr(make_reference, "draw_apart", False)) and getattr(randomize, "reference", None) is None
 
 
 def reference_key(key):
@@ -165,8 +164,13 @@ def drawn_reference_rollout(world, world_params, ctrl_params: ControllerParams, 
     """``seeded_rollout`` of the seed whose key is ``key``, with its reference already drawn (``draw_references``;
     only for a ``randomize`` without a ``reference`` method, which would redraw it from the seed's world)."""
     k_world, _ = jax.random.split(key)
-    wp = world_params if randomize is None else randomize(world_params, jax.random.fold_in(key, RANDOMIZE_STREAM))
-    return rollout(world, wp, ctrl_params, reference, k_world, n_steps)
+    return rollout(world, seed_world(world_params, key, randomize), ctrl_params, reference, k_world, n_steps)
+
+
+def seed_world(world_params, key, randomize: Callable | None = None):
+    """The world params of the seed whose key is ``key``: ``randomize(world_params, fold_in(key, RANDOMIZE_STREAM))``,
+    or ``world_params`` without a ``randomize``."""
+    return world_params if randomize is None else randomize(world_params, jax.random.fold_in(key, RANDOMIZE_STREAM))
 
 
 def seed_world_and_reference(world_params, make_reference: Callable[[jax.Array], Any], key,
@@ -178,7 +182,7 @@ def seed_world_and_reference(world_params, make_reference: Callable[[jax.Array],
     world params and k_ref, so the reference's per-seed quantities can be drawn from ranges that are leaves of the
     world params (and swept like them)."""
     k_ref = reference_key(key)
-    wp = world_params if randomize is None else randomize(world_params, jax.random.fold_in(key, RANDOMIZE_STREAM))
+    wp = seed_world(world_params, key, randomize)
     reference = make_reference(k_ref)
     retime = getattr(randomize, "reference", None)
     if retime is not None:
@@ -288,7 +292,6 @@ def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_ref
     is drawn inside), so calls that differ only in gains, bases, keys or the reference's values reuse them.
     """
     keys = check_keys(keys)
-    static, argument = reference_parts(make_reference)
     classes = node_classes((world_params, ctrl_params))
     if draws_apart(make_reference, randomize):
         # The seeds' references, drawn in a program of their own that every controller run on these keys shares;
@@ -302,6 +305,7 @@ def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_ref
             world_params, ctrl_params, keys, references)
     else:
         keys = validate_rollout_inputs(world, world_params, ctrl_params, make_reference(keys[0]), keys, n_steps)
+        static, argument = reference_parts(make_reference)
         traj = _jitted_monte_carlo(world, static, randomize, int(n_steps), classes)(
             world_params, ctrl_params, keys, argument)
     if check:
