@@ -315,7 +315,12 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
     controllers = make_controllers(config, law, basis, info)
     n_steps = int(round(config.duration_s / config.dt))
 
-    def evaluate(speed, run_seeds, keep, world=world, params=params, controllers=controllers, label=""):
+    # the sweep's seeds are the first sweep_seeds: the circle runs in calls of that many seeds, so the sweep's
+    # speeds reuse its compiled loops (harness.run_in_batches; the same numbers as one call)
+    sweep_batch = min(int(config.sweep_seeds), len(seeds)) if config.speed_sweep else None
+
+    def evaluate(speed, run_seeds, keep, world=world, params=params, controllers=controllers, label="",
+                 batch_size=None):
         _, ref = circle_reference(config, speed)
         p = circle_start(config, params, speed)
         per_run = {}
@@ -329,10 +334,10 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
         stats, trajs = harness.evaluate(world, p, controllers, FixedReference(ref), run_seeds, n_steps,
                                         randomize=BoundaryLayout(config.layout_angle_deg, config.layout_shift_m),
                                         stats_fn=stats_fn, label=f"circle {speed} m/s{label}", say=say,
-                                        metric="e_perp_rms", keep=keep)
+                                        metric="e_perp_rms", keep=keep, batch_size=batch_size)
         return stats, trajs, per_run
 
-    stats, trajs, per_run = evaluate(config.speed, seeds, keep=figures)
+    stats, trajs, per_run = evaluate(config.speed, seeds, keep=figures, batch_size=sweep_batch)
     if config.oracles:
         ow, op = oracle_world(world, params)
         ostats, otrajs, oper = evaluate(config.speed, seeds, keep=figures, world=ow, params=op,

@@ -59,14 +59,41 @@ def fixed_reference(reference):
     return lambda key: reference
 
 
+def run_in_batches(world, world_params, cp, make_reference, keys, n_steps: int, batch_size: int | None = None,
+                   randomize=None):
+    """`run_monte_carlo` of ``keys`` as NumPy, in calls of ``batch_size`` seeds (None: one call of all).
+
+    Every call has the same batch, so runs of other seed counts (a sweep over fewer seeds) share its compiled
+    loop: the last call is filled up with copies of its last key, and those rows are dropped. Each seed's run is
+    independent of the others under vmap, so the rows are those of one call over all the keys.
+    """
+    if batch_size is not None and (isinstance(batch_size, bool) or int(batch_size) != batch_size or batch_size < 1):
+        raise ValueError(f"batch_size must be a positive number of seeds or None, got {batch_size!r}")
+    n = int(keys.shape[0])
+    if batch_size is None or int(batch_size) == n:
+        return jax.tree.map(np.asarray, run_monte_carlo(world, world_params, cp, make_reference, keys, n_steps,
+                                                        randomize=randomize, check=False))
+    b = int(batch_size)
+    parts = []
+    for start in range(0, n, b):
+        chunk = keys[start:start + b]
+        if chunk.shape[0] < b:
+            chunk = jnp.concatenate([chunk, jnp.repeat(chunk[-1:], b - chunk.shape[0], axis=0)])
+        parts.append(jax.tree.map(np.asarray, run_monte_carlo(world, world_params, cp, make_reference, chunk,
+                                                              n_steps, randomize=randomize, check=False)))
+    return jax.tree.map(lambda *x: np.concatenate(x)[:n], *parts)
+
+
 def evaluate(world, world_params, controllers: dict, make_reference, seeds, n_steps: int, *, randomize=None,
-             stats_fn=None, label: str = "", say=print, metric: str = "cumulative_error", keep: bool = True):
+             stats_fn=None, label: str = "", say=print, metric: str = "cumulative_error", keep: bool = True,
+             batch_size: int | None = None):
     """Run every controller over ``seeds`` (one jitted Monte-Carlo per controller) and summarise it.
 
     ``stats_fn(name, traj) -> dict`` replaces ``controller_statistics``; ``keep`` returns the trajectories
     (as NumPy) for figures. A seed that goes NaN/inf does not stop the run or touch the other seeds (they are
     independent under vmap): every controller's stats carry the ``divergence_record`` (``n_seeds``,
     ``n_finite``, ``diverged_seeds`` with each seed's first non-finite step) and each metric's ``n``.
+    ``batch_size`` runs the seeds in calls of that many (`run_in_batches`; the same numbers).
     Returns (stats by controller, trajectories by controller or {}).
     """
     from tqdm import tqdm
@@ -79,8 +106,7 @@ def evaluate(world, world_params, controllers: dict, make_reference, seeds, n_st
     for name, cp in bar:
         bar.set_postfix_str(name)
         t0 = time.time()
-        traj = jax.tree.map(np.asarray, run_monte_carlo(world, world_params, cp, make_reference, keys, n_steps,
-                                                        randomize=randomize, check=False))
+        traj = run_in_batches(world, world_params, cp, make_reference, keys, n_steps, batch_size, randomize)
         if stats_fn is None:
             stats[name] = controller_statistics(traj, world.dt, seeds=seeds)
         else:

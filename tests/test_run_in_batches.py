@@ -1,0 +1,49 @@
+"""`experiments.harness.run_in_batches`: the seeds run in calls of one batch size (the last filled up), so runs of
+other seed counts share that compiled loop, and every seed's row is the one a single call over all seeds gives."""
+import jax
+import numpy as np
+import pytest
+
+from experiments import harness
+from magic_jax import rollout
+from tests.helpers import velocity_reference_fn, world_and_controller
+
+DT, T = 0.05, 30
+MAKE_REF = velocity_reference_fn(T, DT)
+
+
+def _leaves_equal(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_batched_rows_equal_one_call_and_share_one_loop():
+    world, wp, cp = world_and_controller(dt=DT)
+    keys = harness.seed_keys(range(7))
+    whole = harness.run_in_batches(world, wp, cp, MAKE_REF, keys, T)
+    rollout._CACHE.clear()
+    batched = harness.run_in_batches(world, wp, cp, MAKE_REF, keys, T, batch_size=3)   # 3 + 3 + 1 (filled to 3)
+    assert jax.tree.leaves(batched)[0].shape[0] == 7
+    _leaves_equal(whole, batched)
+    programs = set(rollout._CACHE)
+    # fewer seeds than the batch: the same compiled loop (keys filled up to 3), the first seeds' rows
+    few = harness.run_in_batches(world, wp, cp, MAKE_REF, keys[:2], T, batch_size=3)
+    assert set(rollout._CACHE) == programs
+    _leaves_equal(jax.tree.map(lambda x: x[:2], whole), jax.tree.map(np.asarray, few))
+
+
+def test_evaluate_batch_size_gives_the_same_statistics():
+    world, wp, cp = world_and_controller(dt=DT)
+    quiet = lambda *a, **k: None   # noqa: E731
+    one, _ = harness.evaluate(world, wp, {"c": cp}, MAKE_REF, range(5), T, say=quiet, keep=False)
+    two, _ = harness.evaluate(world, wp, {"c": cp}, MAKE_REF, range(5), T, say=quiet, keep=False, batch_size=2)
+    assert one == two
+
+
+@pytest.mark.parametrize("bad", [0, -3])
+def test_bad_batch_size_is_a_value_error(bad):
+    world, wp, cp = world_and_controller(dt=DT)
+    with pytest.raises(ValueError, match="batch_size"):
+        harness.run_in_batches(world, wp, cp, MAKE_REF, harness.seed_keys(range(4)), T, batch_size=bad)
