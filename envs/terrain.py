@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 
@@ -44,9 +45,9 @@ def block_layout(shape=(120, 240), blocks=(4, 6), n_terrains: int = 3, key=None)
     if rows % br or cols % bc:
         raise ValueError(f"map shape {shape} must be divisible by blocks {blocks}")
     if key is None:
-        ids = (jnp.arange(br)[:, None] + jnp.arange(bc)[None, :]) % n_terrains
-    else:
-        ids = jax.random.randint(key, (br, bc), 0, n_terrains)
+        ids = (np.arange(br)[:, None] + np.arange(bc)[None, :]) % n_terrains   # integers: NumPy, nothing to compile
+        return jnp.asarray(np.repeat(np.repeat(ids, rows // br, axis=0), cols // bc, axis=1).astype(np.int32))
+    ids = jax.random.randint(key, (br, bc), 0, n_terrains)
     return jnp.repeat(jnp.repeat(ids, rows // br, axis=0), cols // bc, axis=1).astype(jnp.int32)
 
 

@@ -45,8 +45,7 @@ def constant_phi(n: int = 2, m: int = 2) -> ConstantBasis:
     Phi_i has a single 1 at entry (i // m, i % m), so Phi theta = theta reshaped row-major to (n, m)
     and theta = vec(B - B_n) is the control-matrix error itself (n_theta = n * m).
     """
-    eye = jnp.eye(n * m)
-    return ConstantBasis(matrices=eye.reshape(n, m, n * m))
+    return ConstantBasis(matrices=jnp.asarray(np.eye(n * m).reshape(n, m, n * m)))   # NumPy: nothing to compile
 
 
 @struct.dataclass
@@ -71,7 +70,13 @@ class FeatureLinearBasis:
 
 def terrain_oracle_basis(B_n: jnp.ndarray, eta: jnp.ndarray) -> FeatureLinearBasis:
     """FeatureLinearBasis for one-hot features and B = eta_j B_n: Phi_i(E) = sum_j E_j (eta_j - 1) B_n[i] e_i."""
-    return feature_linear_from_matrices((jnp.asarray(eta) - 1.0)[:, None, None] * jnp.asarray(B_n)[None])
+    return FeatureLinearBasis(matrices=_oracle_matrices(jnp.asarray(eta), jnp.asarray(B_n)))
+
+
+@jax.jit
+def _oracle_matrices(eta, B_n):
+    """The matrices of `terrain_oracle_basis`, in one compiled program."""
+    return _spread_over_theta((eta - 1.0)[:, None, None] * B_n[None])
 
 
 @struct.dataclass
@@ -169,9 +174,19 @@ def feature_linear_from_matrices(C: jnp.ndarray) -> FeatureLinearBasis:
     """FeatureLinearBasis with Phi(E) 1 = sum_j E_j C_j for per-feature control-matrix errors C (p, n, m): entry
     (a, b) of C_j goes to component a m + b of theta, so theta = 1 gives the C's and theta = 0 gives B_n."""
     C = jnp.asarray(C)
+    if C.ndim != 3:
+        raise ValueError(f"C must be per-feature control-matrix errors (p, n, m), got shape {C.shape}")
+    return FeatureLinearBasis(matrices=_spread_jitted(C))
+
+
+def _spread_over_theta(C):
+    """(p, n, m) -> (p, n, m, n m): entry (a, b) of each C_j on theta component a m + b (products with 0 and 1)."""
     p, n, m = C.shape
-    units = jnp.eye(n * m).reshape(n, m, n * m)
-    return FeatureLinearBasis(matrices=C[..., None] * units[None])
+    units = np.eye(n * m).reshape(n, m, n * m).astype(C.dtype)
+    return C[..., None] * units[None]
+
+
+_spread_jitted = jax.jit(_spread_over_theta)
 
 
 def fit_feature_control_matrices(E, u, y) -> jnp.ndarray:

@@ -7,6 +7,7 @@ shows. The map's geometry (cells in metres, the features under the robot) belong
 """
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 
 import jax
@@ -43,6 +44,13 @@ def expand_layout(layout, map_shape: tuple[int, int] = MAP_SHAPE) -> jax.Array:
     r, c = layout.shape
     if r > h or c > w:
         raise ValueError(f"layout {layout.shape} is finer than the map {map_shape}")
+    return _expand_layout(layout, (h, w))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _expand_layout(layout, map_shape):
+    """Cell (i, j) <- region (i r // H, j c // W): one compiled gather (integer indexing only)."""
+    (h, w), (r, c) = map_shape, layout.shape
     rows = (np.arange(h) * r) // h
     cols = (np.arange(w) * c) // w
     return layout[rows[:, None], cols[None, :]]
@@ -72,11 +80,17 @@ def build_feature_map(feature_images, layout, map_shape: tuple[int, int] = MAP_S
     stack = _stack_feature_images(feature_images)
     ids = expand_layout(layout, map_shape)
     if not isinstance(ids, jax.core.Tracer):
-        lo, hi = int(ids.min()), int(ids.max())
+        lo, hi = int(np.min(ids)), int(np.max(ids))
         if lo < 0 or hi >= stack.shape[0]:
             raise ValueError(f"layout has terrain ids in [{lo}, {hi}] but only {stack.shape[0]} feature images")
-    rows = np.arange(map_shape[0]) % stack.shape[1]
-    cols = np.arange(map_shape[1]) % stack.shape[2]
+    return _tile_stack(stack, ids)
+
+
+@jax.jit
+def _tile_stack(stack, ids):
+    """Cell (i, j) <- feature (i mod h, j mod w) of terrain ids[i, j]: one compiled gather."""
+    rows = np.arange(ids.shape[0]) % stack.shape[1]
+    cols = np.arange(ids.shape[1]) % stack.shape[2]
     return stack[ids, rows[:, None], cols[None, :]]
 
 
