@@ -7,6 +7,7 @@ and ``k_psi`` of the position reference (`eq:v_I_error`, `eq:kinematic_angle`), 
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 # tab:control_coeffs_sim (the same for constant Phi and DNN Phi)
 SIM = {"k_d": (0.05, 0.1), "gamma0": 0.01, "R": 0.1, "Q": 1.0, "lam": 0.01}
@@ -68,10 +69,16 @@ def tracked_controllers(gains, A, B, dt, adaptation: dict, which, basis=None, in
                   u_min=u_min, u_max=u_max)
     law = adaptation.get("law", "full")
 
+    # Where the whitened controllers run too, the DNN ones take the basis as WhitenedBasis(basis, I): the same Phi
+    # (Phi I = Phi exactly, each entry one product with 1 plus products with 0), so DNN Phi and its whitened form
+    # are one compiled loop.
+    shares_white = any(w.startswith("dnn_phi_white") for w in which)
+
     def dnn(theta0, adapt):
         if basis is None:
             raise ValueError("DNN controllers need a trained basis")
-        return make_controller(basis=basis, theta0=jnp.asarray(theta0, jnp.float32), adapt=adapt, law=law, **common)
+        b = WhitenedBasis(basis, jnp.asarray(np.eye(basis.shape[-1]), jnp.float32)) if shares_white else basis
+        return make_controller(basis=b, theta0=jnp.asarray(theta0, jnp.float32), adapt=adapt, law=law, **common)
 
     def never_worse(kind, project):
         if basis is None or stats is None:

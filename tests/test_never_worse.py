@@ -292,3 +292,43 @@ def test_degradation_report_gives_the_extra_rows_of_every_run_that_ran_them():
     text = "\n".join(mjx_degradation._never_worse_text(summary))
     assert "(with the fault)" in text and "(without the fault)" in text and "box)" not in text
     assert text.count("`oracle_phi` is the ceiling") == 1 and text.count("Against constant Phi:") == 2
+
+
+def test_dnn_controllers_share_the_whitened_program_with_the_same_runs():
+    """Where the whitened controllers run, experiments.gains gives the DNN ones WhitenedBasis(basis, I): Phi I is
+    Phi exactly, and DNN Phi and its whitened form become one compiled loop."""
+    from envs.terrain import TerrainMap
+    from envs.tracked_analytic import TrackedAnalyticWorld
+    from experiments import gains as paper_gains
+    from experiments.harness import BasisStatistics
+    from magic_jax import rollout
+    from magic_jax.reference import random_velocity_reference
+    from magic_jax.vehicle import nominal_matrices
+
+    base = mlp()
+    x, e, u = samples(5, rows=50)
+    eye = WhitenedBasis(base, jnp.asarray(np.eye(6), jnp.float32))
+    np.testing.assert_array_equal(jax.vmap(eye)(x, e), jax.vmap(base)(x, e))       # bit for bit
+
+    terrain = TerrainMap(terrain_ids=jnp.zeros((4, 4), jnp.int32),
+                         features=jax.random.normal(jax.random.key(0), (4, 4, 5)), eta=jnp.array([0.6]),
+                         cell_size=jnp.asarray(20.0), origin=jnp.full(2, -40.0))
+    world = TrackedAnalyticWorld(dt=0.05, feature_dim=5, wrap_map=True)
+    wp = world.default_params(terrain=terrain)
+    A, B = nominal_matrices(wp.vehicle)
+    info = {"theta_converged": 0.1 * np.ones(6), "theta_r": np.zeros(6)}
+    F = np.asarray(regressor_information(base, x, e, u))
+    stats = BasisStatistics(F_dnn=F, F_const=np.asarray(regressor_information(constant_phi(), x, e, u)), rows=50)
+    adaptation = {"law": "full", "gamma_sign": -1.0, "discretisation": "exact"}
+    table = paper_gains.table("sim")
+    alone = paper_gains.tracked_controllers(table, A, B, 0.05, adaptation, ("dnn_phi",), basis=base, info=info)
+    shared = paper_gains.tracked_controllers(table, A, B, 0.05, adaptation, ("dnn_phi", "dnn_phi_white"),
+                                             basis=base, info=info, stats=stats)
+    assert alone["dnn_phi"].basis is base                    # nothing changes where no whitened controller runs
+    assert rollout.node_classes((wp, shared["dnn_phi"])) == rollout.node_classes((wp, shared["dnn_phi_white"]))
+    keys = jnp.stack([jax.random.key(s) for s in range(2)])
+    ref = lambda k: random_velocity_reference(k, 30, 0.05)  # noqa: E731
+    a = rollout.run_monte_carlo(world, wp, alone["dnn_phi"], ref, keys, 30)
+    b = rollout.run_monte_carlo(world, wp, shared["dnn_phi"], ref, keys, 30)
+    for p, q in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(p), np.asarray(q))
