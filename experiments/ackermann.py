@@ -305,6 +305,9 @@ def sweep_target(config, scenario: str, names, cache: dict):
 def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=True) -> dict:
     config = AckermannConfig.coerce(config)
     circle_reference(config, config.speed)      # an unknown reference fails here, before any work
+    if config.speed_sweep and (isinstance(config.sweep_seeds, bool) or not isinstance(config.sweep_seeds, int)
+                               or config.sweep_seeds < 1):
+        raise ValueError(f"sweep_seeds must be a positive number of seeds, got {config.sweep_seeds!r}")
     seeds = [int(s) for s in seeds]
     harness.seed_keys(seeds)
     say = print if verbose else (lambda *a, **k: None)
@@ -316,8 +319,9 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
     n_steps = int(round(config.duration_s / config.dt))
 
     # the sweep's seeds are the first sweep_seeds: the circle runs in calls of that many seeds, so the sweep's
-    # speeds reuse its compiled loops (harness.run_in_batches; the same numbers as one call)
-    sweep_batch = min(int(config.sweep_seeds), len(seeds)) if config.speed_sweep else None
+    # speeds reuse its compiled loops (harness.run_in_batches; PD and constant Phi bit for bit as one call, DNN Phi
+    # to float32 rounding: docs/ackermann.md)
+    sweep_batch = min(config.sweep_seeds, len(seeds)) if config.speed_sweep else None
 
     def evaluate(speed, run_seeds, keep, world=world, params=params, controllers=controllers, label="",
                  batch_size=None):

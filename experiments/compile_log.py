@@ -4,7 +4,7 @@ program and per experiment.
     JAX_LOG_COMPILES=1 python -m experiments eval --seeds 40 > eval.log 2>&1
     python -m experiments.compile_log eval.log [--top 15]
 
-Experiments are split at the CLI's ``== name`` lines. Each program is named as JAX logs it (``jit(loop)``; a
+Experiments are split at the CLI's ``== name (N seeds)`` and ``== name: ...`` lines. Each program is named as JAX logs it (``jit(loop)``; a
 traced function by its Python name). Prints one table per experiment: seconds of tracing, lowering (jaxpr to MLIR)
 and XLA compiling, and how many XLA compiles, for the ``--top`` programs by total time and for all of them.
 """
@@ -16,7 +16,8 @@ import re
 
 _STAGE = re.compile(r"Finished (tracing \+ transforming|tracing|jaxpr to MLIR module conversion|XLA compilation) "
                     r"(?:of |for )?(\S+?)(?: for (?:jit|pjit))? in ([0-9.eE+-]+) sec")
-_EXPERIMENT = re.compile(r"^== (\S+)")
+_EXPERIMENT = re.compile(r"^== (\w+) \(\d+ seeds?\)")   # the CLI's header of each experiment
+_FINISHED = re.compile(r"^== (\w+): ")                        # ... and its last line
 _KIND = {"tracing + transforming": "trace", "tracing": "trace", "jaxpr to MLIR module conversion": "lower",
          "XLA compilation": "xla"}
 
@@ -24,11 +25,18 @@ _KIND = {"tracing + transforming": "trace", "tracing": "trace", "jaxpr to MLIR m
 def parse(lines) -> dict:
     """{experiment: {program: {"trace": s, "lower": s, "xla": s, "compiles": n}}} of a JAX_LOG_COMPILES log."""
     out = collections.OrderedDict()
-    current = "(before any experiment)"
+    unnamed = "(outside any experiment)"
+    current = unnamed
     for line in lines:
         m = _EXPERIMENT.match(line)
         if m:
             current = m.group(1)
+            continue
+        m = _FINISHED.match(line)
+        if m:
+            if current == unnamed and unnamed in out:          # one experiment run alone prints no header
+                out[m.group(1)] = out.pop(unnamed)
+            current = unnamed
             continue
         m = _STAGE.search(line)
         if not m:

@@ -8,12 +8,13 @@
 #       --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d .whl $p; done
 # (4.5 MB; the bench imports no MuJoCo). Then, through the device tool:
 #   run(command="bash experiments/gpu_batch.sh full", carry=[".whl"], timeout_s=590)
-# Budgets: full (about 570 s at most), short (about 400 s), tiny and micro (the DNN rows at 65 536 and the sweep).
+# Budgets (the steps' timeouts plus about 40 s of set-up): full 560 s at most, short 440 s, tiny and micro
+# 270 s (the DNN rows at 65 536 and the sweep; DT=<s> lowers the DNN step's 230 s).
 # Every step has its own timeout, so one hang keeps the rest; outputs (JSON lines) land in $OUT.
 # Usage: bash experiments/gpu_batch.sh [full|short|tiny|micro]   (DT=<s> caps the DNN bench's timeout)
 budget=${1:-full}
 case $budget in
-  full)  B=1024,16384,65536,262144; BC=1024,16384,65536,262144; R=3; SP=1000; TS=120;;
+  full)  B=1024,16384,65536,262144; BC=1024,16384,65536,262144; R=3; SP=1000; TS=100;;
   short) B=1024,65536,262144;      BC=65536;                    R=2; SP=1000; TS=60;;
   tiny)  B=65536;                   BC=;                          R=2; SP=1000; TS=0;;
   micro) B=65536;                   BC=;                          R=1; SP=1000; TS=0;;
@@ -29,18 +30,18 @@ for w in .whl/*.whl; do python3 -m pip install -q --no-index --no-deps --no-comp
 export PYTHONPATH=/tmp/site
 python3 -c "import jax, jaxlib, numpy, flax, optax; print('jax', jax.__version__, 'jaxlib', jaxlib.__version__, 'numpy', numpy.__version__, 'flax', flax.__version__, 'optax', optax.__version__, jax.devices())" 2>&1 | tail -3 | tee $OUT/env.txt
 el "installed"
-timeout ${DT:-260} python3 -m experiments.bench_rollout --phi dnn --batches $B --numpy-max 0 --repeats $R \
+timeout ${DT:-230} python3 -m experiments.bench_rollout --phi dnn --batches $B --numpy-max 0 --repeats $R \
   --sweep-points $SP --sweep-seeds 40 --sweep-budget-gib 40 2>$OUT/rollout_dnn.err | tee $OUT/rollout_dnn.jsonl
-el "dnn rc=$?"; tail -5 $OUT/rollout_dnn.err
+el "dnn rc=${PIPESTATUS[0]}"; tail -5 $OUT/rollout_dnn.err
 if [ -n "$BC" ]; then
-timeout 120 python3 -m experiments.bench_rollout --phi constant --batches $BC --numpy-max 0 --repeats $R \
+timeout 90 python3 -m experiments.bench_rollout --phi constant --batches $BC --numpy-max 0 --repeats $R \
   2>$OUT/rollout_const.err | tee $OUT/rollout_const.jsonl
-el "const rc=$?"; tail -3 $OUT/rollout_const.err
+el "const rc=${PIPESTATUS[0]}"; tail -3 $OUT/rollout_const.err
 fi
 if [ "$TS" -gt 0 ]; then
 timeout $TS python3 -m experiments.bench_scaling 2>$OUT/scaling.err | tee $OUT/scaling.jsonl
-el "scaling rc=$?"; tail -3 $OUT/scaling.err
+el "scaling rc=${PIPESTATUS[0]}"; tail -3 $OUT/scaling.err
 timeout $TS python3 -m experiments.bench_training --ks 4096,16384 --skip-numpy --min-time 5 2>$OUT/training.err | tee $OUT/training.jsonl
-el "training rc=$?"; tail -3 $OUT/training.err
+el "training rc=${PIPESTATUS[0]}"; tail -3 $OUT/training.err
 fi
 el "done"

@@ -8,6 +8,7 @@ the closed loop.
 from __future__ import annotations
 
 import dataclasses
+import operator
 import os
 import time
 
@@ -16,7 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from magic_jax.metrics import seed_statistics
-from magic_jax.rollout import divergence_record, first_nonfinite_steps, run_monte_carlo, trajectory_metrics
+from magic_jax.rollout import (check_keys, divergence_record, first_nonfinite_steps, run_monte_carlo,
+                               trajectory_metrics)
 
 
 def seed_keys(seeds) -> jax.Array:
@@ -65,15 +67,22 @@ def run_in_batches(world, world_params, cp, make_reference, keys, n_steps: int, 
 
     Every call has the same batch, so runs of other seed counts (a sweep over fewer seeds) share its compiled
     loop: the last call is filled up with copies of its last key, and those rows are dropped. Each seed's run is
-    independent of the others under vmap, so the rows are those of one call over all the keys.
+    independent of the others under vmap. Without matrix products over the batch (PD, constant Phi) the rows are
+    those of one call over all the keys, bit for bit; a DNN basis's products over fewer rows can round differently
+    (the analytic car's DNN rows moved by up to 1.2e-5 relative: docs/ackermann.md).
     """
-    if batch_size is not None and (isinstance(batch_size, bool) or int(batch_size) != batch_size or batch_size < 1):
-        raise ValueError(f"batch_size must be a positive number of seeds or None, got {batch_size!r}")
+    keys = check_keys(keys)
+    if batch_size is not None:
+        try:
+            b = operator.index(batch_size)
+        except TypeError:
+            b = None
+        if b is None or isinstance(batch_size, bool) or b < 1:
+            raise ValueError(f"batch_size must be a positive number of seeds or None, got {batch_size!r}")
     n = int(keys.shape[0])
-    if batch_size is None or int(batch_size) == n:
+    if batch_size is None or b == n:
         return jax.tree.map(np.asarray, run_monte_carlo(world, world_params, cp, make_reference, keys, n_steps,
                                                         randomize=randomize, check=False))
-    b = int(batch_size)
     parts = []
     for start in range(0, n, b):
         chunk = keys[start:start + b]
@@ -93,7 +102,7 @@ def evaluate(world, world_params, controllers: dict, make_reference, seeds, n_st
     (as NumPy) for figures. A seed that goes NaN/inf does not stop the run or touch the other seeds (they are
     independent under vmap): every controller's stats carry the ``divergence_record`` (``n_seeds``,
     ``n_finite``, ``diverged_seeds`` with each seed's first non-finite step) and each metric's ``n``.
-    ``batch_size`` runs the seeds in calls of that many (`run_in_batches`; the same numbers).
+    ``batch_size`` runs the seeds in calls of that many (`run_in_batches`).
     Returns (stats by controller, trajectories by controller or {}).
     """
     from tqdm import tqdm

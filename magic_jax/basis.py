@@ -117,7 +117,9 @@ class WhitenedBasis:
     transform: jnp.ndarray  # (k, k)
 
     def __call__(self, x: jnp.ndarray, features: jnp.ndarray) -> jnp.ndarray:
-        return jnp.einsum("nmk,kj->nmj", self.base(x, features), self.transform)
+        # HIGHEST: full float32 products on every backend (a GPU's default may use TF32), so T = I gives Phi exactly
+        return jnp.einsum("nmk,kj->nmj", self.base(x, features), self.transform,
+                          precision=jax.lax.Precision.HIGHEST)
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -182,7 +184,7 @@ def feature_linear_from_matrices(C: jnp.ndarray) -> FeatureLinearBasis:
 def _spread_over_theta(C):
     """(p, n, m) -> (p, n, m, n m): entry (a, b) of each C_j on theta component a m + b (products with 0 and 1)."""
     p, n, m = C.shape
-    units = np.eye(n * m).reshape(n, m, n * m).astype(C.dtype)
+    units = jnp.eye(n * m).reshape(n, m, n * m)     # a constant of the jitted program; promotes C as before
     return C[..., None] * units[None]
 
 

@@ -28,9 +28,11 @@ def test_batched_rows_equal_one_call_and_share_one_loop():
     assert jax.tree.leaves(batched)[0].shape[0] == 7
     _leaves_equal(whole, batched)
     programs = set(rollout._CACHE)
+    assert [f._cache_size() for f in rollout._CACHE.values()] == [1]   # one compiled loop, for batches of 3
     # fewer seeds than the batch: the same compiled loop (keys filled up to 3), the first seeds' rows
     few = harness.run_in_batches(world, wp, cp, MAKE_REF, keys[:2], T, batch_size=3)
     assert set(rollout._CACHE) == programs
+    assert [f._cache_size() for f in rollout._CACHE.values()] == [1]   # still the one program of batch 3
     _leaves_equal(jax.tree.map(lambda x: x[:2], whole), jax.tree.map(np.asarray, few))
 
 
@@ -42,8 +44,14 @@ def test_evaluate_batch_size_gives_the_same_statistics():
     assert one == two
 
 
-@pytest.mark.parametrize("bad", [0, -3])
+@pytest.mark.parametrize("bad", [0, -3, 2.5, True, "4", float("nan")])
 def test_bad_batch_size_is_a_value_error(bad):
     world, wp, cp = world_and_controller(dt=DT)
     with pytest.raises(ValueError, match="batch_size"):
         harness.run_in_batches(world, wp, cp, MAKE_REF, harness.seed_keys(range(4)), T, batch_size=bad)
+
+
+def test_no_keys_is_a_value_error():
+    world, wp, cp = world_and_controller(dt=DT)
+    with pytest.raises(ValueError, match="keys"):
+        harness.run_in_batches(world, wp, cp, MAKE_REF, harness.seed_keys(range(3))[:0], T, batch_size=2)
