@@ -18,8 +18,13 @@ _STAGE = re.compile(r"Finished (tracing \+ transforming|tracing|jaxpr to MLIR mo
                     r"(?:of |for )?(\S+?)(?: for (?:jit|pjit))? in ([0-9.eE+-]+) sec")
 _EXPERIMENT = re.compile(r"^== (\w+) \(\d+ seeds?\)")   # the CLI's header of each experiment
 _FINISHED = re.compile(r"^== (\w+): ")                        # ... and its last line
+_STAGES = ("trace", "lower", "xla")
 _KIND = {"tracing + transforming": "trace", "tracing": "trace", "jaxpr to MLIR module conversion": "lower",
          "XLA compilation": "xla"}
+
+
+def _record() -> dict:
+    return {**{k: 0.0 for k in _STAGES}, "compiles": 0}
 
 
 def parse(lines) -> dict:
@@ -43,19 +48,19 @@ def parse(lines) -> dict:
             continue
         kind, name, seconds = _KIND[m.group(1)], m.group(2), float(m.group(3))
         name = name if name.startswith(("jit(", "pmap(")) else f"jit({name})"
-        prog = out.setdefault(current, {}).setdefault(name, {"trace": 0.0, "lower": 0.0, "xla": 0.0, "compiles": 0})
+        prog = out.setdefault(current, {}).setdefault(name, _record())
         prog[kind] += seconds
         prog["compiles"] += kind == "xla"
     return out
 
 
 def table(programs: dict, top: int) -> list[str]:
-    rows = sorted(programs.items(), key=lambda kv: -(kv[1]["trace"] + kv[1]["lower"] + kv[1]["xla"]))
-    total = {k: sum(p[k] for p in programs.values()) for k in ("trace", "lower", "xla", "compiles")}
+    rows = sorted(programs.items(), key=lambda kv: -sum(kv[1][k] for k in _STAGES))
+    total = {k: sum(p[k] for p in programs.values()) for k in (*_STAGES, "compiles")}
     lines = ["| program | compiles | trace s | lower s | XLA s | total s |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for name, p in rows[:top] + [("**all**", total)]:
         lines.append(f"| {name} | {p['compiles']} | {p['trace']:.2f} | {p['lower']:.2f} | {p['xla']:.2f} | "
-                     f"{p['trace'] + p['lower'] + p['xla']:.2f} |")
+                     f"{sum(p[k] for k in _STAGES):.2f} |")
     return lines
 
 
@@ -69,7 +74,7 @@ def main(argv=None) -> dict:
     for experiment, programs in parsed.items():
         print(f"\n## {experiment}\n")
         print("\n".join(table(programs, args.top)))
-    every = collections.defaultdict(lambda: {"trace": 0.0, "lower": 0.0, "xla": 0.0, "compiles": 0})
+    every = collections.defaultdict(_record)
     for programs in parsed.values():
         for name, prog in programs.items():
             for k, v in prog.items():

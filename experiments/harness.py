@@ -81,16 +81,15 @@ def run_in_batches(world, world_params, cp, make_reference, keys, n_steps: int, 
             raise ValueError(f"batch_size must be a positive number of seeds or None, got {batch_size!r}")
     n = int(keys.shape[0])
     if batch_size is None or b == n:
-        return jax.tree.map(np.asarray, run_monte_carlo(world, world_params, cp, make_reference, keys, n_steps,
-                                                        randomize=randomize, check=False))
-    parts = []
-    for start in range(0, n, b):
-        chunk = keys[start:start + b]
-        if chunk.shape[0] < b:
-            chunk = jnp.concatenate([chunk, jnp.repeat(chunk[-1:], b - chunk.shape[0], axis=0)])
-        parts.append(jax.tree.map(np.asarray, run_monte_carlo(world, world_params, cp, make_reference, chunk,
-                                                              n_steps, randomize=randomize, check=False)))
-    return jax.tree.map(lambda *x: np.concatenate(x)[:n], *parts)
+        chunks = [keys]
+    else:
+        chunks = [keys[start:start + b] for start in range(0, n, b)]
+        if chunks[-1].shape[0] < b:
+            chunks[-1] = jnp.concatenate([chunks[-1], jnp.repeat(chunks[-1][-1:], b - chunks[-1].shape[0], axis=0)])
+    parts = [jax.tree.map(np.asarray, run_monte_carlo(world, world_params, cp, make_reference, chunk, n_steps,
+                                                      randomize=randomize, check=False)) for chunk in chunks]
+    # one call of exactly the keys as it is; otherwise the calls' rows in order, the filled-up ones dropped
+    return parts[0] if chunks[0] is keys else jax.tree.map(lambda *x: np.concatenate(x)[:n], *parts)
 
 
 def evaluate(world, world_params, controllers: dict, make_reference, seeds, n_steps: int, *, randomize=None,

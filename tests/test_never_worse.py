@@ -23,6 +23,21 @@ def samples(key, rows=400, feature_dim=5):
             jax.random.uniform(ku, (rows, 2), minval=-1.0, maxval=1.0))
 
 
+def feature_world():
+    """(world, params, A_n, B_n): the analytic tracked world on one terrain (eta 0.6) with random 5-d features."""
+    from envs.terrain import TerrainMap
+    from envs.tracked_analytic import TrackedAnalyticWorld
+    from magic_jax.vehicle import nominal_matrices
+
+    terrain = TerrainMap(terrain_ids=jnp.zeros((4, 4), jnp.int32),
+                         features=jax.random.normal(jax.random.key(0), (4, 4, 5)), eta=jnp.array([0.6]),
+                         cell_size=jnp.asarray(20.0), origin=jnp.full(2, -40.0))
+    world = TrackedAnalyticWorld(dt=0.05, feature_dim=5, wrap_map=True)
+    wp = world.default_params(terrain=terrain)
+    A, B = nominal_matrices(wp.vehicle)
+    return world, wp, A, B
+
+
 def random_spd(key, k, scale=1.0):
     a = jax.random.normal(jax.random.key(key), (k, k))
     return scale * (a @ a.T / k + 0.1 * jnp.eye(k))
@@ -75,19 +90,11 @@ def test_augmented_basis_at_theta0_and_zero_is_the_dnn_basis():
 
 @pytest.mark.slow
 def test_augmented_controller_without_adaptation_equals_the_dnn_controller_in_closed_loop():
-    from envs.terrain import TerrainMap
-    from envs.tracked_analytic import TrackedAnalyticWorld
     from magic_jax.control import make_controller
     from magic_jax.reference import random_velocity_reference
     from magic_jax.rollout import run_monte_carlo
-    from magic_jax.vehicle import nominal_matrices
 
-    terrain = TerrainMap(terrain_ids=jnp.zeros((4, 4), jnp.int32),
-                         features=jax.random.normal(jax.random.key(0), (4, 4, 5)), eta=jnp.array([0.6]),
-                         cell_size=jnp.asarray(20.0), origin=jnp.full(2, -40.0))
-    world = TrackedAnalyticWorld(dt=0.05, feature_dim=5, wrap_map=True)
-    wp = world.default_params(terrain=terrain)
-    A, B = nominal_matrices(wp.vehicle)
+    world, wp, A, B = feature_world()
     base, theta0 = mlp(), 0.1 * jnp.ones(6)
     gains = dict(k_d=[0.05, 0.1], gamma0=0.01, R=0.1, Q=1.0, lam=0.01, adapt=False)
     dnn = make_controller(A, B, 0.05, base, theta0=theta0, **gains)
@@ -297,25 +304,17 @@ def test_degradation_report_gives_the_extra_rows_of_every_run_that_ran_them():
 def test_dnn_controllers_share_the_whitened_program_with_the_same_runs():
     """Where the whitened controllers run, experiments.gains gives the DNN ones WhitenedBasis(basis, I): Phi I is
     Phi exactly, and DNN Phi and its whitened form become one compiled loop."""
-    from envs.terrain import TerrainMap
-    from envs.tracked_analytic import TrackedAnalyticWorld
     from experiments import gains as paper_gains
     from experiments.harness import BasisStatistics
     from magic_jax import rollout
     from magic_jax.reference import random_velocity_reference
-    from magic_jax.vehicle import nominal_matrices
 
     base = mlp()
     x, e, u = samples(5, rows=50)
     eye = WhitenedBasis(base, jnp.asarray(np.eye(6), jnp.float32))
     np.testing.assert_array_equal(jax.vmap(eye)(x, e), jax.vmap(base)(x, e))       # bit for bit
 
-    terrain = TerrainMap(terrain_ids=jnp.zeros((4, 4), jnp.int32),
-                         features=jax.random.normal(jax.random.key(0), (4, 4, 5)), eta=jnp.array([0.6]),
-                         cell_size=jnp.asarray(20.0), origin=jnp.full(2, -40.0))
-    world = TrackedAnalyticWorld(dt=0.05, feature_dim=5, wrap_map=True)
-    wp = world.default_params(terrain=terrain)
-    A, B = nominal_matrices(wp.vehicle)
+    world, wp, A, B = feature_world()
     info = {"theta_converged": 0.1 * np.ones(6), "theta_r": np.zeros(6)}
     F = np.asarray(regressor_information(base, x, e, u))
     stats = BasisStatistics(F_dnn=F, F_const=np.asarray(regressor_information(constant_phi(), x, e, u)), rows=50)
