@@ -1,4 +1,4 @@
-"""Where `make eval-mjx`'s time goes, and the floor under any faster physics path (issue 14).
+"""Where `make eval-mjx`'s time goes, and the floor under a faster physics engine (issue 14).
 
     python -m experiments.mjx_budget [--results results] [--log EVAL_MJX_LOG] [--rate-batch 40] [--json]
 
@@ -7,16 +7,18 @@ their ``train/`` summaries) and prints one row per experiment:
 
 - ``wall`` and ``compiling``: the experiment's wall clock and compile clock (its summary; with ``--log``, the CLI's
   ``== name: ..., of which compiling ...`` lines, which also time ``sysid_mjx``);
-- ``training``: the wall clock of Algorithm 1 in this run (the train summary's ``wall_s_this_run``). It is JAX
-  work on logged windows, so no physics engine changes it, and the same results need the same training;
+- ``training``: the wall clock of Algorithm 1 in this run, its own compiles included (the train summary's
+  ``wall_s_this_run``; ``-`` where the run reused a checkpoint, i.e. the train summary is missing or older than the
+  run). It is JAX work on logged windows, so no physics engine changes it, and the same results need the same
+  training;
 - ``physics steps``: every closed loop the summary reports (each controller row x its seeds x control steps x
-  physics substeps) plus the training log's drives;
+  physics substeps) plus the training log's drives (identification and the ceiling's fit drives left out);
 - ``C floor``: those physics steps at MuJoCo C's rate (``mujoco.rollout`` on the experiment's own model, one thread
   per core, ``--rate-batch`` worlds, measured now): what the physics alone would cost in C, with no controller,
   no compiling and no Python.
 
-The last row adds training and C floor: a lower bound on `make eval-mjx` with the same training behind any physics
-path on this CPU (identification, compiling, controllers and figures left out).
+The last row adds training and C floor: a lower bound on `make eval-mjx` with the same training behind MuJoCo C,
+or any physics engine no faster than it, on this CPU (identification, compiling, controllers and figures left out).
 """
 from __future__ import annotations
 
@@ -56,14 +58,41 @@ def closed_loops(summary: dict) -> int:
     return n
 
 
-def log_control_steps(name: str, config: dict) -> int:
-    """Control steps of the drives that an experiment's training log holds (0 where it trains on another's log)."""
+def log_control_steps(name: str, config: dict) -> tuple[int, float]:
+    """(control steps, control period) of the drives that an experiment's training log holds ((0, 0.0) where it
+    trains on another's log). The slopes' drives run at `mjx_common.TRAIN_DT`, whatever the evaluation's period."""
     if name == "mjx_slopes":
+        from experiments.mjx_common import TRAIN_DT
         d = config["data"]
-        return int(d["num_drives"]) * int(round(d["drive_s"] / config["eval"]["dt"]))
+        return int(d["num_drives"]) * int(round(d["drive_s"] / TRAIN_DT)), TRAIN_DT
     if name == "mjx_ackermann":
-        return int(config["collect_trajectories"]) * int(config["collect_steps"])
-    return 0
+        return int(config["collect_trajectories"]) * int(config["collect_steps"]), float(config["dt"])
+    return 0, 0.0
+
+
+def training_seconds(results: str, name: str, summary_path: str, summary: dict) -> float | None:
+    """Algorithm 1's wall clock in the run that wrote ``summary_path``, or None where that run did not train: no train
+    summary (under ``results/name/train`` or the config's ``train_results``), or one written before the run began
+    (a checkpoint from an earlier run)."""
+    candidates = [os.path.join(results, name, "train", "summary.json")]
+    if summary["config"].get("train_results"):
+        candidates.append(os.path.join(summary["config"]["train_results"], "summary.json"))
+    path = next((c for c in candidates if os.path.exists(c)), None)
+    if path is None:
+        return None
+    started = os.path.getmtime(summary_path) - float(summary.get("wall_s") or 0.0)
+    if os.path.getmtime(path) < started - 1.0:
+        return None
+    with open(path) as f:
+        return float(json.load(f)["wall_s_this_run"])
+
+
+def _cores() -> int:
+    """CPU cores this process may run on (affinity and container limits included where the OS reports them)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:   # not on Linux
+        return os.cpu_count() or 1
 
 
 def _model(name: str, config: dict):
@@ -102,7 +131,7 @@ def c_rate(model, data0, ctrl, batch: int, steps: int = 400, repeats: int = 3) -
     mujoco.mj_getState(model, d, x0, spec)
     x0 = np.tile(x0, (batch, 1))
     u = np.broadcast_to(np.asarray(ctrl, np.float64), (batch, steps, model.nu)).copy()
-    datas = [mujoco.MjData(model) for _ in range(os.cpu_count() or 1)]
+    datas = [mujoco.MjData(model) for _ in range(_cores())]
     mj_rollout.rollout(model, datas, x0, u)
     best = np.inf
     for _ in range(repeats):
@@ -121,30 +150,35 @@ def budget(results: str, log_text: str | None = None, rate_batch: int = 40) -> d
     for name in EXPERIMENTS:
         path = os.path.join(results, name, "summary.json")
         if not os.path.exists(path):
-            if name in times:
+            if name in times:     # sysid_mjx writes no summary; an MJX experiment without one did not finish
                 rows.append({"experiment": name, "wall_s": times[name][0], "compile_s": times[name][1],
-                             "training_s": 0.0, "physics_steps": None, "c_rate": None, "c_floor_s": 0.0})
+                             "training_s": None, "physics_steps": None, "c_rate": None, "c_floor_s": None,
+                             "no_summary": name != "sysid_mjx"})
             continue
         with open(path) as f:
             s = json.load(f)
-        c = s["config"]
-        train_path = os.path.join(results, name, "train", "summary.json")
-        training = 0.0
-        if os.path.exists(train_path):
-            with open(train_path) as f:
-                training = float(json.load(f)["wall_s_this_run"])
-        model, substeps, data0, ctrl = _model(name, c)
-        steps = (closed_loops(s) * int(c["n_steps"]) + log_control_steps(name, c)) * substeps
+        try:
+            c = s["config"]
+            loops = closed_loops(s)
+            log_steps, log_dt = log_control_steps(name, c)
+            training = training_seconds(results, name, path, s)
+            model, substeps, data0, ctrl = _model(name, c)
+            timestep = float(model.opt.timestep)
+            steps = loops * int(c["n_steps"]) * substeps + (log_steps * int(round(log_dt / timestep)) if log_steps
+                                                            else 0)
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"{path} is not a summary this tool can read (missing {e}); was it written by "
+                             f"make eval-mjx of this version?") from None
         rate = c_rate(model, data0, ctrl, rate_batch)
         wall, comp = times.get(name, (s.get("wall_s"), s.get("compile", {}).get("total_s")))
         rows.append({"experiment": name, "wall_s": wall, "compile_s": comp, "training_s": training,
-                     "closed_loops": closed_loops(s), "substeps": substeps, "physics_steps": steps,
+                     "closed_loops": loops, "substeps": substeps, "physics_steps": steps,
                      "c_rate": rate, "c_floor_s": steps / rate})
     if not rows:
         raise ValueError(f"no eval-mjx summary under {results!r} (run make eval-mjx first)")
     total = {k: sum(r[k] or 0.0 for r in rows) for k in ("wall_s", "compile_s", "training_s", "c_floor_s")}
     total["floor_s"] = total["training_s"] + total["c_floor_s"]
-    return {"rows": rows, "total": total, "rate_batch": rate_batch, "cores": os.cpu_count(),
+    return {"rows": rows, "total": total, "rate_batch": rate_batch, "cores": _cores(),
             "load_avg_1m": os.getloadavg()[0]}
 
 
@@ -159,9 +193,12 @@ def markdown(b: dict) -> str:
     t = b["total"]
     lines.append(f"| **all** | {f(t['wall_s'])} | {f(t['compile_s'])} | {f(t['training_s'])} | | | | "
                  f"{f(t['c_floor_s'])} |")
-    lines += ["", f"Floor under any physics path with the same training: training + C floor = "
-              f"**{t['floor_s']:.1f} s** (MuJoCo C at {b['rate_batch']} worlds on {b['cores']} threads, "
+    lines += ["", f"Floor under MuJoCo C (or any physics engine no faster) with the same training: training + C "
+              f"floor = **{t['floor_s']:.1f} s** (MuJoCo C at {b['rate_batch']} worlds on {b['cores']} threads, "
               f"1-minute load {b['load_avg_1m']:.2f})."]
+    unfinished = [r["experiment"] for r in b["rows"] if r.get("no_summary")]
+    if unfinished:
+        lines.append(f"No summary for {', '.join(unfinished)} (did it finish?): its physics is not in the floor.")
     return "\n".join(lines)
 
 
@@ -176,6 +213,8 @@ def main(argv=None):
         ap.error(f"--rate-batch must be at least 1, got {a.rate_batch}")
     log_text = None
     if a.log:
+        if not os.path.isfile(a.log):
+            ap.error(f"--log {a.log!r} is not a file")
         with open(a.log) as f:
             log_text = f.read()
     try:
