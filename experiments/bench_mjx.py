@@ -110,24 +110,32 @@ def bench_mjx_world(world: MjxTrackedWorld, batch: int, steps: int, repeats: int
           compile_s=compile_s, compile_cpu_s=_time.compile_cpu_s, load_average=os.getloadavg()[0], **common)
 
 
-def bench_rollout(world: MjxTrackedWorld, batch: int, steps: int, repeats: int, nthread: int, common: dict):
+def rollout_seconds(model: mujoco.MjModel, d: mujoco.MjData, ctrl: np.ndarray, nthread: int, repeats: int) -> float:
+    """Best wall time of ``repeats`` calls of MuJoCo C's ``mujoco.rollout`` (float64) on ``model``: every world of
+    ``ctrl`` (batch, steps, nu) starts from the state of ``d``, on ``nthread`` threads, after a warm-up call (thread
+    pool start)."""
     from mujoco import rollout as mj_rollout
 
-    m = world.mj_model
-    d = mujoco.MjData(m)
-    mujoco.mj_resetDataKeyframe(m, d, 0)
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    x0 = np.empty(mujoco.mj_stateSize(m, spec))
-    mujoco.mj_getState(m, d, x0, spec)
-    x0 = np.tile(x0, (batch, 1))
-    ctrl = np.repeat(_controls(batch).astype(np.float64)[:, None], steps, axis=1)
-    datas = [mujoco.MjData(m) for _ in range(nthread)]
-    mj_rollout.rollout(m, datas, x0, ctrl)                       # warm-up, thread pool start
+    x0 = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, d, x0, spec)
+    x0 = np.tile(x0, (ctrl.shape[0], 1))
+    datas = [mujoco.MjData(model) for _ in range(nthread)]
+    mj_rollout.rollout(model, datas, x0, ctrl)                       # warm-up, thread pool start
     best = np.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
-        mj_rollout.rollout(m, datas, x0, ctrl)
+        mj_rollout.rollout(model, datas, x0, ctrl)
         best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def bench_rollout(world: MjxTrackedWorld, batch: int, steps: int, repeats: int, nthread: int, common: dict):
+    m = world.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    ctrl = np.repeat(_controls(batch).astype(np.float64)[:, None], steps, axis=1)
+    best = rollout_seconds(m, d, ctrl, nthread, repeats)
     _emit(bench="mujoco_rollout", batch=batch, steps=steps, nthread=nthread,
           physics_steps_per_s=batch * steps / best, wall_s=best, load_average=os.getloadavg()[0], **common)
 

@@ -17,7 +17,8 @@ import re
 _STAGE = re.compile(r"Finished (tracing \+ transforming|tracing|jaxpr to MLIR module conversion|XLA compilation) "
                     r"(?:of |for )?(\S+?)(?: for (?:jit|pjit))? in ([0-9.eE+-]+) sec")
 _EXPERIMENT = re.compile(r"^== (\w+) \(\d+ seeds?\)")   # the CLI's header of each experiment
-_FINISHED = re.compile(r"^== (\w+): ")                        # ... and its last line
+# ... and its last line: name, wall seconds, compiling seconds (experiments.cli prints it)
+FINISHED = re.compile(r"^== (\w+): ([0-9.]+) s, of which compiling ([0-9.]+) s")
 _STAGES = ("trace", "lower", "xla")
 _KIND = {"tracing + transforming": "trace", "tracing": "trace", "jaxpr to MLIR module conversion": "lower",
          "XLA compilation": "xla"}
@@ -37,7 +38,7 @@ def parse(lines) -> dict:
         if m:
             current = m.group(1)
             continue
-        m = _FINISHED.match(line)
+        m = FINISHED.match(line)
         if m:
             if current == unnamed and unnamed in out:          # one experiment run alone prints no header
                 out[m.group(1)] = out.pop(unnamed)

@@ -25,22 +25,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
-import time
 
 import jax
 import mujoco
 import numpy as np
 
+from experiments.compile_log import FINISHED
+
 EXPERIMENTS = ("sysid_mjx", "mjx_slopes", "mjx_degradation", "mjx_ackermann")
-_END = re.compile(r"^== (\w+): ([0-9.]+) s, of which compiling ([0-9.]+) s")
 
 
 def cli_times(log_text: str) -> dict:
     """{experiment: (wall s, compiling s)} from the CLI's end lines (``== name: W s, of which compiling C s``)."""
     out = {}
     for line in log_text.splitlines():
-        m = _END.match(line)
+        m = FINISHED.match(line)
         if m:
             out[m.group(1)] = (float(m.group(2)), float(m.group(3)))
     return out
@@ -118,27 +117,15 @@ def _model(name: str, config: dict):
 
 def c_rate(model, data0, ctrl, batch: int, steps: int = 400, repeats: int = 3) -> float:
     """Physics steps/s of ``mujoco.rollout`` (C, float64) on ``model``: ``batch`` worlds from the reset state with
-    ``ctrl`` held, one thread per core; best of ``repeats`` after a warm-up."""
-    from mujoco import rollout as mj_rollout
+    ``ctrl`` held, one thread per core; best of ``repeats`` after a warm-up (`experiments.bench_mjx.rollout_seconds`)."""
+    from experiments.bench_mjx import rollout_seconds
 
     d = mujoco.MjData(model)
     d.qpos[:], d.qvel[:] = np.asarray(data0.qpos, np.float64), np.asarray(data0.qvel, np.float64)
     if model.na:
         d.act[:] = np.asarray(data0.act, np.float64)
-    mujoco.mj_forward(model, d)
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    x0 = np.empty(mujoco.mj_stateSize(model, spec))
-    mujoco.mj_getState(model, d, x0, spec)
-    x0 = np.tile(x0, (batch, 1))
     u = np.broadcast_to(np.asarray(ctrl, np.float64), (batch, steps, model.nu)).copy()
-    datas = [mujoco.MjData(model) for _ in range(_cores())]
-    mj_rollout.rollout(model, datas, x0, u)
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        mj_rollout.rollout(model, datas, x0, u)
-        best = min(best, time.perf_counter() - t0)
-    return batch * steps / best
+    return batch * steps / rollout_seconds(model, d, u, _cores(), repeats)
 
 
 def budget(results: str, log_text: str | None = None, rate_batch: int = 40) -> dict:
