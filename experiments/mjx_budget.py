@@ -23,13 +23,16 @@ or any physics engine no faster than it, on this CPU (identification, compiling,
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import sys
 
 import jax
 import mujoco
 import numpy as np
 
+from envs.mjx_constants import control_substeps
 from experiments.compile_log import FINISHED
 
 EXPERIMENTS = ("sysid_mjx", "mjx_slopes", "mjx_degradation", "mjx_ackermann")
@@ -108,7 +111,7 @@ def _model(name: str, config: dict):
         if name == "mjx_slopes":
             world, params = mjx_common.slopes_world(config["scene"], config["eval"]["dt"])
         else:
-            world = floor_world(config["eval"]["dt"] if "eval" in config else mjx_common.TRAIN_DT)
+            world = floor_world(config["eval"]["dt"])
             params = world.default_params()
         state = world.reset(params, jax.random.key(0))
         ctrl = np.repeat(np.array([0.6, 0.9]), world.mj_model.nu // 2)    # a left arc at track speeds 0.6 / 0.9 m/s
@@ -150,8 +153,7 @@ def budget(results: str, log_text: str | None = None, rate_batch: int = 40) -> d
             log_steps, log_dt = log_control_steps(name, c)
             training = training_seconds(results, name, path, s)
             model, substeps, data0, ctrl = _model(name, c)
-            timestep = float(model.opt.timestep)
-            steps = loops * int(c["n_steps"]) * substeps + (log_steps * int(round(log_dt / timestep)) if log_steps
+            steps = loops * int(c["n_steps"]) * substeps + (log_steps * control_substeps(model, log_dt) if log_steps
                                                             else 0)
         except (KeyError, TypeError) as e:
             raise ValueError(f"{path} is not a summary this tool can read (missing {e}); was it written by "
@@ -205,7 +207,9 @@ def main(argv=None):
         with open(a.log) as f:
             log_text = f.read()
     try:
-        b = budget(a.results, log_text, a.rate_batch)
+        # stdout holds the table or the JSON alone: what importing MJX prints (its missing optional warp) goes to stderr
+        with contextlib.redirect_stdout(sys.stderr):
+            b = budget(a.results, log_text, a.rate_batch)
     except ValueError as e:
         ap.error(str(e))
     print(json.dumps(b, indent=1) if a.json else markdown(b))
