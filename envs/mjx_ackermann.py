@@ -30,10 +30,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from envs.base import Obs
 from envs.mjx_constants import control_substeps, name_id, wheel_pairs
+from envs.mjx_import import mjx
 from envs.mjx_scenes import Scene, finish_scene
 from envs.mjx_tracked import _quat2mat
 from envs.terrain import cell_index

@@ -29,10 +29,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from envs import mjx_constants as C
 from envs.base import Obs
+from envs.mjx_import import mjx
 from envs.mjx_scenes import Scene, flat_scene
 from envs.terrain import cell_index, features_under_robot
 

@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
+from envs.mjx_import import mjx
 from envs.mjx_scenes import flat_scene
 from envs.mjx_tracked import MjxTrackedWorld
 from magic_jax import report

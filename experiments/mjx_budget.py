@@ -23,10 +23,8 @@ or any physics engine no faster than it, on this CPU (identification, compiling,
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
-import sys
 
 import jax
 import mujoco
@@ -207,9 +205,7 @@ def main(argv=None):
         with open(a.log) as f:
             log_text = f.read()
     try:
-        # stdout holds the table or the JSON alone: what importing MJX prints (its missing optional warp) goes to stderr
-        with contextlib.redirect_stdout(sys.stderr):
-            b = budget(a.results, log_text, a.rate_batch)
+        b = budget(a.results, log_text, a.rate_batch)   # MJX's import notices go to stderr (envs.mjx_import)
     except ValueError as e:
         ap.error(str(e))
     print(json.dumps(b, indent=1) if a.json else markdown(b))
