@@ -387,6 +387,7 @@ def bench_sweep(points: int, seeds: int, steps: int, budget_gib: float, common: 
         wall = time.perf_counter() - t0
         out[label] = {"wall_s": wall, "closed_loop_steps_per_s": timing["closed_loop_steps"] / wall,
                       "chunks": timing["chunks"], "first_chunk_s": timing["first_call_s"],
+                      "compute_s": timing["compute_s"], "host_s": wall - timing["compute_s"],
                       "finite": bool(np.isfinite(metrics["cumulative_error"]).all()),
                       "load_avg_1m": os.getloadavg()[0]}
     out["closed_loop_steps"] = points * seeds * steps

@@ -251,18 +251,27 @@ def validate_rollout_inputs(world, world_params, ctrl_params: ControllerParams, 
     Returns ``keys`` as an array. Every entry point that runs closed loops (``run_monte_carlo`` and the
     experiments) calls it. ``check_world=False`` skips the world's parameters (a sweep checks each distinct one once).
     """
-    from magic_jax.validation import validate_controller, validate_reference
+    from magic_jax.validation import validate_reference
+
+    validate_run(world, world_params, ctrl_params, check_world)
+    if int(n_steps) < 1:
+        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    keys = check_keys(keys)
+    validate_reference(reference)
+    return keys
+
+
+def validate_run(world, world_params, ctrl_params: ControllerParams, check_world: bool = True) -> None:
+    """The part of ``validate_rollout_inputs`` that belongs to one (world params, controller) pair: the controller,
+    the world's parameters (unless ``check_world=False``) and that the controller's dt is the world's control period.
+    A sweep checks its shared parts (keys, reference, ``n_steps``) once and this for every point."""
+    from magic_jax.validation import validate_controller
 
     validate_controller(ctrl_params)
     if check_world and hasattr(world, "validate_params"):
         world.validate_params(world_params)
-    if int(n_steps) < 1:
-        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     if not np.isclose(float(ctrl_params.dt), float(world.dt), rtol=1e-6, atol=0.0):
         raise ValueError(f"controller dt ({float(ctrl_params.dt)}) must equal the world's control period ({world.dt})")
-    keys = check_keys(keys)
-    validate_reference(reference)
-    return keys
 
 
 def check_keys(keys):

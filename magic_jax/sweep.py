@@ -51,26 +51,40 @@ def _leaves_equal(a, b) -> bool:
     return a.shape == b.shape and a.dtype == b.dtype and bool(np.array_equal(a, b, equal_nan=True))
 
 
+def _numeric(x) -> bool:
+    try:
+        jnp.asarray(x)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
 def stack_points(trees: Sequence[Any], what: str = "params"):
     """(stacked, batched): one pytree whose leaves that differ between ``trees`` are stacked on a new axis 0, and a
     matching pytree of bools saying which leaves are stacked. ValueError if the structures or shapes differ."""
     trees = list(trees)
     if not trees:
         raise ValueError(f"a sweep needs at least one point ({what})")
-    structs = [jax.tree.structure(t) for t in trees]
+    flat = [jax.tree.flatten(t) for t in trees] if any(t is not trees[0] for t in trees) else [jax.tree.flatten(trees[0])]
+    structs = [s for _, s in flat]
     if any(s != structs[0] for s in structs[1:]):
         i = next(i for i, s in enumerate(structs) if s != structs[0])
         raise ValueError(f"sweep point {i}'s {what} have another structure than point 0's (a swept value changes "
                          f"what the closed loop is, not just its numbers)")
-    columns = zip(*[jax.tree.leaves(t) for t in trees])
     leaves, batched = [], []
-    for col in columns:
+    for j, col in enumerate(zip(*[lv for lv, _ in flat])):
         shapes = {np.shape(x) for x in col}
         if len(shapes) > 1:
             raise ValueError(f"sweep points' {what} differ in a leaf's shape ({sorted(shapes)}): that value cannot "
                              f"be swept in one compiled loop")
         same = all(_leaves_equal(col[0], x) for x in col[1:])
-        leaves.append(jnp.asarray(col[0]) if same else jnp.stack([jnp.asarray(x) for x in col]))
+        try:
+            leaves.append(jnp.asarray(col[0]) if same else jnp.stack([jnp.asarray(x) for x in col]))
+        except (TypeError, ValueError):
+            i = next(i for i, x in enumerate(col) if not _numeric(x))
+            path = jax.tree_util.tree_flatten_with_path(trees[0])[0][j][0]
+            raise ValueError(f"sweep point {i}: {jax.tree_util.keystr(path, simple=True, separator='.')} of its "
+                             f"{what} must be numeric, got {col[i]!r}") from None
         batched.append(not same)
     return jax.tree.unflatten(structs[0], leaves), jax.tree.unflatten(structs[0], batched)
 
@@ -160,6 +174,19 @@ def _make_chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batc
     return jax.jit(call, out_shardings=runs), runs
 
 
+def _first_reference(make_reference, keys):
+    """The first seed's reference, which the sweep validates, from a compiled draw kept per maker
+    (`magic_jax.rollout.draw_references`): drawn eagerly, a scanned reference compiled its scan again on every sweep
+    (0.3-0.5 s). A maker that cannot be a cache key is called eagerly, ``make_reference(keys[0])``."""
+    from magic_jax.rollout import _jitted_draw_references
+
+    try:
+        draw = _jitted_draw_references(make_reference)
+    except TypeError:      # unhashable maker
+        return make_reference(keys[0])
+    return draw(keys[:1])[1]
+
+
 def _to_host(tree):
     """NumPy copies of (possibly multi-process) sharded arrays: every process gets the whole result."""
     if jax.process_count() > 1:
@@ -230,7 +257,7 @@ def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, k
     called after every chunk. Returns (metrics, timing): timing holds wall and compute seconds, the first call's
     seconds (compile included), chunking and run counts.
     """
-    from magic_jax.rollout import check_keys, validate_rollout_inputs
+    from magic_jax.rollout import check_keys, validate_rollout_inputs, validate_run
 
     ctrl_params = list(ctrl_params)
     n_points = len(ctrl_params)
@@ -239,17 +266,24 @@ def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, k
         raise ValueError(f"world_params has {len(wp_list)} points but ctrl_params has {n_points}")
     keys = check_keys(keys)
     n_seeds = int(keys.shape[0])
-    # The reference is the same for every point, and points usually share one world params object: build and check
-    # each once (on a 1,000-point sweep per-point checks took longer than the runs).
-    reference0, checked_worlds = make_reference(keys[0]), set()
-    for i, (wp, cp) in enumerate(zip(wp_list, ctrl_params)):
+    cp_stack, cp_batched = stack_points(ctrl_params, "controller params")
+    wp_stack, wp_batched = stack_points(wp_list, "world params")
+    # The keys, the reference and n_steps are the same for every point, and points usually share one world params
+    # object: check each once. Every point's controller is checked from one host copy of the stacked points (a
+    # copy per leaf, not per leaf and point: on a 1,000-point sweep the per-point copies and checks took longer than
+    # the runs on a GPU); these are the values the closed loop runs with.
+    host_cp = jax.tree.map(np.asarray, cp_stack)
+    checked_worlds = {id(wp_list[0])}
+    for i, wp in enumerate(wp_list):
+        cp = _take(host_cp, cp_batched, i)
         try:
-            validate_rollout_inputs(world, wp, cp, reference0, keys, n_steps, check_world=id(wp) not in checked_worlds)
+            if i == 0:
+                validate_rollout_inputs(world, wp, cp, _first_reference(make_reference, keys), keys, n_steps)
+            else:
+                validate_run(world, wp, cp, check_world=id(wp) not in checked_worlds)
             checked_worlds.add(id(wp))
         except ValueError as e:
             raise ValueError(f"sweep point {i}: {e}") from None
-    cp_stack, cp_batched = stack_points(ctrl_params, "controller params")
-    wp_stack, wp_batched = stack_points(wp_list, "world params")
     mesh = default_mesh() if mesh is None else mesh
     n_dev = int(mesh.devices.size)
 

@@ -94,6 +94,26 @@ def test_bad_specs_fail_before_any_work():
         stack_points([{"a": jnp.zeros(2)}, {"a": jnp.zeros(3)}])
 
 
+def test_a_bad_value_in_a_later_point_is_named_before_any_work(monkeypatch):
+    """Points after the first are checked from the host copy of the stacked points (what the loop runs with): a NaN,
+    a wrong dt or a non-numeric leaf in any of them is named, and nothing is compiled or run."""
+    from magic_jax import sweep as sweep_module
+
+    world, wp, cps, make_ref, keys = _setup()
+    monkeypatch.setattr(sweep_module, "_chunk_fn", lambda *a, **k: pytest.fail("a chunk was built for a bad sweep"))
+    nan_q = cps[0].replace(adaptation=cps[0].adaptation.replace(Q=cps[0].adaptation.Q.at[1, 1].set(jnp.nan)))
+    with pytest.raises(ValueError, match="sweep point 2: adaptation.Q contains NaN"):
+        run_sweep(world, wp, [cps[0], cps[1], nan_q], make_ref, keys, T, _metrics)
+    other_dt = cps[0].replace(dt=jnp.float32(2 * DT))
+    with pytest.raises(ValueError, match="sweep point 1: controller dt"):
+        run_sweep(world, wp, [cps[0], other_dt], make_ref, keys, T, _metrics)
+    text = cps[0].replace(adaptation=cps[0].adaptation.replace(lam="fast"))
+    with pytest.raises(ValueError, match="sweep point 1: adaptation.lam of its controller params must be numeric"):
+        run_sweep(world, wp, [cps[0], text], make_ref, keys, T, _metrics)
+    with pytest.raises(ValueError, match="n_steps"):
+        run_sweep(world, wp, cps, make_ref, keys, 0, _metrics)
+
+
 def test_only_leaves_that_differ_are_stacked():
     stacked, batched = stack_points([{"a": jnp.ones(2), "b": jnp.float32(1.0)}, {"a": jnp.ones(2), "b": jnp.float32(2.0)}])
     assert batched == {"a": False, "b": True}
