@@ -43,3 +43,28 @@ def test_make_bench_measures_training_at_k_70_alone_on_several_cpu_devices():
     assert bench_args("bench_training", "cpu", 2) == ["--skip-train", "--ks", "70"]
     assert bench_args("bench_training", "gpu", 4) == ["--skip-train"]
     assert bench_args("bench_rollout", "cpu", 2) == []
+
+
+def test_json_lines_of_bench_rollout_give_the_same_rows_and_the_sweep_rows(tmp_path, capsys):
+    import json
+
+    from experiments.bench_table import main, summary_from_jsonl, sweep_rows
+
+    records = _summary()["benchmarks"]["bench_rollout"]["records"]
+    sweep = {"bench": "sweep", "phi": "dnn", "points": 1000, "seeds": 40, "steps": 1200, "device": "gpu:H100",
+             "first": {"wall_s": 12.74, "closed_loop_steps_per_s": 3.77e6},
+             "again": {"wall_s": 1.1535, "compute_s": 0.8383, "host_s": 0.3152, "closed_loop_steps_per_s": 41612169.5}}
+    path = tmp_path / "rollout.jsonl"
+    path.write_text("\n".join(json.dumps(r) for r in [*records, sweep]) + "\n\n")
+    summary = summary_from_jsonl([str(path)])
+    assert closed_loop_rows(summary) == closed_loop_rows(_summary())
+    assert sweep_rows(summary) == ["| DNN Phi | 1000 x 40 x 1200 | 12.74 s | 1.15 s | 0.84 s | 0.32 s | 41,612,170 |"]
+    main(["--jsonl", str(path)])
+    assert "| DNN Phi | 1000 x 40 x 1200 |" in capsys.readouterr().out
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"bench": "peaks"}\nnot json\n')
+    with pytest.raises(SystemExit):
+        main(["--jsonl", str(bad)])
+    assert "bad.jsonl line 2 is not a JSON record" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([])
