@@ -12,6 +12,6 @@ import contextlib
 import sys
 
 with contextlib.redirect_stdout(sys.stderr):
-    from mujoco import mjx  # noqa: E402
+    from mujoco import mjx
 
 __all__ = ["mjx"]

@@ -8,7 +8,9 @@ The second form reads the JSON lines that ``python -m experiments.bench_rollout`
 
 Prints the run's command, device, versions and speed settings, then one markdown row per Phi and batch size: JAX and
 NumPy closed-loop steps/s, their ratio, JAX's compile time, XLA's FLOPs per step, the roofline and the fraction of it
-reached, and the load average. Rows come from the ``bench_rollout`` records of the summary.
+reached, and the load average; then, where the run timed a sweep (``--sweep-points``), one row per sweep: its first
+call, the second call's wall clock and how much of it was the compiled run and how much host work. Rows come from
+the ``bench_rollout`` records of the summary.
 """
 from __future__ import annotations
 
@@ -70,9 +72,12 @@ def summary_from_jsonl(paths: list[str]) -> dict:
             for n, line in enumerate(f, 1):
                 if line.strip():
                     try:
-                        records.append(json.loads(line))
+                        record = json.loads(line)
                     except json.JSONDecodeError as e:
                         raise ValueError(f"{path} line {n} is not a JSON record: {e.msg}") from None
+                    if not isinstance(record, dict):
+                        raise ValueError(f"{path} line {n} is not a JSON record (an object): {line.strip()[:60]}")
+                    records.append(record)
     first = next((r for r in records if "device" in r), {})
     return {"command": "python -m experiments.bench_rollout (JSON lines: " + ", ".join(paths) + ")",
             "started_utc": None, "device": first.get("device"),
@@ -81,13 +86,14 @@ def summary_from_jsonl(paths: list[str]) -> dict:
 
 
 def table(summary: dict) -> str:
+    rows = closed_loop_rows(summary)      # ValueError for a summary without bench_rollout records
     peaks = [r for r in summary["benchmarks"]["bench_rollout"]["records"] if r.get("bench") == "peaks"]
     lines = [f"`{summary.get('command')}`, started {summary.get('started_utc')}, {summary.get('device')}, "
              f"versions {summary.get('versions')}, speed settings {summary.get('env')}"]
     if peaks:
         lines.append(f"peaks measured in the same run: matmul {peaks[0]['matmul_gflops']:.0f} GFLOP/s, in-place copy "
                      f"{peaks[0]['copy_gbs']:.0f} GB/s")
-    lines += ["", HEADER, *closed_loop_rows(summary)]
+    lines += ["", HEADER, *rows]
     sweeps = sweep_rows(summary)
     if sweeps:
         lines += ["", SWEEP_HEADER, *sweeps]

@@ -51,12 +51,8 @@ def _leaves_equal(a, b) -> bool:
     return a.shape == b.shape and a.dtype == b.dtype and bool(np.array_equal(a, b, equal_nan=True))
 
 
-def _numeric(x) -> bool:
-    try:
-        jnp.asarray(x)
-    except (TypeError, ValueError):
-        return False
-    return True
+def _is_bool(x) -> bool:
+    return x.dtype == bool if hasattr(x, "dtype") else isinstance(x, bool)
 
 
 def stack_points(trees: Sequence[Any], what: str = "params"):
@@ -72,19 +68,18 @@ def stack_points(trees: Sequence[Any], what: str = "params"):
         raise ValueError(f"sweep point {i}'s {what} have another structure than point 0's (a swept value changes "
                          f"what the closed loop is, not just its numbers)")
     leaves, batched = [], []
-    for j, col in enumerate(zip(*[lv for lv, _ in flat])):
+    for col in zip(*[lv for lv, _ in flat]):
         shapes = {np.shape(x) for x in col}
         if len(shapes) > 1:
             raise ValueError(f"sweep points' {what} differ in a leaf's shape ({sorted(shapes)}): that value cannot "
                              f"be swept in one compiled loop")
+        if len({_is_bool(x) for x in col}) > 1:    # stacking would turn the booleans into numbers
+            raise ValueError(f"sweep points' {what} mix booleans and numbers in one leaf")
         same = all(_leaves_equal(col[0], x) for x in col[1:])
         try:
             leaves.append(jnp.asarray(col[0]) if same else jnp.stack([jnp.asarray(x) for x in col]))
-        except (TypeError, ValueError):
-            i = next(i for i, x in enumerate(col) if not _numeric(x))
-            path = jax.tree_util.tree_flatten_with_path(trees[0])[0][j][0]
-            raise ValueError(f"sweep point {i}: {jax.tree_util.keystr(path, simple=True, separator='.')} of its "
-                             f"{what} must be numeric, got {col[i]!r}") from None
+        except TypeError as e:
+            raise ValueError(f"sweep points' {what} hold a leaf that is not an array: {e}") from None
         batched.append(not same)
     return jax.tree.unflatten(structs[0], leaves), jax.tree.unflatten(structs[0], batched)
 
@@ -174,17 +169,35 @@ def _make_chunk_fn(world, make_reference, n_steps, metric_fn, randomize, cp_batc
     return jax.jit(call, out_shardings=runs), runs
 
 
+def _validate_points(world, wp_list, cp_list, reference0, keys, n_steps) -> None:
+    """``validate_rollout_inputs`` for a sweep: the keys, the reference and n_steps are the same for every point, and
+    points usually share one world params object, so each is checked once; every point's controller and world
+    against each other (`magic_jax.rollout.validate_run`). A ValueError names the point."""
+    from magic_jax.rollout import validate_rollout_inputs, validate_run
+
+    checked_worlds = set()
+    for i, (wp, cp) in enumerate(zip(wp_list, cp_list)):
+        try:
+            if i == 0:
+                validate_rollout_inputs(world, wp, cp, reference0, keys, n_steps)
+            else:
+                validate_run(world, wp, cp, check_world=id(wp) not in checked_worlds)
+        except ValueError as e:
+            raise ValueError(f"sweep point {i}: {e}") from None
+        checked_worlds.add(id(wp))
+
+
 def _first_reference(make_reference, keys):
-    """The first seed's reference, which the sweep validates, from a compiled draw kept per maker
-    (`magic_jax.rollout.draw_references`): drawn eagerly, a scanned reference compiled its scan again on every sweep
-    (0.3-0.5 s). A maker that cannot be a cache key is called eagerly, ``make_reference(keys[0])``."""
-    from magic_jax.rollout import _jitted_draw_references
+    """The first seed's reference as its closed loop draws it, ``make_reference(reference_key(keys[0]))``, which
+    the sweep validates: from a compiled draw kept per maker (`magic_jax.rollout.draw_references`; drawn eagerly, a
+    scanned reference compiled its scan again on every sweep, 0.3-0.5 s), or eagerly for a maker that cannot be a
+    cache key or a reference that cannot be a compiled output."""
+    from magic_jax.rollout import _jitted_draw_references, reference_key
 
     try:
-        draw = _jitted_draw_references(make_reference)
-    except TypeError:      # unhashable maker
-        return make_reference(keys[0])
-    return draw(keys[:1])[1]
+        return _jitted_draw_references(make_reference)(keys[:1])[1]
+    except TypeError:      # an unhashable maker, or a reference with a leaf that is not an array
+        return make_reference(reference_key(keys[0]))
 
 
 def _to_host(tree):
@@ -257,7 +270,7 @@ def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, k
     called after every chunk. Returns (metrics, timing): timing holds wall and compute seconds, the first call's
     seconds (compile included), chunking and run counts.
     """
-    from magic_jax.rollout import check_keys, validate_rollout_inputs, validate_run
+    from magic_jax.rollout import check_keys
 
     ctrl_params = list(ctrl_params)
     n_points = len(ctrl_params)
@@ -266,24 +279,20 @@ def run_sweep(world, world_params, ctrl_params: Sequence[Any], make_reference, k
         raise ValueError(f"world_params has {len(wp_list)} points but ctrl_params has {n_points}")
     keys = check_keys(keys)
     n_seeds = int(keys.shape[0])
-    cp_stack, cp_batched = stack_points(ctrl_params, "controller params")
-    wp_stack, wp_batched = stack_points(wp_list, "world params")
-    # The keys, the reference and n_steps are the same for every point, and points usually share one world params
-    # object: check each once. Every point's controller is checked from one host copy of the stacked points (a
-    # copy per leaf, not per leaf and point: on a 1,000-point sweep the per-point copies and checks took longer than
-    # the runs on a GPU); these are the values the closed loop runs with.
+    reference0 = _first_reference(make_reference, keys)
+    try:
+        cp_stack, cp_batched = stack_points(ctrl_params, "controller params")
+        wp_stack, wp_batched = stack_points(wp_list, "world params")
+    except ValueError:
+        # Points that cannot be stacked: check them as given, which names the point and the field where one is bad
+        _validate_points(world, wp_list, ctrl_params, reference0, keys, n_steps)
+        raise
+    # Every point's controller is checked from one host copy of the stacked points (a copy per leaf, not per leaf and
+    # point: on a 1,000-point sweep the per-point copies and checks took longer than the runs on a GPU). These are
+    # the values the closed loop runs with: without x64 a float64 value is checked as the float32 it becomes.
     host_cp = jax.tree.map(np.asarray, cp_stack)
-    checked_worlds = {id(wp_list[0])}
-    for i, wp in enumerate(wp_list):
-        cp = _take(host_cp, cp_batched, i)
-        try:
-            if i == 0:
-                validate_rollout_inputs(world, wp, cp, _first_reference(make_reference, keys), keys, n_steps)
-            else:
-                validate_run(world, wp, cp, check_world=id(wp) not in checked_worlds)
-            checked_worlds.add(id(wp))
-        except ValueError as e:
-            raise ValueError(f"sweep point {i}: {e}") from None
+    _validate_points(world, wp_list, [_take(host_cp, cp_batched, i) for i in range(n_points)], reference0, keys,
+                     n_steps)
     mesh = default_mesh() if mesh is None else mesh
     n_dev = int(mesh.devices.size)
 

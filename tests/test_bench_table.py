@@ -66,5 +66,14 @@ def test_json_lines_of_bench_rollout_give_the_same_rows_and_the_sweep_rows(tmp_p
     with pytest.raises(SystemExit):
         main(["--jsonl", str(bad)])
     assert "bad.jsonl line 2 is not a JSON record" in capsys.readouterr().err
+    bad.write_text('{"bench": "peaks"}\n[1, 2]\n')
+    with pytest.raises(SystemExit):
+        main(["--jsonl", str(bad)])
+    assert "bad.jsonl line 2 is not a JSON record (an object)" in capsys.readouterr().err
+    no_rollout = tmp_path / "summary.json"
+    no_rollout.write_text(json.dumps({"benchmarks": {"bench_training": {}}}))
+    with pytest.raises(SystemExit):
+        main([str(no_rollout)])
+    assert "no bench_rollout records" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main([])

@@ -95,23 +95,41 @@ def test_bad_specs_fail_before_any_work():
 
 
 def test_a_bad_value_in_a_later_point_is_named_before_any_work(monkeypatch):
-    """Points after the first are checked from the host copy of the stacked points (what the loop runs with): a NaN,
-    a wrong dt or a non-numeric leaf in any of them is named, and nothing is compiled or run."""
+    """Points after the first are checked from the host copy of the stacked points (what the loop runs with), and
+    points that cannot be stacked as given: a NaN, a wrong dt, a wrong shape, a non-numeric leaf or a boolean given
+    as a number in any of them is named with its field, and nothing is compiled or run."""
     from magic_jax import sweep as sweep_module
 
     world, wp, cps, make_ref, keys = _setup()
     monkeypatch.setattr(sweep_module, "_chunk_fn", lambda *a, **k: pytest.fail("a chunk was built for a bad sweep"))
-    nan_q = cps[0].replace(adaptation=cps[0].adaptation.replace(Q=cps[0].adaptation.Q.at[1, 1].set(jnp.nan)))
-    with pytest.raises(ValueError, match="sweep point 2: adaptation.Q contains NaN"):
-        run_sweep(world, wp, [cps[0], cps[1], nan_q], make_ref, keys, T, _metrics)
-    other_dt = cps[0].replace(dt=jnp.float32(2 * DT))
-    with pytest.raises(ValueError, match="sweep point 1: controller dt"):
-        run_sweep(world, wp, [cps[0], other_dt], make_ref, keys, T, _metrics)
-    text = cps[0].replace(adaptation=cps[0].adaptation.replace(lam="fast"))
-    with pytest.raises(ValueError, match="sweep point 1: adaptation.lam of its controller params must be numeric"):
-        run_sweep(world, wp, [cps[0], text], make_ref, keys, T, _metrics)
+    a = cps[0].adaptation
+    bad_points = {
+        "sweep point 2: adaptation.Q contains NaN": cps[0].replace(adaptation=a.replace(Q=a.Q.at[1, 1].set(jnp.nan))),
+        "sweep point 2: controller dt": cps[0].replace(dt=jnp.float32(2 * DT)),
+        "sweep point 2: adaptation.Q must be": cps[0].replace(adaptation=a.replace(Q=jnp.eye(a.Q.shape[0] + 1))),
+        "sweep point 2: adaptation.lam must be numeric": cps[0].replace(adaptation=a.replace(lam="fast")),
+        "sweep point 2: config.enabled must be a boolean": cps[0].replace(config=cps[0].config.replace(enabled=1)),
+    }
+    for message, bad in bad_points.items():
+        with pytest.raises(ValueError, match=message):
+            run_sweep(world, wp, [cps[0], cps[1], bad], make_ref, keys, T, _metrics)
     with pytest.raises(ValueError, match="n_steps"):
         run_sweep(world, wp, cps, make_ref, keys, 0, _metrics)
+
+
+def test_a_sweep_with_an_unhashable_reference_maker_runs_as_with_the_maker_itself():
+    world, wp, cps, make_ref, keys = _setup()
+
+    class Unhashable:          # no cache can key on it: the sweep draws its first reference eagerly and compiles afresh
+        __hash__ = None
+
+        def __call__(self, key):
+            return make_ref(key)
+
+    plain, _ = run_sweep(world, wp, cps[:2], make_ref, keys, T, _metrics)
+    wrapped, _ = run_sweep(world, wp, cps[:2], Unhashable(), keys, T, _metrics)
+    for k in plain:
+        np.testing.assert_array_equal(wrapped[k], plain[k])
 
 
 def test_only_leaves_that_differ_are_stacked():
