@@ -190,8 +190,8 @@ def _validate_points(world, wp_list, cp_list, reference0, keys, n_steps) -> None
 def _first_reference(make_reference, keys):
     """The first seed's reference as its closed loop draws it, ``make_reference(reference_key(keys[0]))``, which
     the sweep validates: from a compiled draw kept per maker (`magic_jax.rollout.draw_references`; drawn eagerly, a
-    scanned reference compiled its scan again on every sweep, 0.3-0.5 s), or eagerly for a maker that cannot be a
-    cache key or a reference that cannot be a compiled output."""
+    scanned reference dispatched its scan op by op on every sweep, 0.12-0.15 s on the 2-core CPU, 0.5 ms compiled),
+    or eagerly for a maker that cannot be a cache key or a reference that cannot be a compiled output."""
     from magic_jax.rollout import _jitted_draw_references, reference_key
 
     try:
