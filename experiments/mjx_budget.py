@@ -32,6 +32,7 @@ import numpy as np
 
 from envs.mjx_constants import control_substeps
 from experiments.compile_log import FINISHED
+from magic_jax import usable_cores
 
 EXPERIMENTS = ("sysid_mjx", "mjx_slopes", "mjx_degradation", "mjx_ackermann")
 
@@ -87,14 +88,6 @@ def training_seconds(results: str, name: str, summary_path: str, summary: dict) 
         return float(json.load(f)["wall_s_this_run"])
 
 
-def _cores() -> int:
-    """CPU cores this process may run on (affinity and container limits included where the OS reports them)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:   # not on Linux
-        return os.cpu_count() or 1
-
-
 def _model(name: str, config: dict):
     """(MjModel, substeps, reset state, ctrl) of the world an experiment drives, as the experiment builds it."""
     if name == "mjx_ackermann":
@@ -126,7 +119,7 @@ def c_rate(model, data0, ctrl, batch: int, steps: int = 400, repeats: int = 3) -
     if model.na:
         d.act[:] = np.asarray(data0.act, np.float64)
     u = np.broadcast_to(np.asarray(ctrl, np.float64), (batch, steps, model.nu)).copy()
-    return batch * steps / rollout_seconds(model, d, u, _cores(), repeats)
+    return batch * steps / rollout_seconds(model, d, u, usable_cores(), repeats)
 
 
 def budget(results: str, log_text: str | None = None, rate_batch: int = 40) -> dict:
@@ -165,7 +158,7 @@ def budget(results: str, log_text: str | None = None, rate_batch: int = 40) -> d
         raise ValueError(f"no eval-mjx summary under {results!r} (run make eval-mjx first)")
     total = {k: sum(r[k] or 0.0 for r in rows) for k in ("wall_s", "compile_s", "training_s", "c_floor_s")}
     total["floor_s"] = total["training_s"] + total["c_floor_s"]
-    return {"rows": rows, "total": total, "rate_batch": rate_batch, "cores": _cores(),
+    return {"rows": rows, "total": total, "rate_batch": rate_batch, "cores": usable_cores(),
             "load_avg_1m": os.getloadavg()[0]}
 
 

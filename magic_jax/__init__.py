@@ -20,12 +20,17 @@ from __future__ import annotations
 import os
 
 
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity, which container limits set where the OS reports them)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def _cpu_devices_setting(value: str | None) -> int:
     """The device count ``MAGIC_JAX_CPU_DEVICES`` asks for (0: leave JAX's default)."""
     if value is None or value.strip() in ("", "0"):
         return 0
     if value.strip() == "auto":
-        return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        return usable_cores()
     try:
         n = int(value)
     except ValueError:

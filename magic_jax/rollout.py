@@ -242,18 +242,18 @@ def check_finite(traj: Trajectory, seeds=None) -> None:
 
 
 def validate_rollout_inputs(world, world_params, ctrl_params: ControllerParams, reference, keys,
-                            n_steps: int, check_world: bool = True):
+                            n_steps: int):
     """Raise ``ValueError`` naming the field for bad closed-loop inputs, before anything is traced.
 
     Checks the controller (gains, shapes, law), the world's parameters (``world.validate_params`` when the
     world has one), ``n_steps``, that the
     controller's dt is the world's control period, that ``keys`` is a batch of PRNG keys, and the reference.
     Returns ``keys`` as an array. Every entry point that runs closed loops (``run_monte_carlo`` and the
-    experiments) calls it. ``check_world=False`` skips the world's parameters (a sweep checks each distinct one once).
+    experiments) calls it; a sweep checks its points' own parts with ``validate_run``.
     """
     from magic_jax.validation import validate_reference
 
-    validate_run(world, world_params, ctrl_params, check_world)
+    validate_run(world, world_params, ctrl_params)
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     keys = check_keys(keys)

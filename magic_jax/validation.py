@@ -49,7 +49,7 @@ def check_spd(name, x, size=None):
         raise ValueError(f"{name} must be {size}x{size}, got shape {a.shape}")
     if not np.isfinite(a).all():
         raise ValueError(f"{name} must be finite")
-    if not (np.abs(a - a.T) <= 1e-9 + 1e-6 * np.abs(a.T)).all():     # np.allclose(a, a.T, 1e-6, 1e-9), 10x cheaper
+    if not (np.abs(a - a.T) <= 1e-9 + 1e-6 * np.abs(a.T)).all():  # = np.allclose(a, a.T, 1e-6, 1e-9), 5x cheaper
         raise ValueError(f"{name} must be symmetric, got\n{a}")
     if np.linalg.eigvalsh(a).min() <= 0:
         raise ValueError(f"{name} must be positive definite; smallest eigenvalue {np.linalg.eigvalsh(a).min():.3g}")
