@@ -54,6 +54,7 @@ class AckermannAnalyticWorld:
     """The analytic car; stateless, all numbers in ``CarWorldParams``. World input u = (u_v, delta_cmd)."""
 
     m = 2
+    elementwise_step = True   # MAGIC_JAX_SMALL_OPS=1 steps it through magic_jax.small_ops (envs.base)
 
     def __init__(self, dt: float = 0.05, feature_dim: int = 1, wrap_map: bool = False, v_blend=(0.2, 0.5),
                  tau_kin: float = 0.05):

@@ -25,6 +25,9 @@ class World(Protocol):
     dt: float           # control period [s]
     m: int              # dimension of the world's input u
     feature_dim: int    # p
+    # Optional: True where ``step`` may run through `magic_jax.small_ops` under MAGIC_JAX_SMALL_OPS=1 (its small
+    # products elementwise, its substep loop unrolled); worlds without it (MJX) step as written.
+    elementwise_step: bool = False
 
     # The adaptive subsystem's sizes (n, m of x_dot = A_n x + B_n u + (Phi theta) u) belong to the vehicle's
     # control law (magic_jax.interfaces.VehicleLaw), not to the world: the car's world takes (u_v, delta) while

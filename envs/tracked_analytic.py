@@ -56,6 +56,7 @@ class TrackedAnalyticWorld:
 
     n = 2
     m = 2
+    elementwise_step = True   # MAGIC_JAX_SMALL_OPS=1 steps it through magic_jax.small_ops (envs.base)
 
     def __init__(self, dt: float = 0.05, integrator: str = "rk4", substeps: int = 2, feature_dim: int = 1,
                  wrap_map: bool = False):

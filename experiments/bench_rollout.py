@@ -50,7 +50,7 @@ FEATURE_DIM, HIDDEN, MAP_SHAPE, BLOCKS, CELL = 40, (200, 200), (120, 240), (4, 6
 MAP_ETA = (0.7, 1.0, 0.4)           # experiments.config.BlockMapConfig's sand / grass / ice
 START_BOX = (10.0, 50.0, 5.0, 25.0)  # inside the map, as the training world
 CPU_BATCHES = (1, 4, 16, 40, 256, 1024)
-GPU_BATCHES = (1024, 4096, 16384, 65536, 262144)
+GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 
 # ------------------------------------------------------------------------------------------- problems
@@ -247,12 +247,19 @@ def numpy_closed_loop(p: dict, steps: int | None = None, record: bool = False) -
 # ------------------------------------------------------------------------------------------- roofline
 
 def measured_peaks(seconds: float = 1.0) -> dict:
-    """This device's float32 matmul GFLOP/s (2048^3, jitted, best call) and copy GB/s (64 MiB read + written)."""
-    n = 2048
-    a = jax.random.normal(jax.random.key(0), (n, n))
-    mm = jax.jit(lambda a: a @ a)
-    n_copy = 16 * 2**20
-    scale = jax.jit(lambda x: x * 1.0001, donate_argnums=0)   # in place: streams 64 MiB in and out
+    """This device's float32 matmul GFLOP/s and copy GB/s, each from the best call of a jitted loop that repeats the
+    operation ``reps`` times (so one call's dispatch, 10-30 us on a GPU, does not hide inside a 50 us matmul):
+    n x n matmuls chained through ``fori_loop`` (n = 4096, 16 reps on a GPU; 2048, 1 rep on a CPU), and x * 1.0001
+    in place on a buffer larger than the last-level cache (256 MiB, 8 reps on a GPU; 64 MiB, 1 rep on a CPU)."""
+    gpu = jax.default_backend() != "cpu"
+    n, mm_reps = (4096, 16) if gpu else (2048, 1)
+    n_copy, copy_reps = (64 * 2**20, 8) if gpu else (16 * 2**20, 1)
+    a = jax.random.normal(jax.random.key(0), (n, n)) / np.sqrt(n)    # keeps the chained products' scale
+    def repeat(f, reps):   # one rep as the plain op (a loop of one is not always simplified away)
+        return f if reps == 1 else (lambda x: jax.lax.fori_loop(0, reps, lambda _, y: f(y), x))
+
+    mm = jax.jit(repeat(lambda x: x @ a, mm_reps))
+    scale = jax.jit(repeat(lambda y: y * 1.0001, copy_reps), donate_argnums=0)
 
     def best(f, arg, donated=False):
         warm = jax.block_until_ready(f(arg))
@@ -265,10 +272,10 @@ def measured_peaks(seconds: float = 1.0) -> dict:
             arg = out if donated else arg
         return min(times)
 
-    return {"matmul_gflops": 2 * n**3 / best(mm, a) / 1e9,
-            "copy_gbs": 2 * 4 * n_copy / best(scale, jnp.ones((n_copy,), jnp.float32), donated=True) / 1e9,
-            "how": "measured: best jitted call of a 2048^3 float32 matmul; of x * 1.0001 in place on 64 MiB "
-                   "(read + write)"}
+    return {"matmul_gflops": mm_reps * 2 * n**3 / best(mm, a) / 1e9,
+            "copy_gbs": copy_reps * 2 * 4 * n_copy / best(scale, jnp.ones((n_copy,), jnp.float32), donated=True) / 1e9,
+            "how": f"measured: best jitted call of {mm_reps} chained {n}^3 float32 matmuls (XLA's default precision); "
+                   f"of {copy_reps} x (x * 1.0001) in place on {4 * n_copy // 2**20} MiB (read + write)"}
 
 
 def mlp_flops() -> int:

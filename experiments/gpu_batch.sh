@@ -10,38 +10,57 @@
 #   run(command="bash experiments/gpu_batch.sh full", carry=[".whl"], timeout_s=590)
 # Budgets (the steps' timeouts plus about 40 s of set-up): full 560 s at most, short 440 s, tiny and micro
 # 270 s (the DNN rows at 65 536 and the sweep; DT=<s> lowers the DNN step's 230 s).
-# Every step has its own timeout, so one hang keeps the rest; outputs (JSON lines) land in $OUT.
-# Usage: bash experiments/gpu_batch.sh [full|short|tiny|micro]   (DT=<s> caps the DNN bench's timeout)
+# Every step has its own timeout, so one hang keeps the rest. Outputs (JSON lines, stderr, the profile's HLO) are
+# collected in /tmp/gpu_batch and come back as one archive, $OUT/gpu_batch.tgz (the device tool returns at most 8
+# files); the JSON lines are also printed.
+# Usage: bash experiments/gpu_batch.sh [full|short|tiny|micro|profile]   (DT=<s> caps the DNN bench's timeout)
 budget=${1:-full}
 case $budget in
-  full)  B=1024,16384,65536,262144; BC=1024,16384,65536,262144; R=3; SP=1000; TS=100;;
-  short) B=1024,65536,262144;      BC=65536;                    R=2; SP=1000; TS=60;;
+  full)  B=1024,16384,65536,262144,1048576; BC=1024,16384,65536,262144; R=3; SP=1000; TS=100;;
+  short) B=1024,65536,262144,1048576; BC=65536;                    R=2; SP=1000; TS=60;;
   tiny)  B=65536;                   BC=;                          R=2; SP=1000; TS=0;;
   micro) B=65536;                   BC=;                          R=1; SP=1000; TS=0;;
-  *) echo "budget must be full, short, tiny or micro, got $budget" >&2; exit 2;;
+  profile) ;;   # the DNN loop with MAGIC_JAX_SMALL_OPS=0 and =1: rows, device kernels, optimised HLO (420 s)
+  *) echo "budget must be full, short, tiny, micro or profile, got $budget" >&2; exit 2;;
 esac
-export PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0
+# MAGIC_JAX_SMALL_OPS=1 as make bench runs the closed loop (the controller and the analytic world elementwise)
+export PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 MAGIC_JAX_SMALL_OPS=1
 t0=$(date +%s)
 el() { echo "[t+$(( $(date +%s) - t0 ))s] $*"; }
 el "start $budget"
+O=/tmp/gpu_batch; rm -rf $O; mkdir -p $O
+finish() { tar czf $OUT/gpu_batch.tgz -C /tmp gpu_batch; el "done"; }
 nvidia-smi -L; python3 --version
 mkdir -p /tmp/site
 for w in .whl/*.whl; do python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "$w" >/dev/null 2>&1 || echo "wheel failed: $w"; done
 export PYTHONPATH=/tmp/site
-python3 -c "import jax, jaxlib, numpy, flax, optax; print('jax', jax.__version__, 'jaxlib', jaxlib.__version__, 'numpy', numpy.__version__, 'flax', flax.__version__, 'optax', optax.__version__, jax.devices())" 2>&1 | tail -3 | tee $OUT/env.txt
+python3 -c "import jax, jaxlib, numpy, flax, optax; print('jax', jax.__version__, 'jaxlib', jaxlib.__version__, 'numpy', numpy.__version__, 'flax', flax.__version__, 'optax', optax.__version__, jax.devices())" 2>&1 | tail -3 | tee $O/env.txt
 el "installed"
+if [ "$budget" = profile ]; then
+  for so in 0 1; do
+    MAGIC_JAX_SMALL_OPS=$so timeout 150 python3 -m experiments.bench_rollout --phi dnn --batches 65536,262144,1048576 \
+      --numpy-max 0 --repeats 2 2>$O/rollout_small$so.err | tee $O/rollout_small$so.jsonl | cut -c1-400
+    el "dnn small_ops=$so rc=${PIPESTATUS[0]}"; tail -3 $O/rollout_small$so.err
+    # command buffers off, so that every kernel is attributed to its HLO op (not to a command buffer)
+    MAGIC_JAX_SMALL_OPS=$so XLA_FLAGS=--xla_gpu_enable_command_buffer= timeout 60 python3 -m experiments.profile_rollout \
+      --kernels --batch 262144 --steps 100 --top 60 --hlo $O/hlo_small$so.txt 2>$O/kernels_small$so.err \
+      | tee $O/kernels_small$so.jsonl | cut -c1-400
+    el "kernels small_ops=$so rc=${PIPESTATUS[0]}"; tail -3 $O/kernels_small$so.err
+  done
+  finish; exit 0
+fi
 timeout ${DT:-230} python3 -m experiments.bench_rollout --phi dnn --batches $B --numpy-max 0 --repeats $R \
-  --sweep-points $SP --sweep-seeds 40 --sweep-budget-gib 40 2>$OUT/rollout_dnn.err | tee $OUT/rollout_dnn.jsonl
-el "dnn rc=${PIPESTATUS[0]}"; tail -5 $OUT/rollout_dnn.err
+  --sweep-points $SP --sweep-seeds 40 --sweep-budget-gib 40 2>$O/rollout_dnn.err | tee $O/rollout_dnn.jsonl
+el "dnn rc=${PIPESTATUS[0]}"; tail -5 $O/rollout_dnn.err
 if [ -n "$BC" ]; then
 timeout 90 python3 -m experiments.bench_rollout --phi constant --batches $BC --numpy-max 0 --repeats $R \
-  2>$OUT/rollout_const.err | tee $OUT/rollout_const.jsonl
-el "const rc=${PIPESTATUS[0]}"; tail -3 $OUT/rollout_const.err
+  2>$O/rollout_const.err | tee $O/rollout_const.jsonl
+el "const rc=${PIPESTATUS[0]}"; tail -3 $O/rollout_const.err
 fi
 if [ "$TS" -gt 0 ]; then
-timeout $TS python3 -m experiments.bench_scaling 2>$OUT/scaling.err | tee $OUT/scaling.jsonl
-el "scaling rc=${PIPESTATUS[0]}"; tail -3 $OUT/scaling.err
-timeout $TS python3 -m experiments.bench_training --ks 4096,16384 --skip-numpy --min-time 5 2>$OUT/training.err | tee $OUT/training.jsonl
-el "training rc=${PIPESTATUS[0]}"; tail -3 $OUT/training.err
+timeout $TS python3 -m experiments.bench_scaling 2>$O/scaling.err | tee $O/scaling.jsonl
+el "scaling rc=${PIPESTATUS[0]}"; tail -3 $O/scaling.err
+timeout $TS python3 -m experiments.bench_training --ks 4096,16384 --skip-numpy --min-time 5 2>$O/training.err | tee $O/training.jsonl
+el "training rc=${PIPESTATUS[0]}"; tail -3 $O/training.err
 fi
-el "done"
+finish

@@ -6,6 +6,10 @@ over time vmapped over seeds, on the bench's DNN-Phi problem (`experiments.bench
 
 Prints one JSON line per piece: seconds per closed-loop step per seed (best of 3 after compiling).
 
+``--kernels`` (for a GPU) runs the same call under the profiler and sums the device's kernel events (what ran on
+the GPU, not the host's launches) by kernel and by the HLO op that launched it; ``--hlo FILE`` also writes the
+optimised module's text there. One JSON line: device microseconds per seed-step in all, per kind, and the top ops.
+
 ``--fusions`` instead runs the bench's whole closed loop (`Problem.jax_metrics`, as `make bench` times it) once under
 ``jax.profiler.trace`` and attributes its CPU time to the optimised program's thunks, grouped by what XLA made of
 them: its own fusions and dots, library fusions (YNNPACK, ``__ynn_fusion``) of a matrix product or of a reduction
@@ -168,6 +172,59 @@ def fusion_profile(problem: Problem, batch: int, top: int = 12) -> dict:
             "top": [{"fusion": n, "kind": kinds[n], "us_per_seed_step": sec * per} for n, sec in ranked]}
 
 
+def device_events(trace_dir: str) -> list:
+    """The complete ("X") events of the Perfetto trace under trace_dir that ran on a device (a process named
+    ``/device:...``, not ``/host:...``), each as (name, hlo_op or None, seconds)."""
+    import glob
+    import gzip
+
+    path = sorted(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True))[-1]
+    with gzip.open(path) as f:
+        events = json.load(f)
+    events = events["traceEvents"] if isinstance(events, dict) else events
+    device_pids = {e["pid"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"
+                   and str(e.get("args", {}).get("name", "")).startswith("/device:")}
+    return [(e["name"], (e.get("args") or {}).get("hlo_op"), e["dur"] / 1e6) for e in events
+            if e.get("ph") == "X" and e.get("pid") in device_pids]
+
+
+def kernel_profile(problem: Problem, batch: int, top: int = 20, hlo_path: str | None = None) -> dict:
+    """Device time of one bench call (`Problem.jax_metrics`), summed by the HLO op that launched each kernel (its
+    kind from ``thunk_kinds``), in microseconds per seed-step; ``hlo_path``: write the optimised module there.
+    On a backend without device events (the CPU) the sums are empty and ``device_events`` is 0."""
+    import tempfile
+
+    f, keys = problem.jax_metrics(), problem.keys(batch)
+    args = (problem.wp, problem.cp, keys)
+    compiled = f.lower(*args).compile()
+    text = compiled.as_text()
+    if hlo_path:
+        with open(hlo_path, "w") as fh:
+            fh.write(text)
+    kinds = thunk_kinds(text)
+    jax.block_until_ready(compiled(*args))
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d, create_perfetto_trace=True):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            wall = time.perf_counter() - t0
+        events = device_events(d)
+    per = 1e6 / (batch * problem.steps)
+    by_op, by_kind, launches = collections.Counter(), collections.Counter(), collections.Counter()
+    for name, op, sec in events:
+        key = op or name
+        by_op[key] += sec * per
+        launches[key] += 1
+        by_kind[kinds.get(op, "unattributed") if op else "unattributed"] += sec * per
+    ranked = sorted(by_op.items(), key=lambda kv: -kv[1])[:top]
+    return {"batch": batch, "steps": problem.steps, "wall_us_per_seed_step": wall * per,
+            "device_events": len(events), "device_us_per_seed_step": sum(by_op.values()),
+            "launches_per_step": len(events) / problem.steps,
+            "us_per_seed_step": dict(sorted(by_kind.items(), key=lambda kv: -kv[1])),
+            "top": [{"op": n, "kind": kinds.get(n, "?"), "launches": launches[n], "us_per_seed_step": t}
+                    for n, t in ranked]}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--batch", type=int, default=1024)
@@ -175,8 +232,17 @@ def main(argv=None):
     p.add_argument("--phi", default="dnn")
     p.add_argument("--as-written", action="store_true", help="without magic_jax.small_ops (the loop before it)")
     p.add_argument("--fusions", action="store_true", help="time the whole bench loop by fusion (module docstring)")
+    p.add_argument("--kernels", action="store_true", help="sum the device's kernels by HLO op (module docstring)")
+    p.add_argument("--hlo", default=None, help="with --kernels: write the optimised module's text to this file")
     p.add_argument("--top", type=int, default=12)
     a = p.parse_args(argv)
+    if a.kernels:
+        from magic_jax.report import speed_settings
+
+        print(json.dumps({**kernel_profile(Problem(a.phi, a.steps), a.batch, a.top, a.hlo), "phi": a.phi,
+                          "env": speed_settings(), "backend": jax.default_backend(),
+                          "load_avg_1m": os.getloadavg()[0]}), flush=True)
+        return
     if a.fusions:
         from magic_jax.report import speed_settings
 

@@ -19,7 +19,7 @@ from flax import struct
 
 from magic_jax.control import ControllerParams, control, init_controller
 from magic_jax.sharding import shard_leading
-from magic_jax.small_ops import small_ops_elementwise
+from magic_jax.small_ops import small_ops_elementwise, straight_line
 from magic_jax.metrics import (cumulative_error, position_rmse, velocity_rmse, velocity_rmse_angular,
                                velocity_rmse_linear)
 
@@ -57,7 +57,7 @@ def rollout(world, world_params, ctrl_params: ControllerParams, reference, key, 
         obs = world.observe(world_params, ws)
         ref, rs = reference.step(rs, k, obs.pose, dt)
         u, cs, info = step_control(ctrl_params, cs, obs, ref)
-        ws = world.step(world_params, ws, u)
+        ws = step_world(world)(world_params, ws, u)
         out = Trajectory(pose=obs.pose, v=obs.v, v_ref=ref.v, p_d=ref.p_d, u=u, s=info.s, y=info.y,
                          theta=info.theta, Gamma=info.Gamma, phi=info.phi, phi_theta=info.phi_theta,
                          terrain=obs.terrain, singular=info.singular, saturated=info.saturated,
@@ -70,16 +70,27 @@ def rollout(world, world_params, ctrl_params: ControllerParams, reference, key, 
 
 # The controller with its 2 x 2 to 4 x 4 products and solves (the adaptation law's) run as fused elementwise code
 # instead of one matrix-multiply or LAPACK call per seed (`magic_jax.small_ops`): the same equations, rounded
-# differently only by the order of the 2-4 terms of a sum. The world's step is left as written.
+# differently only by the order of the 2-4 terms of a sum.
 fast_control = small_ops_elementwise(control)
 # Opt-in: MAGIC_JAX_SMALL_OPS=1 (read at import; "0", the default, or "1") runs every closed loop's controller through
-# it. It stays off by default: with it on, make eval's summaries agree to 2.1e-5 relative except one adversarial
-# sim-study run that float32 rounding tips into a lost track (BENCHMARKS.md), and the MJX runs where constant Phi
-# loses control are as sensitive.
+# it, and on a GPU an analytic world's step too (``step_world``). It stays off by default: with it
+# on, make eval's summaries agree to 2.1e-5 relative except one adversarial sim-study run that float32 rounding tips
+# into a lost track (BENCHMARKS.md), and the MJX runs where constant Phi loses control are as sensitive.
 SMALL_OPS = os.environ.get("MAGIC_JAX_SMALL_OPS", "0")
 if SMALL_OPS not in ("0", "1"):
     raise ValueError(f"MAGIC_JAX_SMALL_OPS must be 0 or 1, got {SMALL_OPS!r}")
 step_control = fast_control if SMALL_OPS == "1" else control
+
+
+def step_world(world):
+    """The world's step as the closed loop runs it: through `magic_jax.small_ops` under MAGIC_JAX_SMALL_OPS=1 on a
+    GPU (``small_ops.straight_line``) for a world that allows it (``elementwise_step``: the analytic worlds, whose
+    2 x 2 products were one matrix-multiply kernel per RK4 stage there and whose substeps were a loop), else as
+    written (the CPU, MJX)."""
+    if SMALL_OPS == "1" and straight_line() and getattr(world, "elementwise_step", False):
+        return small_ops_elementwise(world.step)
+    return world.step
+
 
 RANDOMIZE_STREAM = 0x5EED   # fold_in tag of the per-seed randomisation key (independent of reset and reference)
 

@@ -1,4 +1,4 @@
-"""Tiny matrix products as elementwise multiply-and-sum, for vmapped closed loops on the CPU.
+"""Tiny matrix products as elementwise multiply-and-sum, for vmapped closed loops on the CPU and the GPU.
 
 The controller and the adaptation law are written per seed with 2 x 2, 2 x 4 and 4 x 4 products (``@``,
 ``einsum``, and the ones inside ``jnp.linalg.solve``). Under ``vmap`` each becomes a batched ``dot_general``, which
@@ -7,11 +7,16 @@ them per step the adaptation law cost about 20x the world and the MLP together (
 Written as a broadcast multiply and a sum over the contracted axis the same product is an elementwise loop that
 XLA fuses with its neighbours.
 
-``tiny_dots_elementwise(f)`` traces ``f`` to a jaxpr and evaluates it with every tiny ``dot_general`` (contraction
+``small_ops_elementwise(f)`` traces ``f`` to a jaxpr and evaluates it with every tiny ``dot_general`` (contraction
 of at most ``MAX_CONTRACTION`` and at most ``MAX_OUTPUT`` outputs per call, before any ``vmap``) replaced that way,
 inside nested jaxprs (scan, cond, while, pjit, custom_jvp/custom_linear_solve) too. Larger products (the MLP's
 layers) stay matrix multiplies. The equations do not change; the sum over the 2-4 contracted terms may round
 differently from the matrix-multiply kernel's (float32 tolerance, not bit for bit).
+
+On a GPU (``straight_line``) the sums are chains of adds, the LU's pivot search a chain of compares, and scans of at
+most ``MAX_UNROLL`` iterations are unrolled, so that XLA fuses them: the DNN-Phi closed loop went from 2.3e8 to
+2.8e8 steps/s at 262 144 seeds on an H200, and the analytic worlds' steps (`magic_jax.rollout.step_world`) are
+rewritten there too. On the CPU the rewrite is as it was.
 """
 from __future__ import annotations
 
@@ -26,6 +31,17 @@ from jax.extend import core as jcore
 
 MAX_CONTRACTION = 16
 MAX_OUTPUT = 64
+# Whether the rewrite also writes its sums over the contracted axis, the LU's pivot search and scans of at most
+# MAX_UNROLL iterations as straight-line code (``straight_line``). None: on a GPU, not on the CPU. Tests set it.
+STRAIGHT_LINE = None
+
+
+def straight_line() -> bool:
+    """On a GPU every ``reduce`` and every loop ends an XLA fusion, so each 2-4-term sum of the adaptation law and each
+    RK4 substep was a kernel of its own (about 130 per closed-loop step); as chains of adds, selects and unrolled
+    iterations they fuse (90). On the CPU XLA runs the reductions inside its loop fusions, and the straight-line form
+    ran the closed loop up to 2x slower at 1 024 seeds (BENCHMARKS.md, thirteenth session), so there it stays off."""
+    return jax.default_backend() != "cpu" if STRAIGHT_LINE is None else bool(STRAIGHT_LINE)
 
 
 def is_tiny(lhs_shape, rhs_shape, dimension_numbers) -> bool:
@@ -50,12 +66,31 @@ def dot_general_elementwise(lhs, rhs, dimension_numbers, preferred_element_type=
     lt = lt.reshape(lt.shape[:nb + nlf] + (1,) * nrf + (int(np.prod(c_shape, dtype=np.int64)),))
     rt = rt.reshape(rt.shape[:nb] + (1,) * nlf + rt.shape[nb:nb + nrf] + (int(np.prod(c_shape, dtype=np.int64)),))
     dtype = preferred_element_type or jnp.result_type(lhs, rhs)
-    out = jnp.sum(lt.astype(dtype) * rt.astype(dtype), axis=-1)
-    del nc
+    prod = lt.astype(dtype) * rt.astype(dtype)
+    return unrolled_sum(prod) if straight_line() else jnp.sum(prod, axis=-1)
+
+
+def unrolled_sum(x):
+    """Sum over the last (small) axis as a chain of adds, first term first: elementwise code that XLA fuses with its
+    neighbours, where a ``reduce`` ends a GPU fusion (one kernel per reduction)."""
+    out = x[..., 0]
+    for c in range(1, x.shape[-1]):
+        out = out + x[..., c]
     return out
 
 
+def first_argmax(x):
+    """``jnp.argmax(x, axis=-1)`` for a small last axis by a chain of compares and selects (no ``reduce``): the first
+    largest entry, or the first NaN, as argmax."""
+    best, index = x[..., 0], jnp.zeros(x.shape[:-1], jnp.int32)
+    for i in range(1, x.shape[-1]):
+        take = (x[..., i] > best) | (jnp.isnan(x[..., i]) & ~jnp.isnan(best))
+        best, index = jnp.where(take, x[..., i], best), jnp.where(take, i, index)
+    return index
+
+
 MAX_SOLVE = 4   # largest matrix whose LU and triangular solves are unrolled
+MAX_UNROLL = 4  # longest scan unrolled in full where ``straight_line`` (the world's RK4 substeps)
 
 
 def _select_row(a, p, n):
@@ -74,7 +109,8 @@ def lu_unrolled(a, pivot_dtype, perm_dtype):
     perm = jnp.broadcast_to(rows, a.shape[:-2] + (n,)).astype(perm_dtype)
     pivots = []
     for j in range(n):
-        p = j + jnp.argmax(jnp.abs(a[..., j:, j]), axis=-1)
+        col = jnp.abs(a[..., j:, j])
+        p = j + (first_argmax(col) if straight_line() else jnp.argmax(col, axis=-1))
         pivots.append(p)
         row_j, row_p = a[..., j, :], _select_row(a, p, n)
         at_j, at_p = (rows == j)[..., :, None], (rows[:, None] == p[..., None, None])
@@ -154,6 +190,10 @@ def _eval(jaxpr: jcore.Jaxpr, consts, *args):
             outvals = [triangular_solve_unrolled(*invals, **eqn.params)]
         else:
             params = {k: _rewrite_param(p) for k, p in eqn.params.items()}
+            if prim is lax.scan_p and 1 < params["length"] <= MAX_UNROLL and straight_line():
+                # unrolled in full: straight-line code that XLA fuses across iterations (a loop ends every fusion
+                # at its boundary), the same operations in the same order
+                params["unroll"] = params["length"]
             with eqn.ctx.manager:
                 outvals = prim.bind(*invals, **prim.get_bind_params(params))
             if not eqn.primitive.multiple_results:

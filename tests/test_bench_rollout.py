@@ -8,9 +8,16 @@ from magic_jax.metrics import cumulative_error
 from magic_jax.rollout import monte_carlo
 
 
-@pytest.mark.parametrize("phi", ["constant", "dnn"])
-def test_numpy_loop_equals_jax_loop_step_for_step(phi):
-    """u, v and theta of every step and the cumulative error agree to float32 tolerance on 3 seeds x 30 steps."""
+@pytest.mark.parametrize("phi,form", [("constant", "as run"), ("dnn", "as run"), ("dnn", "gpu small ops")])
+def test_numpy_loop_equals_jax_loop_step_for_step(phi, form, monkeypatch):
+    """u, v and theta of every step and the cumulative error agree to float32 tolerance on 3 seeds x 30 steps; also
+    with the loop as MAGIC_JAX_SMALL_OPS=1 runs it on a GPU (controller and world straight-line code)."""
+    if form == "gpu small ops":
+        from magic_jax import rollout, small_ops
+
+        monkeypatch.setattr(small_ops, "STRAIGHT_LINE", True)
+        monkeypatch.setattr(rollout, "SMALL_OPS", "1")
+        monkeypatch.setattr(rollout, "step_control", rollout.fast_control)
     problem = Problem(phi, steps=30)
     keys = problem.keys(3)
     traj = jax.jit(lambda wp, cp, k: monte_carlo(problem.world, wp, cp, problem.make_reference, k, problem.steps))(

@@ -29,3 +29,27 @@ def test_a_traced_bench_call_is_attributed_to_its_fusions():
     assert 0 < total
     # the fusions' time (CPU time, summed over threads) fits in the cores the call had
     assert total <= out["wall_us_per_seed_step"] * (os.cpu_count() or 1) * 1.1
+
+
+def test_device_events_keep_the_device_processes_only(tmp_path):
+    """`--kernels` sums what ran on the GPU: events of ``/device:...`` processes, with the HLO op they name."""
+    import gzip
+    import json
+
+    from experiments.profile_rollout import device_events, kernel_profile
+
+    events = [{"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/host:CPU"}},
+              {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/device:GPU:0"}},
+              {"ph": "X", "pid": 1, "tid": 1, "ts": 0, "dur": 500.0, "name": "PjitFunction(run)"},
+              {"ph": "X", "pid": 2, "tid": 7, "ts": 1, "dur": 2.0, "name": "loop_add_fusion",
+               "args": {"hlo_op": "loop_add_fusion", "hlo_module": "jit_run"}},
+              {"ph": "X", "pid": 2, "tid": 7, "ts": 4, "dur": 3.0, "name": "sm90_xmma_gemm", "args": {"hlo_op": "dot.1"}},
+              {"ph": "X", "pid": 2, "tid": 8, "ts": 9, "dur": 1.0, "name": "memcpy"}]
+    (tmp_path / "plugins").mkdir()
+    with gzip.open(tmp_path / "plugins" / "perfetto_trace.json.gz", "wt") as f:
+        json.dump({"traceEvents": events}, f)
+    assert device_events(str(tmp_path)) == [("loop_add_fusion", "loop_add_fusion", 2e-6), ("sm90_xmma_gemm", "dot.1", 3e-6),
+                                            ("memcpy", None, 1e-6)]
+    # on this CPU nothing runs on a device: the profile says so instead of attributing host time
+    out = kernel_profile(Problem("constant", 5), batch=2, top=3)
+    assert out["device_events"] == 0 and out["top"] == [] and out["wall_us_per_seed_step"] > 0

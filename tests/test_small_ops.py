@@ -4,10 +4,12 @@ import itertools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from jax import lax
 
-from magic_jax.small_ops import (dot_general_elementwise, lu_unrolled, small_ops_elementwise,
-                                 triangular_solve_unrolled)
+from magic_jax import small_ops
+from magic_jax.small_ops import (dot_general_elementwise, first_argmax, lu_unrolled, small_ops_elementwise,
+                                 triangular_solve_unrolled, unrolled_sum)
 
 
 def test_lu_matches_lax_including_pivots():
@@ -96,3 +98,99 @@ def test_the_rewrite_holds_for_runs_sharded_over_a_mesh():
     assert not prims & {"lu", "triangular_solve", "dot_general"}, prims
     np.testing.assert_allclose(f(a, b, idx), np.linalg.solve(a, b[..., None])[..., 0] + np.einsum("bij,bj->bi", a, b),
                                rtol=1e-5, atol=1e-5)
+
+
+@pytest.fixture
+def gpu_rewrite(monkeypatch):
+    """The rewrite as a GPU runs it (``small_ops.straight_line``), on this CPU."""
+    from magic_jax import small_ops
+
+    monkeypatch.setattr(small_ops, "STRAIGHT_LINE", True)
+
+
+def test_the_straight_line_form_is_the_gpus():
+    from magic_jax import small_ops
+
+    assert small_ops.STRAIGHT_LINE is None and small_ops.straight_line() == (jax.default_backend() != "cpu")
+
+
+def test_straight_line_rewrite_equals_the_original(gpu_rewrite):
+    """The Joseph-form update and solves of `test_rewritten_function_equals_original...` with sums as adds, the LU's
+    pivots by compares: same values, and no reduce left but the MLP-sized layer's."""
+    def f(A, b):
+        K = jnp.linalg.solve(A, b)
+        return K.T @ A @ K
+
+    A = jnp.eye(4) + 0.2 * jax.random.normal(jax.random.key(3), (8, 4, 4))
+    b = jax.random.normal(jax.random.key(4), (8, 4, 2))
+    np.testing.assert_allclose(jax.jit(jax.vmap(small_ops_elementwise(f)))(A, b), jax.vmap(f)(A, b), rtol=1e-4,
+                               atol=1e-5)
+    hlo = jax.jit(jax.vmap(small_ops_elementwise(f))).lower(A, b).as_text()
+    assert "reduce" not in hlo and "dot_general" not in hlo and "lapack" not in hlo
+
+
+def test_first_argmax_is_argmax_with_ties_and_nans():
+    rng = np.random.default_rng(0)
+    x = rng.integers(0, 3, size=(200, 4)).astype(np.float32)    # many ties
+    x[rng.random(x.shape) < 0.15] = np.nan                      # NaNs anywhere, some rows with several
+    x[0] = np.nan
+    x[1] = -np.inf
+    for n in (1, 2, 3, 4):
+        np.testing.assert_array_equal(jax.jit(first_argmax)(x[:, :n]), np.argmax(x[:, :n], axis=-1))
+
+
+def test_unrolled_sum_adds_first_term_first_and_has_no_reduce():
+    x = jax.random.normal(jax.random.key(0), (64, 3))
+    np.testing.assert_array_equal(jax.jit(unrolled_sum)(x), (x[:, 0] + x[:, 1]) + x[:, 2])
+    np.testing.assert_allclose(unrolled_sum(x), x.sum(-1), rtol=1e-6, atol=1e-6)
+    assert "reduce" not in jax.jit(unrolled_sum).lower(x).as_text()
+
+
+def test_short_scans_are_unrolled_in_full_with_the_same_values(gpu_rewrite):
+    """The world's RK4 substeps (a scan of 2) become straight-line code; longer scans stay loops."""
+    def f(z, xs):
+        c, ys = lax.scan(lambda c, x: (c * 2.0 + x, (c + x, c.sum())), z, xs)             # length 4: unrolled
+        c, _ = lax.scan(lambda c, _: (0.5 * c + 1.0, None), c, None, length=3, reverse=True)  # unrolled
+        c, _ = lax.scan(lambda c, _: (jnp.sin(c), None), c, None, length=8)                # a loop still
+        return c, ys
+
+    z, xs = jnp.arange(3.0), jnp.arange(12.0).reshape(4, 3)
+    ref = jax.jit(f)(z, xs)
+    got = jax.jit(small_ops_elementwise(f))(z, xs)
+    jax.tree.map(np.testing.assert_array_equal, got, ref)
+    assert jax.jit(f).lower(z, xs).as_text().count("stablehlo.while") == 3
+    assert jax.jit(small_ops_elementwise(f)).lower(z, xs).as_text().count("stablehlo.while") == 1
+    small_ops.STRAIGHT_LINE = False   # the CPU's form keeps its loops (the fixture restores the setting)
+    assert jax.jit(small_ops_elementwise(f)).lower(z, xs).as_text().count("stablehlo.while") == 3
+
+
+def test_an_analytic_world_steps_elementwise_and_an_mjx_world_as_written(monkeypatch):
+    """`rollout.step_world`: MAGIC_JAX_SMALL_OPS=1 rewrites a world's step on a GPU, and only where the world allows
+    it."""
+    from envs.tracked_analytic import TrackedAnalyticWorld
+    from magic_jax import rollout, small_ops
+
+    world = TrackedAnalyticWorld(dt=0.05)
+    wp = world.default_params()
+    ws = world.reset(wp, jax.random.key(0))
+    u = jnp.array([0.4, -0.2])
+    assert rollout.step_world(world) == world.step            # MAGIC_JAX_SMALL_OPS=0, the default here
+    monkeypatch.setattr(rollout, "SMALL_OPS", "1")
+    monkeypatch.setattr(small_ops, "STRAIGHT_LINE", False)
+    assert rollout.step_world(world) == world.step            # the CPU's form: the world as written
+    monkeypatch.setattr(small_ops, "STRAIGHT_LINE", True)
+    fast = rollout.step_world(world)
+    assert fast != world.step
+    hlo, as_written = (jax.jit(f).lower(wp, ws, u).as_text() for f in (fast, world.step))
+    assert "dot_general" in as_written and "dot_general" not in hlo           # 2 x 2 products elementwise
+    # the RK4 substeps unrolled (the loop left is the noise draw's, inside its cond)
+    assert hlo.count("stablehlo.while") == as_written.count("stablehlo.while") - 1
+    got, ref = fast(wp, ws, u), world.step(wp, ws, u)
+    np.testing.assert_array_equal(jax.random.key_data(got.key), jax.random.key_data(ref.key))
+    for a, b in ((got.q, ref.q), (got.v, ref.v), (got.noise, ref.noise)):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+
+    class AsWritten:   # a world without ``elementwise_step`` (the MJX worlds)
+        step = world.step
+
+    assert rollout.step_world(AsWritten()) is AsWritten.step
