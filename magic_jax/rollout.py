@@ -334,6 +334,21 @@ def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_ref
 
 
 _CACHE: dict = {}
+CACHE_SIZE = 128   # jitted closed loops and reference draws kept (the least recently used dropped first)
+
+
+def _cached_jit(key, build):
+    """The jitted function kept under ``key`` in ``_CACHE``, ``build()`` on a miss. A bounded cache: past
+    ``CACHE_SIZE`` functions the least recently used goes (with its compilations), so a long session that makes new
+    reference makers or worlds does not grow without end; ``make eval`` keeps far fewer."""
+    try:
+        fn = _CACHE.pop(key)
+    except KeyError:
+        fn = build()
+    _CACHE[key] = fn
+    while len(_CACHE) > CACHE_SIZE:
+        _CACHE.pop(next(iter(_CACHE)))
+    return fn
 
 
 def node_classes(tree) -> tuple:
@@ -360,13 +375,10 @@ def _jitted_monte_carlo(world, static_reference, randomize, n_steps, classes):
     """The compiled closed loop of ``run_monte_carlo``, called as (world params, controller params, keys, the
     reference argument); ``static_reference`` and that argument come from `reference_parts`, ``classes`` from
     `node_classes` of the params."""
-    key = (world, static_reference, randomize, n_steps, classes)
-    if key not in _CACHE:
-        def loop(wp, cp, keys, ref):
-            return monte_carlo(world, wp, cp, reference_maker(static_reference, ref), keys, n_steps, randomize)
+    def loop(wp, cp, keys, ref):
+        return monte_carlo(world, wp, cp, reference_maker(static_reference, ref), keys, n_steps, randomize)
 
-        _CACHE[key] = jax.jit(loop)
-    return _CACHE[key]
+    return _cached_jit((world, static_reference, randomize, n_steps, classes), lambda: jax.jit(loop))
 
 
 def drawn_monte_carlo(world, world_params, ctrl_params: ControllerParams, references, keys, n_steps: int,
@@ -382,26 +394,20 @@ def drawn_monte_carlo(world, world_params, ctrl_params: ControllerParams, refere
 def _jitted_draw_references(make_reference):
     """(``draw_references`` of ``make_reference``, the first seed's reference), compiled once per maker (and batch
     of keys); the first is what ``run_monte_carlo`` validates."""
-    key = ("draw", make_reference)
-    if key not in _CACHE:
-        def draw(keys):
-            references = draw_references(make_reference, keys)
-            return references, jax.tree.map(lambda x: x[0], references)
+    def draw(keys):
+        references = draw_references(make_reference, keys)
+        return references, jax.tree.map(lambda x: x[0], references)
 
-        _CACHE[key] = jax.jit(draw)
-    return _CACHE[key]
+    return _cached_jit(("draw", make_reference), lambda: jax.jit(draw))
 
 
 def _jitted_drawn_monte_carlo(world, randomize, n_steps, classes):
     """The compiled closed loop of ``run_monte_carlo`` for references drawn beforehand, called as (world params,
     controller params, keys, references); one per (world, randomize, n_steps, classes), whatever drew them."""
-    key = ("drawn", world, randomize, n_steps, classes)
-    if key not in _CACHE:
-        def loop(wp, cp, keys, references):
-            return drawn_monte_carlo(world, wp, cp, references, keys, n_steps, randomize)
+    def loop(wp, cp, keys, references):
+        return drawn_monte_carlo(world, wp, cp, references, keys, n_steps, randomize)
 
-        _CACHE[key] = jax.jit(loop)
-    return _CACHE[key]
+    return _cached_jit(("drawn", world, randomize, n_steps, classes), lambda: jax.jit(loop))
 
 
 def gain_sweep(world, world_params, ctrl_params_batch: ControllerParams, make_reference, keys, n_steps: int,

@@ -50,3 +50,21 @@ def test_a_group_releases_compiled_programs_between_its_experiments(monkeypatch,
     monkeypatch.setenv("MAGIC_JAX_COMPILATION_CACHE", "off")
     assert cli.main(["two_of_them", "--seeds", "2", "--out", str(tmp_path)]) == 0
     assert calls == [("run", "tracked_baseline"), ("release",), ("run", "sim_study")]
+
+
+def test_the_compiled_loop_cache_is_bounded_and_drops_the_least_recently_used(monkeypatch):
+    monkeypatch.setattr(rollout, "CACHE_SIZE", 3)
+    monkeypatch.setattr(rollout, "_CACHE", {})
+    built = []
+
+    def get(key):
+        return rollout._cached_jit(key, lambda: built.append(key) or object())
+
+    a = get("a")
+    get("b")
+    get("c")
+    assert get("a") is a                  # a hit, which makes "a" the most recent
+    get("d")                              # one too many: "b", the least recently used, goes
+    assert list(rollout._CACHE) == ["c", "a", "d"]
+    get("b")
+    assert built == ["a", "b", "c", "d", "b"]
