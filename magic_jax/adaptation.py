@@ -35,7 +35,9 @@ Two discretisations at the control period dt:
   Kalman sign Gamma stays symmetric positive definite (diagonal law: gamma+ = gamma / (1 + dt gamma M_ii) > 0;
   Euler's gamma (1 - dt gamma M_ii) turns negative once dt gamma M_ii > 1), and the implicit prediction term
   moves theta towards the data's fit without overshoot (Euler overshoots once dt |Gamma M| > 2 and diverges).
-  With the + sign the update keeps Gamma positive definite until the Riccati escape, which it flags.
+  With the + sign the update keeps Gamma positive definite until the Riccati escape, which it flags; a step so close
+  to the escape that the computed Gamma+ is not positive definite (float32 rounding of its huge eigenvalue) is
+  flagged as the escape too.
 """
 from __future__ import annotations
 
@@ -188,7 +190,13 @@ def gamma_measurement_update(Gamma, H, dt, gains: AdaptationGains, config: Adapt
     W = R_d - H @ Gamma @ H.T
     escaped = jnp.min(jnp.linalg.eigvalsh(0.5 * (W + W.T))) <= 0.0
     grown = Gamma + Gamma @ H.T @ jnp.linalg.solve(W, H @ Gamma)
-    grown = jnp.where(escaped, jnp.inf * jnp.ones_like(Gamma), 0.5 * (grown + grown.T))
+    grown = 0.5 * (grown + grown.T)
+    # Next to the escape (W nearly singular) Gamma+ has an eigenvalue near 1 / lambda_min(W), and its rounding (eps
+    # times that) swamps the small eigenvalues: the computed Gamma+ can come out indefinite. A property test found
+    # lambda_min(W) = 7.8e-7 against R_d's 0.58: eigenvalues -0.25 and 0.13 in float32 where the exact ones are
+    # 0.0099 and 0.018. Such a step cannot be told from the escape in this precision, and is taken as it.
+    escaped = escaped | (jnp.min(jnp.linalg.eigvalsh(grown)) <= 0.0)
+    grown = jnp.where(escaped, jnp.inf * jnp.ones_like(Gamma), grown)
     return grown, escaped
 
 

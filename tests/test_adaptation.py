@@ -142,6 +142,34 @@ def test_plus_sign_with_paper_gains_escapes_and_bound_keeps_it_bounded(law):
     assert np.asarray(bounded.gamma_bounded).any()
 
 
+def test_plus_sign_next_to_the_escape_is_taken_as_the_escape_and_the_bound_keeps_gamma_positive():
+    """W = R/dt - H Gamma H' with lambda_min(W) = 1e-6 lambda_max(R/dt): the exact Gamma+ has an eigenvalue of about
+    3e6 along Gamma's largest direction, whose float32 rounding swamps Gamma's small eigenvalues (0.01-0.03) in any
+    rotated basis. The step is flagged as the escape (Gamma -> inf), and with gamma_max the bound gives an SPD Gamma
+    (it once kept an eigenvalue of -0.25, found by tests/test_properties.py)."""
+    from magic_jax.adaptation import gamma_measurement_update
+
+    V, _ = np.linalg.qr(np.random.default_rng(3).normal(size=(4, 4)))
+    w = np.array([0.01, 0.02, 0.03, 3.0])
+    Gamma = (V * w) @ V.T
+    dt = 0.05
+    c = np.sqrt((1.0 - 1e-6) / w[3])
+    H = np.stack([c * V[:, 3], np.zeros(4)])                   # H Gamma H' = diag(1 - 1e-6, 0), R/dt = I
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    gains = lambda gamma_max: AdaptationGains(gamma0=f32(Gamma), Q=f32(1e-3 * np.eye(4)),  # noqa: E731
+                                              R=f32(dt * np.eye(2)), lam=f32(0.0), gamma_max=f32(gamma_max))
+    grown = Gamma + Gamma @ H.T @ np.linalg.solve(dt * np.eye(2) / dt - H @ Gamma @ H.T, H @ Gamma)
+    assert np.linalg.eigvalsh(grown).max() > 1e6                # float64: the exact update is SPD and huge
+    config = AdaptationConfig(law="full", gamma_sign=+1)
+    G, escaped = jax.jit(lambda g: gamma_measurement_update(f32(Gamma), f32(H), f32(dt), g, config))(gains(jnp.inf))
+    assert bool(escaped) and not np.isfinite(np.asarray(G)).any()
+    state = init_adaptation(f32(np.zeros(4)), gains(5.0))
+    new = jax.jit(lambda st, g: adaptation_step(st, f32(H), f32(np.zeros(2)), f32(H), f32(np.zeros(2)), f32(dt), g,
+                                                config, f32(np.zeros(4))))(state, gains(5.0))
+    eig = np.linalg.eigvalsh(np.asarray(new.Gamma, np.float64))
+    assert bool(new.bounded) and eig.min() > 0 and eig.max() <= 5.0 * (1 + 1e-6)
+
+
 @pytest.mark.parametrize("nudge", [0.0, 1e-7])
 def test_near_singular_control_matrix_gives_finite_u_and_flag(nudge):
     dt, T = 0.05, 100
