@@ -45,7 +45,7 @@ def profile(controller: str, seeds: int, top: int) -> dict:
     cp = controllers[controller]
     keys = jax.random.split(jax.random.key(0), seeds)
     # the loop run_monte_carlo compiles: the seeds' references drawn beforehand, in a program of their own
-    references, _ = rollout._jitted_draw_references(make_reference)(keys)
+    references, _ = rollout.jitted_draw_references(make_reference)(keys)
     loop = rollout._jitted_drawn_monte_carlo(world, None, n_steps, rollout.node_classes((wp, cp)))
     t0 = time.perf_counter()
     traced = loop.trace(wp, cp, keys, references)

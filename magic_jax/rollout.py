@@ -317,7 +317,7 @@ def run_monte_carlo(world, world_params, ctrl_params: ControllerParams, make_ref
         # The seeds' references, drawn in a program of their own that every controller run on these keys shares;
         # the closed loop then compiles only the runs (a quarter fewer fusions). Same values as drawn inside it.
         keys = validate_rollout_inputs(world, world_params, ctrl_params, None, keys, n_steps)
-        references, first = _jitted_draw_references(make_reference)(keys)
+        references, first = jitted_draw_references(make_reference)(keys)
         from magic_jax.validation import validate_reference
 
         validate_reference(first)     # the first seed's, as the other path checks make_reference(keys[0])
@@ -391,9 +391,10 @@ def drawn_monte_carlo(world, world_params, ctrl_params: ControllerParams, refere
                                                                    n_steps, randomize))(keys, references)
 
 
-def _jitted_draw_references(make_reference):
+def jitted_draw_references(make_reference):
     """(``draw_references`` of ``make_reference``, the first seed's reference), compiled once per maker (and batch
-    of keys); the first is what ``run_monte_carlo`` validates."""
+    of keys; kept in the bounded cache of ``_cached_jit``); the first is what ``run_monte_carlo`` validates, and
+    `magic_jax.sweep` and `experiments.profile_compile` use it too (hence public)."""
     def draw(keys):
         references = draw_references(make_reference, keys)
         return references, jax.tree.map(lambda x: x[0], references)

@@ -192,10 +192,10 @@ def _first_reference(make_reference, keys):
     the sweep validates: from a compiled draw kept per maker (`magic_jax.rollout.draw_references`; drawn eagerly, a
     scanned reference dispatched its scan op by op on every sweep, 0.12-0.15 s on the 2-core CPU, 0.5 ms compiled),
     or eagerly for a maker that cannot be a cache key or a reference that cannot be a compiled output."""
-    from magic_jax.rollout import _jitted_draw_references, reference_key
+    from magic_jax.rollout import jitted_draw_references, reference_key
 
     try:
-        return _jitted_draw_references(make_reference)(keys[:1])[1]
+        return jitted_draw_references(make_reference)(keys[:1])[1]
     except TypeError:      # an unhashable maker, or a reference with a leaf that is not an array
         return make_reference(reference_key(keys[0]))
 
