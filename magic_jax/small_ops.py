@@ -21,6 +21,7 @@ rewritten there too. On the CPU the rewrite is as it was.
 from __future__ import annotations
 
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -154,8 +155,13 @@ def _type(aval):
 def _rewrite_closed(cj: jcore.ClosedJaxpr) -> jcore.ClosedJaxpr:
     avals = [jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype, weak_type=v.aval.weak_type) for v in cj.jaxpr.invars]
     new = jax.make_jaxpr(lambda *args: _eval(cj.jaxpr, cj.consts, *args))(*avals)
-    if [_type(v.aval) for v in new.jaxpr.outvars] != [_type(v.aval) for v in cj.jaxpr.outvars]:
-        return cj  # keep the original when the rewrite would change an output type (never expected)
+    got, want = [_type(v.aval) for v in new.jaxpr.outvars], [_type(v.aval) for v in cj.jaxpr.outvars]
+    if got != want:
+        # never expected: keep the original (correct, but its tiny products and solves stay library calls), and
+        # say so, since the loop then runs slower without any other sign
+        warnings.warn(f"magic_jax.small_ops: rewriting a nested jaxpr would change its output types ({got} instead "
+                      f"of {want}); it runs as written", RuntimeWarning, stacklevel=2)
+        return cj
     return new
 
 

@@ -194,3 +194,13 @@ def test_an_analytic_world_steps_elementwise_and_an_mjx_world_as_written(monkeyp
         step = world.step
 
     assert rollout.step_world(AsWritten()) is AsWritten.step
+
+
+def test_a_nested_rewrite_that_would_change_types_runs_as_written_and_says_so(monkeypatch):
+    """The fallback of ``_rewrite_closed`` (never expected) keeps the original jaxpr and warns, not silently."""
+    cj = jax.make_jaxpr(lambda a, b: a @ b)(jnp.ones((2, 2)), jnp.ones((2,)))
+    real_eval = small_ops._eval
+    monkeypatch.setattr(small_ops, "_eval", lambda *a: [x.astype(jnp.float16) for x in real_eval(*a)])
+    with pytest.warns(RuntimeWarning, match="runs as written"):
+        kept = small_ops._rewrite_closed(cj)
+    assert kept is cj
