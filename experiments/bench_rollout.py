@@ -255,11 +255,13 @@ def measured_peaks(seconds: float = 1.0) -> dict:
     n, mm_reps = (4096, 16) if gpu else (2048, 1)
     n_copy, copy_reps = (64 * 2**20, 8) if gpu else (16 * 2**20, 1)
     a = jax.random.normal(jax.random.key(0), (n, n)) / np.sqrt(n)    # keeps the chained products' scale
-    def repeat(f, reps):   # one rep as the plain op (a loop of one is not always simplified away)
-        return f if reps == 1 else (lambda x: jax.lax.fori_loop(0, reps, lambda _, y: f(y), x))
 
-    mm = jax.jit(repeat(lambda x: x @ a, mm_reps))
-    scale = jax.jit(repeat(lambda y: y * 1.0001, copy_reps), donate_argnums=0)
+    def repeat(f, x, reps):   # one rep as the plain op (a loop of one is not always simplified away)
+        return f(x) if reps == 1 else jax.lax.fori_loop(0, reps, lambda _, y: f(y), x)
+
+    # a is the argument, not a constant of the program (64 MiB folded into it on a GPU)
+    mm = jax.jit(lambda a: repeat(lambda x: x @ a, a, mm_reps))
+    scale = jax.jit(lambda x: repeat(lambda y: y * 1.0001, x, copy_reps), donate_argnums=0)
 
     def best(f, arg, donated=False):
         warm = jax.block_until_ready(f(arg))

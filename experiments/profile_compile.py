@@ -24,14 +24,18 @@ from experiments import tracked_baseline
 from magic_jax import rollout
 
 
-def compile_events(trace_dir: str) -> dict:
-    """{event name: (total seconds, count)} of the complete ("X") events of the Perfetto trace under trace_dir."""
+def perfetto_events(trace_dir: str) -> list:
+    """Every event of the (newest) Perfetto trace ``jax.profiler.trace`` wrote under trace_dir."""
     path = sorted(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True))[-1]
     with gzip.open(path) as f:
         events = json.load(f)
-    events = events["traceEvents"] if isinstance(events, dict) else events
+    return events["traceEvents"] if isinstance(events, dict) else events
+
+
+def compile_events(trace_dir: str) -> dict:
+    """{event name: (total seconds, count)} of the complete ("X") events of the Perfetto trace under trace_dir."""
     total, count = collections.defaultdict(float), collections.Counter()
-    for e in events:
+    for e in perfetto_events(trace_dir):
         if e.get("ph") == "X":
             total[e["name"]] += e["dur"] / 1e6
             count[e["name"]] += 1

@@ -142,24 +142,34 @@ def thunk_kinds(hlo_text: str) -> dict:
     return kinds
 
 
-def fusion_profile(problem: Problem, batch: int, top: int = 12) -> dict:
-    """CPU time of one bench call per kind of thunk (`thunk_kinds`) and the top thunks, in microseconds per
-    seed-step (summed over threads and devices, so it can exceed the wall time)."""
+def traced_bench_call(problem: Problem, batch: int, read_events, hlo_path: str | None = None):
+    """(thunk kinds of the optimised module, wall seconds, ``read_events(trace_dir)``) of one bench call
+    (`Problem.jax_metrics`, compiled and run once before) under ``jax.profiler.trace``; ``hlo_path``: write the
+    optimised module's text there."""
     import tempfile
-
-    from experiments.profile_compile import compile_events
 
     f, keys = problem.jax_metrics(), problem.keys(batch)
     args = (problem.wp, problem.cp, keys)
     compiled = f.lower(*args).compile()
-    kinds = thunk_kinds(compiled.as_text())
+    text = compiled.as_text()
+    if hlo_path:
+        with open(hlo_path, "w") as fh:
+            fh.write(text)
     jax.block_until_ready(compiled(*args))
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d, create_perfetto_trace=True):
             t0 = time.perf_counter()
             jax.block_until_ready(compiled(*args))
             wall = time.perf_counter() - t0
-        events = compile_events(d)
+        return thunk_kinds(text), wall, read_events(d)
+
+
+def fusion_profile(problem: Problem, batch: int, top: int = 12) -> dict:
+    """CPU time of one bench call per kind of thunk (`thunk_kinds`) and the top thunks, in microseconds per
+    seed-step (summed over threads and devices, so it can exceed the wall time)."""
+    from experiments.profile_compile import compile_events
+
+    kinds, wall, events = traced_bench_call(problem, batch, compile_events)
     per = 1e6 / (batch * problem.steps)
     groups = collections.Counter()
     timed = {name: sec for name, (sec, _) in events.items() if name in kinds}
@@ -175,13 +185,9 @@ def fusion_profile(problem: Problem, batch: int, top: int = 12) -> dict:
 def device_events(trace_dir: str) -> list:
     """The complete ("X") events of the Perfetto trace under trace_dir that ran on a device (a process named
     ``/device:...``, not ``/host:...``), each as (name, hlo_op or None, seconds)."""
-    import glob
-    import gzip
+    from experiments.profile_compile import perfetto_events
 
-    path = sorted(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True))[-1]
-    with gzip.open(path) as f:
-        events = json.load(f)
-    events = events["traceEvents"] if isinstance(events, dict) else events
+    events = perfetto_events(trace_dir)
     device_pids = {e["pid"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"
                    and str(e.get("args", {}).get("name", "")).startswith("/device:")}
     return [(e["name"], (e.get("args") or {}).get("hlo_op"), e["dur"] / 1e6) for e in events
@@ -192,23 +198,7 @@ def kernel_profile(problem: Problem, batch: int, top: int = 20, hlo_path: str | 
     """Device time of one bench call (`Problem.jax_metrics`), summed by the HLO op that launched each kernel (its
     kind from ``thunk_kinds``), in microseconds per seed-step; ``hlo_path``: write the optimised module there.
     On a backend without device events (the CPU) the sums are empty and ``device_events`` is 0."""
-    import tempfile
-
-    f, keys = problem.jax_metrics(), problem.keys(batch)
-    args = (problem.wp, problem.cp, keys)
-    compiled = f.lower(*args).compile()
-    text = compiled.as_text()
-    if hlo_path:
-        with open(hlo_path, "w") as fh:
-            fh.write(text)
-    kinds = thunk_kinds(text)
-    jax.block_until_ready(compiled(*args))
-    with tempfile.TemporaryDirectory() as d:
-        with jax.profiler.trace(d, create_perfetto_trace=True):
-            t0 = time.perf_counter()
-            jax.block_until_ready(compiled(*args))
-            wall = time.perf_counter() - t0
-        events = device_events(d)
+    kinds, wall, events = traced_bench_call(problem, batch, device_events, hlo_path)
     per = 1e6 / (batch * problem.steps)
     by_op, by_kind, launches = collections.Counter(), collections.Counter(), collections.Counter()
     for name, op, sec in events:
