@@ -213,24 +213,42 @@ def ensure_basis(config: AckermannConfig, world, params, print_fn=print):
                                 world=world, law=nominal_law(config, params.car), print_fn=print_fn)
 
 
+@jax.jit
+def replayed_errors(reference: PathReference, poses, p_d):
+    """(tau, e_perp) per seed and step for a ``PathReference``: the projections tau replayed from the poses
+    (``PathReference.replay``), and e_perp of `eq:e` in the desired frame at tau. One compiled program, the reference
+    an argument: every speed and controller of an experiment shares it (replayed op by op, each call compiled its own
+    scan and some 20 small programs)."""
+    tau = jax.vmap(reference.replay)(poses)                                           # (seeds, T)
+    psi_d = jax.vmap(jax.vmap(lambda x: reference.sample(x).psi_d))(tau)
+    return tau, jax.vmap(jax.vmap(path_errors))(poses, p_d, psi_d)[1]
+
+
+@jax.jit
+def timed_errors(reference, t, poses, p_d):
+    """e_perp of `eq:e` per seed and step for a time-parametrised reference: the desired frame at p_d(t), psi_d the
+    heading of v_d(t). One compiled program, the reference an argument."""
+    _, v_d, _ = jax.vmap(reference.trajectory.desired)(t)
+    psi_d = jnp.broadcast_to(jnp.arctan2(v_d[:, 1], v_d[:, 0]), poses.shape[:2])
+    return jax.vmap(jax.vmap(path_errors))(poses, p_d, psi_d)[1]
+
+
 def lateral_metrics(traj, reference, dt: float) -> dict:
     """Per run: RMS e_perp, RMS v_y, max |e_perp|, RMS e_perp on each terrain (NaN where never visited), the largest
     commanded speed u_v and, for a ``PathReference``, the lag behind the schedule at the end (t - tau) [s].
 
     e_perp is taken in the desired frame the controller used: at the projections tau (replayed from the poses)
-    for a ``PathReference``, at p_d(t) for a time-parametrised reference."""
+    for a ``PathReference`` (`replayed_errors`), at p_d(t) for a time-parametrised reference (`timed_errors`)."""
     n_t = np.shape(traj.pose)[1]
     t = np.arange(n_t) * dt
+    poses, p_d = jnp.asarray(traj.pose), jnp.asarray(traj.p_d)
     if isinstance(reference, PathReference):
-        tau = jax.vmap(reference.replay)(jnp.asarray(traj.pose))                      # (seeds, T)
-        psi_d = jax.vmap(jax.vmap(lambda x: reference.sample(x).psi_d))(tau)
+        tau, e_perp = replayed_errors(reference, poses, p_d)
         lag = {"schedule_lag_s": (t[-1] - np.asarray(tau)[:, -1])}
     else:
-        _, v_d, _ = jax.vmap(reference.trajectory.desired)(jnp.asarray(t))
-        psi_d = jnp.broadcast_to(jnp.arctan2(v_d[:, 1], v_d[:, 0]), np.shape(traj.pose)[:2])
+        e_perp = timed_errors(reference, jnp.asarray(t), poses, p_d)
         lag = {}
-    e_perp = np.asarray(jax.vmap(jax.vmap(path_errors))(jnp.asarray(traj.pose), jnp.asarray(traj.p_d),
-                                                        jnp.asarray(psi_d))[1])
+    e_perp = np.asarray(e_perp)
     v_y = np.asarray(traj.v)[..., 1]
     out = {"e_perp_rms": np.sqrt((e_perp**2).mean(1)), "v_y_rms": np.sqrt((v_y**2).mean(1)),
            "e_perp_max": np.abs(e_perp).max(1), "u_v_max": np.asarray(traj.u)[..., 0].max(1), **lag}

@@ -1,5 +1,7 @@
 """The Ackermann car: the bicycle model against the paper's linearisation and textbook limits, and the lateral
 law's closed loop (`magic_jax.ackermann`, `envs.ackermann_analytic`)."""
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -241,6 +243,42 @@ def test_path_reference_puts_the_desired_frame_at_the_nearest_point_of_the_path(
         np.testing.assert_allclose(np.cos(sample.psi_d - angle[k] - np.pi / 2), 1.0, atol=1e-6)
         np.testing.assert_allclose(sample.omega_d, 2.0 / R, rtol=1e-5)     # kappa |v_d|: the schedule's yaw rate
     np.testing.assert_allclose(ref.replay(poses), taus, rtol=1e-6)
+
+
+def test_the_metrics_lateral_errors_are_the_geometry_of_the_reference_for_both_kinds():
+    """``experiments.ackermann``'s compiled e_perp (one program per experiment, the reference an argument): for
+    poses a known distance off a circle, e_perp = R - |p - c| with a PathReference (tau replayed) and in the frame
+    of p_d(t) for a PositionReference, for two circles (different speeds: one compilation, different numbers);
+    RMS and max follow, and the schedule lag is t_end - tau_end."""
+    from experiments.ackermann import lateral_metrics
+    from magic_jax.ackermann import PathReference
+
+    R, n_t, dt = 3.0, 40, 0.05
+    rng = np.random.default_rng(1)
+    for speed in (1.0, 2.0):
+        angle = np.cumsum(rng.uniform(0.0, 0.3, (2, n_t)), axis=1)
+        radius = R + rng.uniform(-1.0, 1.0, (2, n_t))
+        poses = np.stack([radius * np.cos(angle), radius * np.sin(angle), angle + np.pi / 2], -1).astype(np.float32)
+        traj_c = circle_trajectory(jnp.zeros(2), R, speed)
+        ref = PathReference(trajectory=traj_c)
+        p_d = R * np.stack([np.cos(angle), np.sin(angle)], -1)         # what the closed loop logged: nearest point
+        fields = dict(pose=poses, p_d=p_d.astype(np.float32), v=np.zeros((2, n_t, 2), np.float32),
+                      u=np.ones((2, n_t, 2), np.float32), terrain=np.zeros((2, n_t), np.int32))
+        m, e_perp = lateral_metrics(SimpleNamespace(**fields), ref, dt)
+        np.testing.assert_allclose(e_perp, R - radius, atol=1e-4)
+        np.testing.assert_allclose(m["e_perp_rms"], np.sqrt(((R - radius) ** 2).mean(1)), rtol=1e-3)
+        np.testing.assert_allclose(m["e_perp_max"], np.abs(R - radius).max(1), rtol=1e-3)
+        tau_end = angle[:, -1] * R / speed          # the schedule's time at the last projection (w = speed / R)
+        np.testing.assert_allclose(m["schedule_lag_s"], (n_t - 1) * dt - tau_end, atol=1e-3)
+        # the same poses against the time-parametrised circle: the frame at p_d(t), heading of v_d(t)
+        t = np.arange(n_t) * dt
+        w = speed / R
+        p_t = R * np.stack([np.cos(w * t), np.sin(w * t)], -1)
+        fields["p_d"] = np.broadcast_to(p_t, (2, n_t, 2)).astype(np.float32)
+        _, e_time = lateral_metrics(SimpleNamespace(**fields), PositionReference(trajectory=traj_c, gains=PositionGains()), dt)
+        psi_d = w * t + np.pi / 2
+        d = poses[..., :2] - p_t
+        np.testing.assert_allclose(e_time, -np.sin(psi_d) * d[..., 0] + np.cos(psi_d) * d[..., 1], atol=1e-4)
 
 
 def test_following_the_path_holds_3_m_s_on_grass_where_chasing_p_d_t_runs_away():
