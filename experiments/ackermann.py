@@ -340,11 +340,20 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
     # speeds reuse its compiled loops (harness.run_in_batches; PD and constant Phi bit for bit as one call, DNN Phi
     # to float32 rounding: docs/ackermann.md)
     sweep_batch = min(config.sweep_seeds, len(seeds)) if config.speed_sweep else None
+    # Where the ceiling runs, PD and constant Phi run with its world (harness.constant_on_ceiling_world: the same
+    # runs bit for bit), so they and the ceiling share one compiled loop; the ceiling runs in calls of sweep_batch
+    # seeds too (its rows bit for bit as one call).
+    ceiling = oracle_controllers(config, law, config.oracles) if config.oracles else {}
+    groups = [(world, params, controllers)]
+    if ceiling:
+        ow, op = oracle_world(world, params)
+        moved, kept = harness.constant_on_ceiling_world(controllers, int(op.terrain.features.shape[-1]))
+        groups = [(world, params, kept), (ow, op, moved)]
 
-    def evaluate(speed, run_seeds, keep, world=world, params=params, controllers=controllers, label="",
-                 batch_size=None):
+    def evaluate(speed, run_seeds, keep, groups, extra=None):
+        """Stats, trajectories and per-run metrics of ``groups``' controllers (and ``extra``'s, run with the last
+        group's world) on the circle at ``speed``, in the order of ``controllers`` and then ``extra``."""
         _, ref = circle_reference(config, speed)
-        p = circle_start(config, params, speed)
         per_run = {}
 
         def stats_fn(name, traj):
@@ -352,25 +361,23 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
             per_run[name] = (m, e)
             return {**{k: seed_statistics(v) for k, v in m.items()}, **harness.step_counts(traj)}
 
+        if extra:
+            *rest, (w, p, cs) = groups
+            groups = [*rest, (w, p, {**cs, **extra})]
         # the circle as an argument of the compiled loop: every speed of the sweep shares one compilation
-        stats, trajs = harness.evaluate(world, p, controllers, FixedReference(ref), run_seeds, n_steps,
-                                        randomize=BoundaryLayout(config.layout_angle_deg, config.layout_shift_m),
-                                        stats_fn=stats_fn, label=f"circle {speed} m/s{label}", say=say,
-                                        metric="e_perp_rms", keep=keep, batch_size=batch_size)
-        return stats, trajs, per_run
+        stats, trajs = harness.evaluate_groups([(w, circle_start(config, p, speed), cs) for w, p, cs in groups],
+                                               FixedReference(ref), run_seeds, n_steps,
+                                               randomize=BoundaryLayout(config.layout_angle_deg,
+                                                                        config.layout_shift_m),
+                                               stats_fn=stats_fn, label=f"circle {speed} m/s", say=say,
+                                               metric="e_perp_rms", keep=keep, batch_size=sweep_batch)
+        order = [*controllers, *(extra or {})]
+        return tuple({n: d[n] for n in order if n in d} for d in (stats, trajs, per_run))
 
-    stats, trajs, per_run = evaluate(config.speed, seeds, keep=figures, batch_size=sweep_batch)
-    if config.oracles:
-        ow, op = oracle_world(world, params)
-        ostats, otrajs, oper = evaluate(config.speed, seeds, keep=figures, world=ow, params=op,
-                                        controllers=oracle_controllers(config, law, config.oracles),
-                                        label=" (ceiling)")
-        stats.update(ostats)
-        trajs.update(otrajs)
-        per_run.update(oper)
+    stats, trajs, per_run = evaluate(config.speed, seeds, figures, groups, extra=ceiling)
     sweep, sweep_u_v = {}, {}
     for speed in config.speed_sweep:
-        st, _, _ = evaluate(float(speed), seeds[:config.sweep_seeds], keep=False)
+        st, _, _ = evaluate(float(speed), seeds[:config.sweep_seeds], False, groups)
         sweep[f"{float(speed):g}"] = {k: v["e_perp_rms"] for k, v in st.items()}
         sweep_u_v[f"{float(speed):g}"] = {k: v["u_v_max"] for k, v in st.items()}
     pd = stats["pd"]["e_perp_rms"]["median"]

@@ -92,6 +92,34 @@ def run_in_batches(world, world_params, cp, make_reference, keys, n_steps: int, 
     return parts[0] if chunks[0] is keys else jax.tree.map(lambda *x: np.concatenate(x)[:n], *parts)
 
 
+def constant_on_ceiling_world(controllers: dict, feature_dim: int) -> tuple[dict, dict]:
+    """(``controllers`` whose basis is a ConstantBasis, in `magic_jax.basis.constant_as_feature_linear` form on
+    ``feature_dim`` features; the others, as they are).
+
+    The first are to run with the terrain-oracle ceiling's world (one-hot features, ``feature_dim`` terrains). That
+    world has the experiment's dynamics, starts and noise (the features enter only the controller), and on its
+    features the basis equals constant Phi bit for bit, so each run is the same bit for bit
+    (``tests/test_shared_programs.py``), while PD, constant Phi and the ceiling share one compiled closed loop
+    instead of two.
+    """
+    from magic_jax.basis import ConstantBasis, constant_as_feature_linear
+
+    moved = {n: cp.replace(basis=constant_as_feature_linear(cp.basis, feature_dim))
+             for n, cp in controllers.items() if isinstance(cp.basis, ConstantBasis)}
+    return moved, {n: cp for n, cp in controllers.items() if n not in moved}
+
+
+def evaluate_groups(groups, make_reference, seeds, n_steps: int, **kwargs):
+    """`evaluate` of each (world, world params, controllers) of ``groups`` with the same reference, seeds and options;
+    stats and trajectories of all the controllers, in the order the groups list them."""
+    stats, trajs = {}, {}
+    for world, world_params, controllers in groups:
+        s, t = evaluate(world, world_params, controllers, make_reference, seeds, n_steps, **kwargs)
+        stats.update(s)
+        trajs.update(t)
+    return stats, trajs
+
+
 def evaluate(world, world_params, controllers: dict, make_reference, seeds, n_steps: int, *, randomize=None,
              stats_fn=None, label: str = "", say=print, metric: str = "cumulative_error", keep: bool = True,
              batch_size: int | None = None):

@@ -163,16 +163,19 @@ def run_scenario(config, scenario, seeds, basis, info, verbose=True, stats_cache
         per_seed[name] = np.asarray(m["cumulative_error"])
         return harness.controller_statistics(traj, world.dt, m, seeds=seeds)
 
-    stats, trajs = harness.evaluate(world, wp, controllers, make_ref, seeds, n_steps, label=scenario, say=say,
-                                    stats_fn=stats_fn)
+    groups, ocs = [(world, wp, controllers)], {}
     if config["oracles"]:
+        # PD and constant Phi run with the ceiling's world (harness.constant_on_ceiling_world: the same runs bit for
+        # bit), so they and the ceiling share one compiled closed loop
         ow, owp = oracle_world(world, wp)
         oracle = terrain_oracle_basis(B, owp.terrain.eta)
         ocs = make_controllers(config, A, B, world.dt, basis, info, names=config["oracles"], oracle_basis=oracle)
-        ostats, otrajs = harness.evaluate(ow, owp, ocs, make_ref, seeds, n_steps, label=scenario, say=say,
-                                          stats_fn=stats_fn)
-        stats.update(ostats)
-        trajs.update(otrajs)
+        moved, kept = harness.constant_on_ceiling_world(controllers, int(owp.terrain.features.shape[-1]))
+        groups = [(world, wp, kept), (ow, owp, {**moved, **ocs})]
+    stats, trajs = harness.evaluate_groups(groups, make_ref, seeds, n_steps, label=scenario, say=say,
+                                           stats_fn=stats_fn)
+    order = [*controllers, *ocs]
+    stats, trajs, per_seed = ({n: d[n] for n in order if n in d} for d in (stats, trajs, per_seed))
     extra = {"per_seed_cumulative_error": per_seed,
              "phi_singular_values": terrain_singular_values(list(config["scenarios"][scenario]["images"]), controllers,
                                                             wp)}

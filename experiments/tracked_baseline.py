@@ -64,7 +64,11 @@ def build(config: BaselineConfig):
 def run(seeds, config=None, out_dir="results/tracked_baseline", verbose=True) -> dict:
     config = BaselineConfig.coerce(config)
     world, wp, controllers, make_reference, n_steps = build(config)
-    results, _ = harness.evaluate(world, wp, controllers, make_reference, seeds, n_steps, label="block_terrain",
+    # the world's features are the one-hot terrain ids, so constant Phi runs in the oracle basis's form (the same runs
+    # bit for bit: harness.constant_on_ceiling_world) and shares the oracle's compiled closed loop
+    moved, _ = harness.constant_on_ceiling_world(controllers, int(wp.terrain.features.shape[-1]))
+    results, _ = harness.evaluate(world, wp, {n: moved.get(n, cp) for n, cp in controllers.items()}, make_reference,
+                                  seeds, n_steps, label="block_terrain",
                                   say=print if verbose else (lambda *a, **k: None), keep=False)
     plain = config.to_dict()
     summary = summary_dict("tracked_baseline", seeds, plain, {"block_terrain": {"controllers": results}})

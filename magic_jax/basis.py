@@ -68,6 +68,23 @@ class FeatureLinearBasis:
         return tuple(self.matrices.shape[1:])
 
 
+def constant_as_feature_linear(basis: ConstantBasis, feature_dim: int) -> FeatureLinearBasis:
+    """A ConstantBasis written as a FeatureLinearBasis on ``feature_dim`` features, C_j = Phi for every j:
+    Phi(x, E) = (sum_j E_j) Phi.
+
+    This equals the constant basis bit for bit wherever the features are one-hot terrain ids or the mean of two
+    of them (the tracked vehicle's two tracks, the car's two axles): each product E_j Phi is then exact
+    (E_j in {0, 1/2, 1}) and so is their sum. Constant Phi then has the terrain-oracle basis's class and shapes,
+    so the two run in one compiled closed loop (``experiments.harness.constant_on_ceiling_world``). Elsewhere (learned
+    features) it is a different basis."""
+    if not isinstance(basis, ConstantBasis):
+        raise ValueError(f"basis must be a ConstantBasis, got {type(basis).__name__}")
+    if int(feature_dim) < 1:
+        raise ValueError(f"feature_dim must be >= 1, got {feature_dim}")
+    m = np.asarray(basis.matrices)
+    return FeatureLinearBasis(matrices=jnp.asarray(np.broadcast_to(m, (int(feature_dim),) + m.shape)))
+
+
 def terrain_oracle_basis(B_n: jnp.ndarray, eta: jnp.ndarray) -> FeatureLinearBasis:
     """FeatureLinearBasis for one-hot features and B = eta_j B_n: Phi_i(E) = sum_j E_j (eta_j - 1) B_n[i] e_i."""
     return FeatureLinearBasis(matrices=_oracle_matrices(jnp.asarray(eta), jnp.asarray(B_n)))

@@ -117,3 +117,62 @@ def test_a_checkpoint_template_holds_the_shapes_of_a_real_initialisation_and_no_
     assert all(isinstance(a, jax.ShapeDtypeStruct) for a in jax.tree.leaves(abstract.params))
     for a, r in zip(jax.tree.leaves(abstract), jax.tree.leaves(real), strict=True):
         assert (a.shape, a.dtype) == (r.shape, r.dtype)
+
+
+def _block_world(features_dim=5):
+    """The tracked vehicle on a 4 m x 8 m map of 2 m blocks of 3 terrains with random per-cell features (a stand-in
+    for an encoder's), starting where it crosses boundaries within the run."""
+    from envs.terrain import TerrainMap, block_layout
+    from envs.tracked_analytic import TrackedAnalyticWorld
+
+    world = TrackedAnalyticWorld(dt=0.05, feature_dim=features_dim)
+    ids = block_layout((16, 32), (2, 4), 3)
+    feats = jax.random.normal(jax.random.key(7), (16, 32, features_dim))
+    terrain = TerrainMap(terrain_ids=ids, features=feats, eta=jnp.asarray([1.0, 0.6, 0.35]),
+                         cell_size=jnp.asarray(0.25), origin=jnp.zeros(2))
+    wp = world.default_params(terrain=terrain).replace(start_box=jnp.asarray([1.5, 6.5, 1.0, 3.0]))
+    return world, wp
+
+
+def test_constant_phi_runs_bit_for_bit_with_the_ceilings_world_and_shares_its_program():
+    """`experiments.harness.constant_on_ceiling_world`: PD and constant Phi in the oracle basis's form, run with the
+    one-hot world of the terrain-oracle ceiling, give the runs they give with the experiment's world bit for bit
+    (the features enter only the controller; on one-hot features and the two tracks' mean of them the basis is
+    constant Phi exactly), and they and the oracle compile one closed loop."""
+    from experiments.harness import constant_on_ceiling_world
+    from experiments.sim_study import oracle_world
+    from magic_jax.basis import terrain_oracle_basis
+
+    world, wp = _block_world()
+    _, _, cp = world_and_controller(gamma0=1.0)
+    controllers = {"pd": cp.replace(config=cp.config.replace(enabled=jnp.asarray(False))), "constant_phi": cp}
+    ow, owp = oracle_world(world, wp)
+    moved, kept = constant_on_ceiling_world(controllers, int(owp.terrain.features.shape[-1]))
+    assert set(moved) == {"pd", "constant_phi"} and kept == {}
+    oracle = cp.replace(basis=terrain_oracle_basis(cp.law.B, owp.terrain.eta), theta0=jnp.ones(4))
+    make_ref = velocity_reference_fn(T, world.dt, v_range=(0.5, 1.0))
+    make_ref.draw_apart = True
+    keys = jax.random.split(jax.random.key(5), 6)
+    for name, c in controllers.items():
+        own = run_monte_carlo(world, wp, c, make_ref, keys, T)
+        _identical(own, run_monte_carlo(ow, owp, moved[name], make_ref, keys, T))
+    terrain = np.asarray(own.terrain)
+    assert (terrain[:, 1:] != terrain[:, :-1]).any()          # the runs cross boundaries (where E mixes two one-hots)
+    run_monte_carlo(ow, owp, oracle, make_ref, keys, T)
+    (loop,) = _drawn_loops(ow)
+    assert loop._cache_size() == 1                             # PD, constant Phi and the ceiling: one program
+
+
+def test_constant_as_feature_linear_is_constant_phi_on_one_hot_features_and_their_means():
+    from magic_jax.basis import ConstantBasis, constant_as_feature_linear, constant_phi, terrain_oracle_basis
+
+    const = constant_phi(2, 2)
+    fl = constant_as_feature_linear(const, 3)
+    x, call = jnp.zeros(2), jax.jit(lambda basis, x, e: basis(x, e))    # as the compiled loop evaluates it
+    for e in ([1.0, 0, 0], [0, 0, 1.0], [0.5, 0.5, 0], [0, 0.5, 0.5]):
+        np.testing.assert_array_equal(np.asarray(call(fl, x, jnp.asarray(e))), np.asarray(const.matrices))
+    np.testing.assert_allclose(np.asarray(fl(x, jnp.asarray([2.0, 1.0, 0.0]))), 3 * np.asarray(const.matrices))
+    with pytest.raises(ValueError, match="ConstantBasis"):
+        constant_as_feature_linear(terrain_oracle_basis(jnp.eye(2), jnp.ones(3)), 3)
+    with pytest.raises(ValueError, match="feature_dim"):
+        constant_as_feature_linear(ConstantBasis(matrices=jnp.ones((2, 1, 2))), 0)
