@@ -16,6 +16,7 @@ under the front and rear axle centres) and the terrain id under the centre of ma
 """
 from __future__ import annotations
 
+import copy
 import math
 
 import jax
@@ -75,6 +76,13 @@ class AckermannAnalyticWorld:
 
     def __hash__(self):
         return hash((type(self).__name__, self._static()))
+
+    def with_feature_dim(self, feature_dim: int):
+        """This world with every setting kept but the number of features it observes (a terrain-oracle ceiling's
+        one-hot world: same dynamics, so its runs pair with this world's seed by seed)."""
+        other = copy.copy(self)
+        other.feature_dim = int(feature_dim)
+        return other
 
     def default_params(self, terrain: TerrainMap, mu, car: CarParams | None = None) -> CarWorldParams:
         return CarWorldParams(car=CarParams() if car is None else car, terrain=terrain,

@@ -11,6 +11,8 @@ Integration over one control period with u held: RK4 (``substeps`` steps) or for
 """
 from __future__ import annotations
 
+import copy
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -79,6 +81,13 @@ class TrackedAnalyticWorld:
 
     def __hash__(self):
         return hash((type(self).__name__, self._static()))
+
+    def with_feature_dim(self, feature_dim: int):
+        """This world with every setting kept but the number of features it observes (a terrain-oracle ceiling's
+        one-hot world: same dynamics, so its runs pair with this world's seed by seed)."""
+        other = copy.copy(self)
+        other.feature_dim = int(feature_dim)
+        return other
 
     def default_params(self, terrain: TerrainMap | None = None, vehicle: VehicleParams | None = None,
                        ) -> TrackedWorldParams:

@@ -136,7 +136,7 @@ def oracle_world(world, params):
     k = int(params.mu.shape[0])
     onehot = jnp.eye(k, dtype=jnp.float32)
     t = params.terrain
-    ow = AckermannAnalyticWorld(dt=world.dt, feature_dim=k, wrap_map=world.wrap_map)
+    ow = world.with_feature_dim(k)
     return ow, params.replace(terrain=t.replace(features=onehot[t.terrain_ids]), tiles=onehot.reshape(k, 1, 1, k))
 
 
@@ -216,9 +216,9 @@ def ensure_basis(config: AckermannConfig, world, params, print_fn=print):
 @jax.jit
 def replayed_errors(reference: PathReference, poses, p_d):
     """(tau, e_perp) per seed and step for a ``PathReference``: the projections tau replayed from the poses
-    (``PathReference.replay``), and e_perp of `eq:e` in the desired frame at tau. One compiled program, the reference
-    an argument: every speed and controller of an experiment shares it (replayed op by op, each call compiled its own
-    scan and some 20 small programs)."""
+    (``PathReference.replay``), and e_perp of `eq:e` in the desired frame at tau. Compiled once per number of seeds
+    and steps, the reference an argument: every speed and controller run on as many seeds shares it (replayed op by
+    op, each call compiled its own scan and some 20 small programs)."""
     tau = jax.vmap(reference.replay)(poses)                                           # (seeds, T)
     psi_d = jax.vmap(jax.vmap(lambda x: reference.sample(x).psi_d))(tau)
     return tau, jax.vmap(jax.vmap(path_errors))(poses, p_d, psi_d)[1]
@@ -227,7 +227,7 @@ def replayed_errors(reference: PathReference, poses, p_d):
 @jax.jit
 def timed_errors(reference, t, poses, p_d):
     """e_perp of `eq:e` per seed and step for a time-parametrised reference: the desired frame at p_d(t), psi_d the
-    heading of v_d(t). One compiled program, the reference an argument."""
+    heading of v_d(t). Compiled once per number of seeds and steps, the reference an argument."""
     _, v_d, _ = jax.vmap(reference.trajectory.desired)(t)
     psi_d = jnp.broadcast_to(jnp.arctan2(v_d[:, 1], v_d[:, 0]), poses.shape[:2])
     return jax.vmap(jax.vmap(path_errors))(poses, p_d, psi_d)[1]
@@ -344,15 +344,16 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
     # runs bit for bit), so they and the ceiling share one compiled loop; the ceiling runs in calls of sweep_batch
     # seeds too (its rows bit for bit as one call).
     ceiling = oracle_controllers(config, law, config.oracles) if config.oracles else {}
-    groups = [(world, params, controllers)]
+    circle_groups = sweep_groups = [(world, params, controllers, "")]
     if ceiling:
         ow, op = oracle_world(world, params)
         moved, kept = harness.constant_on_ceiling_world(controllers, int(op.terrain.features.shape[-1]))
-        groups = [(world, params, kept), (ow, op, moved)]
+        circle_groups = [(world, params, kept, ""), (ow, op, {**moved, **ceiling}, " (ceiling world)")]
+        sweep_groups = [(world, params, kept, ""), (ow, op, moved, " (ceiling world)")]
 
-    def evaluate(speed, run_seeds, keep, groups, extra=None):
-        """Stats, trajectories and per-run metrics of ``groups``' controllers (and ``extra``'s, run with the last
-        group's world) on the circle at ``speed``, in the order of ``controllers`` and then ``extra``."""
+    def evaluate(speed, run_seeds, keep, groups, order):
+        """Stats, trajectories and per-run metrics, in ``order``, of ``groups``' controllers on the circle at
+        ``speed``."""
         _, ref = circle_reference(config, speed)
         per_run = {}
 
@@ -361,23 +362,20 @@ def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=T
             per_run[name] = (m, e)
             return {**{k: seed_statistics(v) for k, v in m.items()}, **harness.step_counts(traj)}
 
-        if extra:
-            *rest, (w, p, cs) = groups
-            groups = [*rest, (w, p, {**cs, **extra})]
         # the circle as an argument of the compiled loop: every speed of the sweep shares one compilation
-        stats, trajs = harness.evaluate_groups([(w, circle_start(config, p, speed), cs) for w, p, cs in groups],
-                                               FixedReference(ref), run_seeds, n_steps,
+        stats, trajs = harness.evaluate_groups([(w, circle_start(config, p, speed), cs, suffix)
+                                                for w, p, cs, suffix in groups],
+                                               FixedReference(ref), run_seeds, n_steps, order=order,
                                                randomize=BoundaryLayout(config.layout_angle_deg,
                                                                         config.layout_shift_m),
                                                stats_fn=stats_fn, label=f"circle {speed} m/s", say=say,
                                                metric="e_perp_rms", keep=keep, batch_size=sweep_batch)
-        order = [*controllers, *(extra or {})]
-        return tuple({n: d[n] for n in order if n in d} for d in (stats, trajs, per_run))
+        return stats, trajs, harness.in_order(per_run, order)
 
-    stats, trajs, per_run = evaluate(config.speed, seeds, figures, groups, extra=ceiling)
+    stats, trajs, per_run = evaluate(config.speed, seeds, figures, circle_groups, [*controllers, *ceiling])
     sweep, sweep_u_v = {}, {}
     for speed in config.speed_sweep:
-        st, _, _ = evaluate(float(speed), seeds[:config.sweep_seeds], False, groups)
+        st, _, _ = evaluate(float(speed), seeds[:config.sweep_seeds], False, sweep_groups, list(controllers))
         sweep[f"{float(speed):g}"] = {k: v["e_perp_rms"] for k, v in st.items()}
         sweep_u_v[f"{float(speed):g}"] = {k: v["u_v_max"] for k, v in st.items()}
     pd = stats["pd"]["e_perp_rms"]["median"]

@@ -68,8 +68,10 @@ def run_in_batches(world, world_params, cp, make_reference, keys, n_steps: int, 
     Every call has the same batch, so runs of other seed counts (a sweep over fewer seeds) share its compiled
     loop: the last call is filled up with copies of its last key, and those rows are dropped. Each seed's run is
     independent of the others under vmap. Without matrix products over the batch (PD, constant Phi) the rows are
-    those of one call over all the keys, bit for bit; a DNN basis's products over fewer rows can round differently
-    (the analytic car's DNN rows moved by up to 1.2e-5 relative: docs/ackermann.md).
+    those of one call over all the keys, bit for bit, and so are a feature-linear basis's on one-hot features (its
+    product over the batch has exact terms: the car's ceiling, and constant Phi on the ceiling's world); a DNN
+    basis's products over fewer rows can round differently (the analytic car's DNN rows moved by up to 1.2e-5
+    relative: docs/ackermann.md).
     """
     keys = check_keys(keys)
     if batch_size is not None:
@@ -96,11 +98,12 @@ def constant_on_ceiling_world(controllers: dict, feature_dim: int) -> tuple[dict
     """(``controllers`` whose basis is a ConstantBasis, in `magic_jax.basis.constant_as_feature_linear` form on
     ``feature_dim`` features; the others, as they are).
 
-    The first are to run with the terrain-oracle ceiling's world (one-hot features, ``feature_dim`` terrains). That
-    world has the experiment's dynamics, starts and noise (the features enter only the controller), and on its
-    features the basis equals constant Phi bit for bit, so each run is the same bit for bit
-    (``tests/test_shared_programs.py``), while PD, constant Phi and the ceiling share one compiled closed loop
-    instead of two.
+    The first are to run with the terrain-oracle ceiling's world (one-hot features, ``feature_dim`` terrains; the
+    world's ``with_feature_dim``). That world has the experiment's dynamics, starts and noise (the features enter
+    only the controller), and on its features the basis equals constant Phi bit for bit (for `constant_phi`'s 0/1
+    entries; see `magic_jax.basis.constant_as_feature_linear`), so each run is the same bit for bit
+    (``tests/test_shared_programs.py``, the tracked vehicle and the car), while PD, constant Phi and the ceiling share
+    one compiled closed loop instead of two.
     """
     from magic_jax.basis import ConstantBasis, constant_as_feature_linear
 
@@ -109,15 +112,24 @@ def constant_on_ceiling_world(controllers: dict, feature_dim: int) -> tuple[dict
     return moved, {n: cp for n, cp in controllers.items() if n not in moved}
 
 
-def evaluate_groups(groups, make_reference, seeds, n_steps: int, **kwargs):
-    """`evaluate` of each (world, world params, controllers) of ``groups`` with the same reference, seeds and options;
-    stats and trajectories of all the controllers, in the order the groups list them."""
+def evaluate_groups(groups, make_reference, seeds, n_steps: int, *, order, label: str = "", **kwargs):
+    """`evaluate` of each (world, world params, controllers, label suffix) of ``groups`` with the same reference, seeds
+    and options. Returns the stats and trajectories of all the controllers in ``order`` (the names of every
+    controller of the groups: the order of the summaries and reports, whatever the order of the runs)."""
     stats, trajs = {}, {}
-    for world, world_params, controllers in groups:
-        s, t = evaluate(world, world_params, controllers, make_reference, seeds, n_steps, **kwargs)
+    for world, world_params, controllers, suffix in groups:
+        s, t = evaluate(world, world_params, controllers, make_reference, seeds, n_steps, label=label + suffix,
+                        **kwargs)
         stats.update(s)
         trajs.update(t)
-    return stats, trajs
+    if sorted(stats) != sorted(order):
+        raise ValueError(f"order must name every controller of the groups once: {list(order)} for {list(stats)}")
+    return in_order(stats, order), in_order(trajs, order)
+
+
+def in_order(d: dict, order) -> dict:
+    """``d``'s entries in ``order`` (names ``d`` lacks are skipped: trajectories that were not kept)."""
+    return {n: d[n] for n in order if n in d}
 
 
 def evaluate(world, world_params, controllers: dict, make_reference, seeds, n_steps: int, *, randomize=None,

@@ -96,14 +96,10 @@ def oracle_world(world, params):
     noise as ``world`` (the features enter only the controller), so its runs pair with the others seed by seed.
     At a boundary the tracks' mean mixes two one-hots while eta is read at the centre: the oracle is exact away
     from boundaries."""
-    from envs.tracked_analytic import TrackedAnalyticWorld
-
     t = params.terrain
     n_terrains = int(t.eta.shape[0])
     onehot = jax.nn.one_hot(t.terrain_ids, n_terrains, dtype=jnp.float32)
-    w = TrackedAnalyticWorld(dt=world.dt, integrator=world.integrator, substeps=world.substeps,
-                             feature_dim=n_terrains, wrap_map=world.wrap_map)
-    return w, params.replace(terrain=t.replace(features=onehot))
+    return world.with_feature_dim(n_terrains), params.replace(terrain=t.replace(features=onehot))
 
 
 def basis_statistics(config: dict, basis, info, B):
@@ -163,7 +159,7 @@ def run_scenario(config, scenario, seeds, basis, info, verbose=True, stats_cache
         per_seed[name] = np.asarray(m["cumulative_error"])
         return harness.controller_statistics(traj, world.dt, m, seeds=seeds)
 
-    groups, ocs = [(world, wp, controllers)], {}
+    groups, ocs = [(world, wp, controllers, "")], {}
     if config["oracles"]:
         # PD and constant Phi run with the ceiling's world (harness.constant_on_ceiling_world: the same runs bit for
         # bit), so they and the ceiling share one compiled closed loop
@@ -171,11 +167,11 @@ def run_scenario(config, scenario, seeds, basis, info, verbose=True, stats_cache
         oracle = terrain_oracle_basis(B, owp.terrain.eta)
         ocs = make_controllers(config, A, B, world.dt, basis, info, names=config["oracles"], oracle_basis=oracle)
         moved, kept = harness.constant_on_ceiling_world(controllers, int(owp.terrain.features.shape[-1]))
-        groups = [(world, wp, kept), (ow, owp, {**moved, **ocs})]
-    stats, trajs = harness.evaluate_groups(groups, make_ref, seeds, n_steps, label=scenario, say=say,
-                                           stats_fn=stats_fn)
+        groups = [(world, wp, kept, ""), (ow, owp, {**moved, **ocs}, " (ceiling world)")]
     order = [*controllers, *ocs]
-    stats, trajs, per_seed = ({n: d[n] for n in order if n in d} for d in (stats, trajs, per_seed))
+    stats, trajs = harness.evaluate_groups(groups, make_ref, seeds, n_steps, order=order, label=scenario, say=say,
+                                           stats_fn=stats_fn)
+    per_seed = harness.in_order(per_seed, order)
     extra = {"per_seed_cumulative_error": per_seed,
              "phi_singular_values": terrain_singular_values(list(config["scenarios"][scenario]["images"]), controllers,
                                                             wp)}

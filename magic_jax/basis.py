@@ -73,7 +73,8 @@ def constant_as_feature_linear(basis: ConstantBasis, feature_dim: int) -> Featur
     Phi(x, E) = (sum_j E_j) Phi.
 
     This equals the constant basis bit for bit wherever the features are one-hot terrain ids or the mean of two
-    of them (the tracked vehicle's two tracks, the car's two axles): each product E_j Phi is then exact
+    of them (the tracked vehicle's two tracks, the car's two axles) and Phi's entries are exact in the product's
+    precision, as `constant_phi`'s 0s and 1s are even in TF32 or bfloat16: each product E_j Phi is then exact
     (E_j in {0, 1/2, 1}) and so is their sum. Constant Phi then has the terrain-oracle basis's class and shapes,
     so the two run in one compiled closed loop (``experiments.harness.constant_on_ceiling_world``). Elsewhere (learned
     features) it is a different basis."""

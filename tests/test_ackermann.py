@@ -250,11 +250,12 @@ def test_the_metrics_lateral_errors_are_the_geometry_of_the_reference_for_both_k
     poses a known distance off a circle, e_perp = R - |p - c| with a PathReference (tau replayed) and in the frame
     of p_d(t) for a PositionReference, for two circles (different speeds: one compilation, different numbers);
     RMS and max follow, and the schedule lag is t_end - tau_end."""
-    from experiments.ackermann import lateral_metrics
+    from experiments.ackermann import lateral_metrics, replayed_errors
     from magic_jax.ackermann import PathReference
 
     R, n_t, dt = 3.0, 40, 0.05
     rng = np.random.default_rng(1)
+    compiled = replayed_errors._cache_size()
     for speed in (1.0, 2.0):
         angle = np.cumsum(rng.uniform(0.0, 0.3, (2, n_t)), axis=1)
         radius = R + rng.uniform(-1.0, 1.0, (2, n_t))
@@ -279,6 +280,7 @@ def test_the_metrics_lateral_errors_are_the_geometry_of_the_reference_for_both_k
         psi_d = w * t + np.pi / 2
         d = poses[..., :2] - p_t
         np.testing.assert_allclose(e_time, -np.sin(psi_d) * d[..., 0] + np.cos(psi_d) * d[..., 1], atol=1e-4)
+    assert replayed_errors._cache_size() == compiled + 1       # both circles: one compilation
 
 
 def test_following_the_path_holds_3_m_s_on_grass_where_chasing_p_d_t_runs_away():

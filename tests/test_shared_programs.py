@@ -160,7 +160,7 @@ def test_constant_phi_runs_bit_for_bit_with_the_ceilings_world_and_shares_its_pr
     assert (terrain[:, 1:] != terrain[:, :-1]).any()          # the runs cross boundaries (where E mixes two one-hots)
     run_monte_carlo(ow, owp, oracle, make_ref, keys, T)
     (loop,) = _drawn_loops(ow)
-    assert loop._cache_size() == 1                             # PD, constant Phi and the ceiling: one program
+    assert loop._cache_size() == 1                        # PD, constant Phi and the ceiling: one program
 
 
 def test_constant_as_feature_linear_is_constant_phi_on_one_hot_features_and_their_means():
@@ -176,3 +176,29 @@ def test_constant_as_feature_linear_is_constant_phi_on_one_hot_features_and_thei
         constant_as_feature_linear(terrain_oracle_basis(jnp.eye(2), jnp.ones(3)), 3)
     with pytest.raises(ValueError, match="feature_dim"):
         constant_as_feature_linear(ConstantBasis(matrices=jnp.ones((2, 1, 2))), 0)
+
+
+def test_the_cars_constant_phi_runs_bit_for_bit_with_the_ceilings_world():
+    """The car as `experiments.ackermann` runs it (its circle, per-seed BoundaryLayout re-tiling the features): PD
+    and constant Phi on the one-hot ceiling world, in the oracle basis's form, give the runs they give with the car's
+    learned-texture features, bit for bit, for runs that cross the concrete | grass boundary."""
+    from experiments import ackermann as car
+    from experiments.harness import constant_on_ceiling_world, seed_keys
+    from magic_jax.rollout import FixedReference
+
+    config = car.default_config()
+    world, params = car.build_world(config)
+    _, ref = car.circle_reference(config, config.speed)
+    params = car.circle_start(config, params, config.speed)
+    ow, op = car.oracle_world(world, params)
+    assert ow == world.with_feature_dim(op.terrain.features.shape[-1]) and ow.v_blend == world.v_blend
+    controllers = car.make_controllers(config, car.nominal_law(config, params.car))
+    moved, kept = constant_on_ceiling_world(controllers, int(op.terrain.features.shape[-1]))
+    assert set(moved) == {"pd", "constant_phi"} and kept == {}
+    layout = car.BoundaryLayout(config.layout_angle_deg, config.layout_shift_m)
+    keys = seed_keys([0, 1, 2, 3])
+    for name, cp in controllers.items():
+        own = run_monte_carlo(world, params, cp, FixedReference(ref), keys, T, randomize=layout)
+        _identical(own, run_monte_carlo(ow, op, moved[name], FixedReference(ref), keys, T, randomize=layout))
+    terrain = np.asarray(own.terrain)
+    assert (terrain[:, 1:] != terrain[:, :-1]).any()
