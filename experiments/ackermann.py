@@ -323,9 +323,8 @@ def sweep_target(config, scenario: str, names, cache: dict):
 def run(seeds, config=None, out_dir="results/ackermann", figures=True, verbose=True) -> dict:
     config = AckermannConfig.coerce(config)
     circle_reference(config, config.speed)      # an unknown reference fails here, before any work
-    if config.speed_sweep and (isinstance(config.sweep_seeds, bool) or not isinstance(config.sweep_seeds, int)
-                               or config.sweep_seeds < 1):
-        raise ValueError(f"sweep_seeds must be a positive number of seeds, got {config.sweep_seeds!r}")
+    if config.speed_sweep:
+        harness.seed_count(config.sweep_seeds, "sweep_seeds")
     seeds = [int(s) for s in seeds]
     harness.seed_keys(seeds)
     say = print if verbose else (lambda *a, **k: None)

@@ -61,6 +61,20 @@ def fixed_reference(reference):
     return lambda key: reference
 
 
+def seed_count(value, name: str, none_ok: bool = False):
+    """``value`` as a positive number of seeds (an integer, NumPy's too; not a bool), or ``ValueError`` naming
+    ``name``; with ``none_ok``, None passes as None."""
+    if none_ok and value is None:
+        return None
+    try:
+        n = operator.index(value)
+    except TypeError:
+        n = None
+    if n is None or isinstance(value, (bool, np.bool_)) or n < 1:
+        raise ValueError(f"{name} must be a positive number of seeds{' or None' if none_ok else ''}, got {value!r}")
+    return n
+
+
 def run_in_batches(world, world_params, cp, make_reference, keys, n_steps: int, batch_size: int | None = None,
                    randomize=None):
     """`run_monte_carlo` of ``keys`` as NumPy, in calls of ``batch_size`` seeds (None: one call of all).
@@ -74,13 +88,7 @@ def run_in_batches(world, world_params, cp, make_reference, keys, n_steps: int, 
     relative: docs/ackermann.md).
     """
     keys = check_keys(keys)
-    if batch_size is not None:
-        try:
-            b = operator.index(batch_size)
-        except TypeError:
-            b = None
-        if b is None or isinstance(batch_size, bool) or b < 1:
-            raise ValueError(f"batch_size must be a positive number of seeds or None, got {batch_size!r}")
+    b = seed_count(batch_size, "batch_size", none_ok=True)
     n = int(keys.shape[0])
     if batch_size is None or b == n:
         chunks = [keys]

@@ -55,3 +55,17 @@ def test_no_keys_is_a_value_error():
     world, wp, cp = world_and_controller(dt=DT)
     with pytest.raises(ValueError, match="keys"):
         harness.run_in_batches(world, wp, cp, MAKE_REF, harness.seed_keys(range(3))[:0], T, batch_size=2)
+
+
+def test_seed_counts_are_positive_integers_and_the_car_checks_its_sweep_seeds_first():
+    import dataclasses
+
+    from experiments import ackermann
+
+    assert harness.seed_count(np.int64(3), "n") == 3 and harness.seed_count(None, "n", none_ok=True) is None
+    for bad in (0, -2, 2.5, "3", True, np.bool_(True), None):
+        with pytest.raises(ValueError, match="n must be a positive number of seeds"):
+            harness.seed_count(bad, "n")
+    config = dataclasses.replace(ackermann.default_config(), sweep_seeds=0)
+    with pytest.raises(ValueError, match="sweep_seeds"):
+        ackermann.run([0], config=config, figures=False, verbose=False)
