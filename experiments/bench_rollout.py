@@ -7,7 +7,10 @@ them step for step):
 * ``constant``: constant Phi (`eq:constant_phi`), one terrain (eta 0.6), theta_0 = 0;
 * ``dnn``: an MLP basis as trained (x_dim 2 + feature_dim 40 -> 200 -> 200 -> 16, ReLU, random weights: the
   weights change values, not cost) on the 120 x 240-cell, 3-terrain block map with 40 features per cell,
-  theta_0 = 1.
+  theta_0 = 1;
+* ``dnn_table`` (opt-in, ``--phi dnn_table``): the same DNN with its first layer's feature part precomputed per
+  cell (`magic_jax.networks.first_layer_table`; 200 numbers per cell instead of 40 features), the same closed loop
+  to float32 rounding; its NumPy loop and roofline are the DNN's (the network it stands for).
 
 JAX: `magic_jax.rollout.monte_carlo` (``lax.scan`` over time, ``vmap`` over seeds) in one jit call that returns
 per-seed metrics (final theta, cumulative error), as a sweep does. NumPy: the same loop as a competent user writes
@@ -39,7 +42,7 @@ from envs.tracked_analytic import TrackedAnalyticWorld
 from magic_jax.basis import constant_phi
 from magic_jax.control import make_controller
 from magic_jax.metrics import cumulative_error
-from magic_jax.networks import init_mlp_basis
+from magic_jax.networks import first_layer_table, init_mlp_basis
 from magic_jax.reference import random_velocity_reference
 from magic_jax.rollout import monte_carlo
 from magic_jax.vehicle import nominal_matrices
@@ -50,17 +53,20 @@ FEATURE_DIM, HIDDEN, MAP_SHAPE, BLOCKS, CELL = 40, (200, 200), (120, 240), (4, 6
 MAP_ETA = (0.7, 1.0, 0.4)           # experiments.config.BlockMapConfig's sand / grass / ice
 START_BOX = (10.0, 50.0, 5.0, 25.0)  # inside the map, as the training world
 CPU_BATCHES = (1, 4, 16, 40, 256, 1024)
+PHIS = ("constant", "dnn", "dnn_table")
 GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 
 # ------------------------------------------------------------------------------------------- problems
 
 class Problem:
-    """World, params, controller and reference of one closed loop (``phi``: "constant" or "dnn")."""
+    """World, params, controller and reference of one closed loop (``phi``: "constant", "dnn", or "dnn_table": the
+    same DNN with its first layer's feature part precomputed on the map, `magic_jax.networks.first_layer_table`;
+    its NumPy loop is the DNN's)."""
 
     def __init__(self, phi: str, steps: int):
-        if phi not in ("constant", "dnn"):
-            raise ValueError(f"phi must be 'constant' or 'dnn', got {phi!r}")
+        if phi not in PHIS:
+            raise ValueError(f"phi must be one of {PHIS}, got {phi!r}")
         self.phi, self.steps = phi, int(steps)
         if phi == "constant":
             self.world = TrackedAnalyticWorld(dt=DT)
@@ -85,6 +91,12 @@ class Problem:
         A, B = nominal_matrices(self.wp.vehicle)
         self.cp = make_controller(A, B, DT, basis, law="full", theta0=theta0, **GAINS)
         self.make_reference = _Reference(self.steps)
+        self.numpy_world, self.numpy_wp, self.numpy_cp = self.world, self.wp, self.cp
+        if phi == "dnn_table":
+            table_basis, table = first_layer_table(basis, self.wp.terrain.features)
+            self.world = self.world.with_feature_dim(table.shape[-1])
+            self.wp = self.wp.replace(terrain=self.wp.terrain.replace(features=table))
+            self.cp = self.cp.replace(basis=table_basis)
 
     def keys(self, batch: int):
         return jax.random.split(jax.random.key(0), batch)
@@ -103,7 +115,7 @@ class Problem:
         """Everything the NumPy loop needs, as NumPy float32: start poses and references drawn by the same keys as
         `magic_jax.rollout.seeded_rollout`, the terrain, the basis weights and the gains."""
         keys = self.keys(batch)
-        world, wp = self.world, self.wp
+        world, wp = self.numpy_world, self.numpy_wp
 
         def draw(key):
             k_world, k_ref = jax.random.split(key)
@@ -111,7 +123,7 @@ class Problem:
             return world.reset(wp, k_world).q, ref.v, ref.v_dot
 
         q0, v_ref, v_dot = jax.vmap(draw)(keys)
-        cp, t = self.cp, wp.terrain
+        cp, t = self.numpy_cp, wp.terrain
         f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
         A, B = nominal_matrices(wp.vehicle)
         out = dict(q0=f32(q0), v_ref=f32(np.swapaxes(v_ref, 0, 1)), v_ref_dot=f32(np.swapaxes(v_dot, 0, 1)),
@@ -119,7 +131,8 @@ class Problem:
                    R=f32(cp.adaptation.R), lam=float(cp.adaptation.lam), theta0=f32(cp.theta0),
                    theta_prior=f32(cp.theta_prior), dt=DT, substeps=world.substeps, ids=np.asarray(t.terrain_ids),
                    features=f32(t.features), eta=f32(t.eta), cell=float(t.cell_size), origin=f32(t.origin),
-                   wrap=world.wrap_map, half_track=float(wp.half_track_width), phi=self.phi)
+                   wrap=world.wrap_map, half_track=float(wp.half_track_width),
+                   phi="constant" if self.phi == "constant" else "dnn")
         if self.phi == "constant":
             out["phi_matrix"] = f32(cp.basis.matrices)
         else:
@@ -313,15 +326,16 @@ def step_cost(problem: Problem, batch: int) -> dict:
     cost = jax.jit(step).lower(carry).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     state_floats = sum(int(np.prod(x.shape[1:])) for x in jax.tree.leaves(carry[:3]))
-    n_weights = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(cp.basis)) if problem.phi == "dnn" else 16
-    gather = 2 * FEATURE_DIM if problem.phi == "dnn" else 0
+    dnn = problem.phi != "constant"
+    n_weights = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(cp.basis)) if dnn else 16
+    gather = 2 * int(wp.terrain.features.shape[-1]) if dnn else 0
     # DRAM traffic per step: the per-seed state read and written, the reference sample, the feature gather. The
     # basis weights (206 KB for the MLP) stay in the L2 cache (2 MiB per core here, 50 MB on an H100) from one step
     # to the next, so they are not counted (with them, one seed on this CPU would be "above" the roofline).
     model_bytes = 4 * (2 * state_floats + 4 + gather)
     return {"weights_bytes": 4 * n_weights, "xla_flops_per_step": float(cost.get("flops", 0.0)) / batch,
             "xla_bytes_per_step": float(cost.get("bytes accessed", 0.0)) / batch,
-            "mlp_flops_per_step": mlp_flops() if problem.phi == "dnn" else 0, "model_bytes_per_step": model_bytes,
+            "mlp_flops_per_step": mlp_flops() if dnn else 0, "model_bytes_per_step": model_bytes,
             "state_floats_per_seed": state_floats}
 
 

@@ -21,7 +21,7 @@ import sys
 HEADER = ("| Phi | seeds | JAX steps/s | NumPy steps/s | JAX / NumPy | JAX compile s | FLOPs / step (XLA) | "
           "roofline steps/s | JAX % of roofline | load avg |\n"
           "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
-PHI_NAMES = {"constant": "constant Phi", "dnn": "DNN Phi"}
+PHI_NAMES = {"constant": "constant Phi", "dnn": "DNN Phi", "dnn_table": "DNN Phi, first layer as a table"}
 
 
 def closed_loop_rows(summary: dict) -> list[str]:

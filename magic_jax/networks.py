@@ -86,6 +86,72 @@ class MLPBasis:
         return out.reshape(out.shape[:-1] + (self.n, self.m, self.n_theta))
 
 
+@struct.dataclass
+class FirstLayerTableBasis:
+    """An ``MLPBasis`` whose first layer's feature part is precomputed per cell of the terrain feature map
+    (`first_layer_table`): the features it reads are T = ((f - e_mean) / e_std) W1_E + b1 (hidden[0] numbers per
+    cell, W1_E the first kernel's feature rows), so
+
+        Phi(x, E_T) = MLP's output with its first hidden layer act(((x - x_mean) / x_std) W1_x + E_T).
+
+    The first layer is affine in the features, so where the world's E is a mean of cells with weights that sum to 1
+    (the two tracks), E_T is the same mean of the cells' T: the same Phi as the MLP on E, rounded differently (the
+    sums run in another order). It drops the first layer's matrix multiply over the x_dim + feature_dim inputs and
+    the input concatenation for a gather of hidden[0] numbers per cell (issue 14's candidate: the features are fixed
+    per cell). Opt-in (``experiments.bench_rollout --phi dnn_table``); no experiment uses it."""
+
+    params: dict          # dense_0: {"kernel": W1_x (x_dim, hidden[0])}; dense_1...: as in MLPBasis
+    x_mean: jnp.ndarray   # (x_dim,)
+    x_std: jnp.ndarray    # (x_dim,)
+    n: int = struct.field(pytree_node=False, default=2)
+    m: int = struct.field(pytree_node=False, default=2)
+    n_theta: int = struct.field(pytree_node=False, default=4)
+    hidden: tuple = struct.field(pytree_node=False, default=(200, 200))
+    activation: str = struct.field(pytree_node=False, default="relu")
+
+    @property
+    def feature_dim(self) -> int:
+        return int(self.hidden[0])
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.n, self.m, self.n_theta)
+
+    def __call__(self, x: jnp.ndarray, features: jnp.ndarray) -> jnp.ndarray:
+        act = ACTIVATIONS[self.activation]
+        xn = (x - self.x_mean) / self.x_std
+        w1x = self.params["dense_0"]["kernel"]
+        # x_dim (2) terms written out: a product over 2 inputs is an elementwise chain, not a matrix multiply
+        z = features
+        for i in range(w1x.shape[0]):
+            z = z + xn[..., i:i + 1] * w1x[i]
+        z = act(z)
+        for i in range(1, len(self.hidden) + 1):
+            layer = self.params[f"dense_{i}"]
+            z = jnp.dot(z, layer["kernel"]) + layer["bias"]
+            if i < len(self.hidden):
+                z = act(z)
+        return z.reshape(z.shape[:-1] + (self.n, self.m, self.n_theta))
+
+
+def first_layer_table(basis: MLPBasis, feature_map: jnp.ndarray):
+    """(``FirstLayerTableBasis``, the table T (..., hidden[0])) of ``basis`` on ``feature_map`` (..., feature_dim):
+    T = ((f - e_mean) / e_std) W1_E + b1 per cell. Give the world T as its features (and ``hidden[0]`` as its
+    feature_dim) and the controller the returned basis: the same closed loop to float32 rounding."""
+    if not isinstance(basis, MLPBasis):
+        raise ValueError(f"basis must be an MLPBasis, got {type(basis).__name__}")
+    feature_map = jnp.asarray(feature_map, jnp.float32)
+    if feature_map.shape[-1:] != (basis.feature_dim,):
+        raise ValueError(f"feature_map must end in the basis's feature_dim {basis.feature_dim}, got shape "
+                         f"{feature_map.shape}")
+    w1, b1 = basis.params["dense_0"]["kernel"], basis.params["dense_0"]["bias"]
+    table = jnp.dot((feature_map - basis.e_mean) / basis.e_std, w1[basis.x_dim:]) + b1
+    params = {**basis.params, "dense_0": {"kernel": w1[:basis.x_dim]}}
+    return (FirstLayerTableBasis(params=params, x_mean=basis.x_mean, x_std=basis.x_std, n=basis.n, m=basis.m,
+                                 n_theta=basis.n_theta, hidden=tuple(basis.hidden), activation=basis.activation),
+            table)
+
+
 def init_mlp_basis(
     key: jax.Array,
     *,

@@ -8,7 +8,8 @@ from magic_jax.metrics import cumulative_error
 from magic_jax.rollout import monte_carlo
 
 
-@pytest.mark.parametrize("phi,form", [("constant", "as run"), ("dnn", "as run"), ("dnn", "gpu small ops")])
+@pytest.mark.parametrize("phi,form", [("constant", "as run"), ("dnn", "as run"), ("dnn", "gpu small ops"),
+                                      ("dnn_table", "gpu small ops")])
 def test_numpy_loop_equals_jax_loop_step_for_step(phi, form, monkeypatch):
     """u, v and theta of every step and the cumulative error agree to float32 tolerance on 3 seeds x 30 steps; also
     with the loop as MAGIC_JAX_SMALL_OPS=1 runs it on a GPU (controller and world straight-line code)."""
@@ -31,5 +32,5 @@ def test_numpy_loop_equals_jax_loop_step_for_step(phi, form, monkeypatch):
                                rtol=1e-5)
     # the run exercises the loop: theta adapts, and for the DNN Phi differs between seeds (features under each)
     assert np.abs(np.asarray(traj.theta[:, -1] - traj.theta[:, 0])).max() > 1e-3
-    if phi == "dnn":
+    if phi != "constant":
         assert np.asarray(traj.phi[:, 0]).std(axis=0).max() > 1e-3

@@ -105,3 +105,28 @@ def test_architecture_round_trip():
     rebuilt = networks.basis_from_architecture(arch)
     assert jax.tree.map(jnp.shape, rebuilt) == jax.tree.map(jnp.shape, basis)
     assert rebuilt.activation == "elu" and rebuilt.shape == (3, 2, 5)
+
+
+def test_the_first_layer_table_basis_is_the_mlp_on_means_of_two_cells():
+    """`first_layer_table`: with T per cell as the features, Phi at the mean of two cells' T is the MLP's Phi at the
+    mean of their features (the first layer is affine), to float32 rounding, for ReLU and tanh; bad inputs are
+    ValueErrors."""
+    from magic_jax.networks import FirstLayerTableBasis, first_layer_table
+
+    fmap = jax.random.normal(jax.random.key(1), (6, 7, 5)) * 3.0 + 1.0
+    x = jax.random.normal(jax.random.key(2), (10, 2))
+    cells = jax.random.randint(jax.random.key(3), (10, 2, 2), 0, 6)
+    for activation in ("relu", "tanh"):
+        b = networks.init_mlp_basis(jax.random.key(0), n=2, m=2, n_theta=4, x_dim=2, feature_dim=5, hidden=(16, 8),
+                                    activation=activation, x_std=jnp.array([0.5, 0.3]), e_mean=jnp.full(5, 1.0),
+                                    e_std=jnp.full(5, 3.0))
+        tb, table = first_layer_table(b, fmap)
+        assert isinstance(tb, FirstLayerTableBasis) and table.shape == (6, 7, 16) and tb.feature_dim == 16
+        mean = lambda m: 0.5 * (m[cells[:, 0, 0], cells[:, 0, 1]] + m[cells[:, 1, 0], cells[:, 1, 1]])  # noqa: E731
+        want, got = b(x, mean(fmap)), tb(x, mean(table))
+        assert got.shape == want.shape == (10, 2, 2, 4)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6 * float(np.abs(want).max()))
+    with pytest.raises(ValueError, match="feature_dim"):
+        first_layer_table(b, fmap[..., :4])
+    with pytest.raises(ValueError, match="MLPBasis"):
+        first_layer_table(tb, fmap)
