@@ -10,7 +10,9 @@ them step for step):
   theta_0 = 1;
 * ``dnn_table`` (opt-in, ``--phi dnn_table``): the same DNN with its first layer's feature part precomputed per
   cell (`magic_jax.networks.first_layer_table`; 200 numbers per cell instead of 40 features), the same closed loop
-  to float32 rounding; its NumPy loop and roofline are the DNN's (the network it stands for).
+  to float32 rounding. Its NumPy loop and FLOP count are the DNN's (the network it stands for); its traffic model
+  counts the 2 x 200 numbers it gathers per step, so its roofline is bound by bytes and lower (1.6e9 steps/s on an
+  H200 against 3.2e9). On an H200 it ran no faster than ``dnn`` (BENCHMARKS.md, fourteenth session).
 
 JAX: `magic_jax.rollout.monte_carlo` (``lax.scan`` over time, ``vmap`` over seeds) in one jit call that returns
 per-seed metrics (final theta, cumulative error), as a sweep does. NumPy: the same loop as a competent user writes

@@ -98,7 +98,9 @@ class FirstLayerTableBasis:
     (the two tracks), E_T is the same mean of the cells' T: the same Phi as the MLP on E, rounded differently (the
     sums run in another order). It drops the first layer's matrix multiply over the x_dim + feature_dim inputs and
     the input concatenation for a gather of hidden[0] numbers per cell (issue 14's candidate: the features are fixed
-    per cell). Opt-in (``experiments.bench_rollout --phi dnn_table``); no experiment uses it."""
+    per cell). Opt-in (``experiments.bench_rollout --phi dnn_table``); no experiment uses it. On an H200 the closed
+    loop ran no faster with it (BENCHMARKS.md, fourteenth session): the gather writes as many numbers per seed as the
+    matrix multiply did."""
 
     params: dict          # dense_0: {"kernel": W1_x (x_dim, hidden[0])}; dense_1...: as in MLPBasis
     x_mean: jnp.ndarray   # (x_dim,)
