@@ -125,9 +125,10 @@ def evaluate_groups(groups, make_reference, seeds, n_steps: int, *, order, label
     and options. Returns the stats and trajectories of all the controllers in ``order`` (the names of every
     controller of the groups: the order of the summaries and reports, whatever the order of the runs)."""
     stats, trajs = {}, {}
+    width = max(len(label + g[3]) for g in groups)     # the groups' progress lines line up
     for world, world_params, controllers, suffix in groups:
-        s, t = evaluate(world, world_params, controllers, make_reference, seeds, n_steps, label=label + suffix,
-                        **kwargs)
+        s, t = evaluate(world, world_params, controllers, make_reference, seeds, n_steps,
+                        label=(label + suffix).ljust(width), **kwargs)
         stats.update(s)
         trajs.update(t)
     if sorted(stats) != sorted(order):

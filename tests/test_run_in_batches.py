@@ -69,3 +69,18 @@ def test_seed_counts_are_positive_integers_and_the_car_checks_its_sweep_seeds_fi
     config = dataclasses.replace(ackermann.default_config(), sweep_seeds=0)
     with pytest.raises(ValueError, match="sweep_seeds"):
         ackermann.run([0], config=config, figures=False, verbose=False)
+
+
+def test_evaluate_groups_returns_every_controller_in_the_given_order_and_lines_up_its_labels():
+    world, wp, cp = world_and_controller(dt=DT)
+    lines = []
+    held = cp.replace(config=cp.config.replace(enabled=np.asarray(False)))
+    groups = [(world, wp, {"second": cp}, ""), (world, wp, {"first": held, "third": cp}, " (other world)")]
+    stats, trajs = harness.evaluate_groups(groups, MAKE_REF, range(3), T, order=["first", "second", "third"],
+                                           label="x", say=lambda s, **k: lines.append(s))
+    assert list(stats) == list(trajs) == ["first", "second", "third"]
+    assert stats["second"] == stats["third"] != stats["first"]
+    columns = {line.index(name) for line, name in zip(lines, ["second", "first", "third"])}
+    assert len(columns) == 1                                    # the names start in one column
+    with pytest.raises(ValueError, match="order must name every controller"):
+        harness.evaluate_groups(groups, MAKE_REF, range(3), T, order=["first", "second"], say=lambda *a, **k: None)
