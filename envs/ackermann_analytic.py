@@ -16,13 +16,13 @@ under the front and rear axle centres) and the terrain id under the centre of ma
 """
 from __future__ import annotations
 
-import copy
 import math
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
+from envs import base
 from envs.base import Obs
 from envs.terrain import TerrainMap, cell_index, map_position, terrain_under
 from magic_jax.ackermann import CarParams, bicycle_dynamics, kinematic_velocity
@@ -77,12 +77,7 @@ class AckermannAnalyticWorld:
     def __hash__(self):
         return hash((type(self).__name__, self._static()))
 
-    def with_feature_dim(self, feature_dim: int):
-        """This world with every setting kept but the number of features it observes (a terrain-oracle ceiling's
-        one-hot world: same dynamics, so its runs pair with this world's seed by seed)."""
-        other = copy.copy(self)
-        other.feature_dim = int(feature_dim)
-        return other
+    with_feature_dim = base.with_feature_dim   # every setting kept but feature_dim (envs.base)
 
     def default_params(self, terrain: TerrainMap, mu, car: CarParams | None = None) -> CarWorldParams:
         return CarWorldParams(car=CarParams() if car is None else car, terrain=terrain,

@@ -11,6 +11,7 @@ Everything a sweep may vary is a leaf of ``params`` so ``jax.vmap`` can batch it
 """
 from __future__ import annotations
 
+import copy
 from typing import Any, Protocol
 
 import jax
@@ -40,3 +41,12 @@ class World(Protocol):
     def step(self, params: Any, state: Any, u: jnp.ndarray) -> Any: ...
 
     def observe(self, params: Any, state: Any) -> Obs: ...
+
+
+def with_feature_dim(world, feature_dim: int):
+    """``world`` with every setting kept but the number of features it observes (a terrain-oracle ceiling's one-hot
+    world: same dynamics, so its runs pair with ``world``'s seed by seed). The analytic worlds bind it as their
+    ``with_feature_dim`` method."""
+    other = copy.copy(world)
+    other.feature_dim = int(feature_dim)
+    return other

@@ -11,12 +11,11 @@ Integration over one control period with u held: RK4 (``substeps`` steps) or for
 """
 from __future__ import annotations
 
-import copy
-
 import jax
 import jax.numpy as jnp
 from flax import struct
 
+from envs import base
 from envs.base import Obs
 from envs.terrain import TerrainMap, features_under_tracks, terrain_under, uniform_terrain
 from magic_jax.vehicle import VehicleParams, nominal_matrices, tracked_vehicle_dynamics
@@ -82,12 +81,7 @@ class TrackedAnalyticWorld:
     def __hash__(self):
         return hash((type(self).__name__, self._static()))
 
-    def with_feature_dim(self, feature_dim: int):
-        """This world with every setting kept but the number of features it observes (a terrain-oracle ceiling's
-        one-hot world: same dynamics, so its runs pair with this world's seed by seed)."""
-        other = copy.copy(self)
-        other.feature_dim = int(feature_dim)
-        return other
+    with_feature_dim = base.with_feature_dim   # every setting kept but feature_dim (envs.base)
 
     def default_params(self, terrain: TerrainMap | None = None, vehicle: VehicleParams | None = None,
                        ) -> TrackedWorldParams:
