@@ -102,38 +102,32 @@ class FirstLayerTableBasis:
     loop ran no faster with it (BENCHMARKS.md, fourteenth session): the gather writes as many numbers per seed as the
     matrix multiply did."""
 
-    params: dict          # dense_0: {"kernel": W1_x (x_dim, hidden[0])}; dense_1...: as in MLPBasis
-    x_mean: jnp.ndarray   # (x_dim,)
-    x_std: jnp.ndarray    # (x_dim,)
-    n: int = struct.field(pytree_node=False, default=2)
-    m: int = struct.field(pytree_node=False, default=2)
-    n_theta: int = struct.field(pytree_node=False, default=4)
-    hidden: tuple = struct.field(pytree_node=False, default=(200, 200))
-    activation: str = struct.field(pytree_node=False, default="relu")
+    mlp: MLPBasis   # the network whose first layer's feature rows the table holds (they are not read here)
 
     @property
     def feature_dim(self) -> int:
-        return int(self.hidden[0])
+        return int(self.mlp.hidden[0])
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        return (self.n, self.m, self.n_theta)
+        return self.mlp.shape
 
     def __call__(self, x: jnp.ndarray, features: jnp.ndarray) -> jnp.ndarray:
-        act = ACTIVATIONS[self.activation]
-        xn = (x - self.x_mean) / self.x_std
-        w1x = self.params["dense_0"]["kernel"]
+        mlp = self.mlp
+        act = ACTIVATIONS[mlp.activation]
+        xn = (x - mlp.x_mean) / mlp.x_std
+        w1x = mlp.params["dense_0"]["kernel"][:mlp.x_dim]
         # x_dim (2) terms written out: a product over 2 inputs is an elementwise chain, not a matrix multiply
         z = features
-        for i in range(w1x.shape[0]):
+        for i in range(mlp.x_dim):
             z = z + xn[..., i:i + 1] * w1x[i]
         z = act(z)
-        for i in range(1, len(self.hidden) + 1):
-            layer = self.params[f"dense_{i}"]
+        for i in range(1, len(mlp.hidden) + 1):
+            layer = mlp.params[f"dense_{i}"]
             z = jnp.dot(z, layer["kernel"]) + layer["bias"]
-            if i < len(self.hidden):
+            if i < len(mlp.hidden):
                 z = act(z)
-        return z.reshape(z.shape[:-1] + (self.n, self.m, self.n_theta))
+        return z.reshape(z.shape[:-1] + mlp.shape)
 
 
 def first_layer_table(basis: MLPBasis, feature_map: jnp.ndarray):
@@ -148,10 +142,7 @@ def first_layer_table(basis: MLPBasis, feature_map: jnp.ndarray):
                          f"{feature_map.shape}")
     w1, b1 = basis.params["dense_0"]["kernel"], basis.params["dense_0"]["bias"]
     table = jnp.dot((feature_map - basis.e_mean) / basis.e_std, w1[basis.x_dim:]) + b1
-    params = {**basis.params, "dense_0": {"kernel": w1[:basis.x_dim]}}
-    return (FirstLayerTableBasis(params=params, x_mean=basis.x_mean, x_std=basis.x_std, n=basis.n, m=basis.m,
-                                 n_theta=basis.n_theta, hidden=tuple(basis.hidden), activation=basis.activation),
-            table)
+    return FirstLayerTableBasis(mlp=basis), table
 
 
 def init_mlp_basis(
