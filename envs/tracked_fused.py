@@ -1,0 +1,409 @@
+"""The tracked analytic world's closed loop with an MLP basis, fused into one GPU kernel (Pallas, Triton backend).
+
+`magic_jax.rollout.monte_carlo` runs the closed loop as XLA compiles it: a ``lax.scan`` over time whose body, on a
+GPU, is about 90 kernels per step, each reading and writing the seeds' state in HBM, and Phi's hidden layers go
+through HBM as well (BENCHMARKS.md, issue 14's profile: 3.2 ns per seed-step, 8-9 % of the roofline). Here one
+kernel runs a block of seeds through every step: the state (pose, velocity, theta_hat, Gamma, the last interval's
+u and H) stays in registers for the whole run, Phi's layers in registers and shared memory, and each step reads
+only the reference sample, the feature rows under the tracks and the weights (from L2).
+
+It computes what ``monte_carlo`` computes for this one configuration, in other words:
+* the world: `envs.tracked_analytic.TrackedAnalyticWorld` with RK4, no sensor noise, any terrain map (clipped at
+  the border or wrapped), eta read at the centre, the features the mean of the cells under the two tracks;
+* the basis: `magic_jax.networks.MLPBasis` (any depth, widths and activation);
+* the controller: `magic_jax.control.make_controller` (the tracked law `eq:main_controller` with its regularised
+  2 x 2 solve, input limits), the full law `eq:adapt_law_new` in the exact discretisation with the Kalman sign,
+  no Gamma bound, no projection, no low-pass filter.
+Anything else raises ``ValueError`` (`fused_monte_carlo` names the field); use ``monte_carlo`` for it.
+
+The arithmetic is the same up to float32 rounding, with two forms that differ from the library's code but not in
+exact arithmetic: the 2 x 2 solve of B_hat is the library's closed-form SVD (`magic_jax.laws`) written on scalars,
+and the exact measurement update is written with the Kalman gain K = Gamma H^T (H Gamma H^T + R / dt)^-1 where
+`magic_jax.adaptation.exact_step` solves (I + Gamma M_d) x = Gamma h (the two are equal; the NumPy loop of
+`experiments.bench_rollout` uses the same gain form). Phi's matrix products take the GPU's default float32
+precision, as XLA's do (TF32 on an H100). ``tests/test_tracked_fused.py`` checks the kernel, run by Pallas's
+interpreter on the CPU, against ``monte_carlo``.
+
+Layout: each per-seed scalar is a vector over the block's seeds (``block``, a power of 2 >= 16); the network's
+widths are padded with zeros to powers of 2 (the padding adds exact zeros); the features are gathered as rows of a
+(cells, width) table whose first ``x_dim`` columns are zero, so the input z = [x, E] is one row per seed.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.tracked_analytic import TrackedAnalyticWorld
+from magic_jax.adaptation import _forgetting_integral
+from magic_jax.laws import TrackedVelocityLaw
+from magic_jax.networks import ACTIVATIONS, MLPBasis
+from magic_jax.reference import VelocityReference
+from magic_jax.rollout import draw_references
+from magic_jax.vehicle import nominal_matrices
+
+
+def _pow2(n: int, lo: int = 16) -> int:
+    return max(lo, 1 << max(int(n) - 1, 0).bit_length())
+
+
+def check_fusable(world, wp, cp) -> None:
+    """Raise ``ValueError`` naming what the fused kernel does not compute (see the module docstring)."""
+    def no(what):
+        raise ValueError(f"the fused closed loop (envs.tracked_fused) does not run {what}; use "
+                         f"magic_jax.rollout.monte_carlo")
+
+    if not isinstance(world, TrackedAnalyticWorld):
+        no(f"the world {type(world).__name__} (only TrackedAnalyticWorld)")
+    if world.integrator != "rk4":
+        no(f"integrator={world.integrator!r} (only rk4)")
+    if np.any(np.asarray(wp.obs_noise_std) != 0):
+        no("sensor noise (obs_noise_std must be 0)")
+    if not isinstance(cp.basis, MLPBasis):
+        no(f"the basis {type(cp.basis).__name__} (only MLPBasis)")
+    if cp.basis.n != 2 or cp.basis.m != 2 or cp.basis.x_dim != 2:
+        no(f"a basis of shape {cp.basis.shape} with x_dim {cp.basis.x_dim} (the tracked vehicle's is (2, 2, k), x_dim 2)")
+    if cp.basis.feature_dim != wp.terrain.features.shape[-1]:
+        raise ValueError(f"basis.feature_dim {cp.basis.feature_dim} != the map's {wp.terrain.features.shape[-1]}")
+    c = cp.config
+    if (c.law, c.discretisation, c.gamma_sign) != ("full", "exact", -1):
+        no(f"law={c.law!r}, discretisation={c.discretisation!r}, gamma_sign={c.gamma_sign} (only the full law, "
+           f"exact, Kalman sign -1)")
+    if not bool(np.asarray(c.enabled)):
+        no("a controller without adaptation")
+    a = cp.adaptation
+    if np.isfinite(np.asarray(a.gamma_max)) or np.isfinite(np.asarray(a.projection_rho)):
+        no("a Gamma bound or the control-matrix projection (gamma_max and projection_rho must be inf)")
+    if np.any(np.asarray(cp.lpf_alpha) != 1):
+        no("the residual low-pass filter (lpf_alpha must be 1)")
+    if not isinstance(cp.law, TrackedVelocityLaw):
+        no(f"the law {type(cp.law).__name__} (only TrackedVelocityLaw)")
+
+
+# --------------------------------------------------------------------------------------------- constants
+
+class _Slots:
+    """Named slots of one flat float32 vector of the loop's constants (read in the kernel as scalars)."""
+
+    def __init__(self):
+        self.values, self.index = [], {}
+
+    def add(self, name, value):
+        flat = np.asarray(value, np.float32).reshape(-1)
+        self.index[name] = len(self.values)
+        self.values.extend(flat.tolist())
+
+    def array(self):
+        out = np.zeros(_pow2(len(self.values), 128), np.float32)
+        out[:len(self.values)] = self.values
+        return out
+
+
+def _constants(world, wp, cp):
+    """Every scalar of the loop, as (slots, values) with the values a traced float32 vector."""
+    k = cp.theta0.shape[0]
+    A_w, B_w = nominal_matrices(wp.vehicle)
+    t = wp.terrain
+    names = [("A", cp.law.A), ("B", cp.law.B), ("k_d", cp.law.k_d), ("sigma_floor", cp.law.sigma_floor),
+             ("A_w", A_w), ("B_w", B_w), ("x_icr", wp.vehicle.x_icr), ("half_track", wp.half_track_width),
+             ("cell", t.cell_size), ("origin", t.origin),
+             ("decay", jnp.exp(-cp.adaptation.lam * cp.dt)),
+             ("q_int", _forgetting_integral(cp.adaptation.lam, cp.dt) * cp.adaptation.Q),
+             ("R_d", cp.adaptation.R / cp.dt), ("dt", cp.dt), ("gamma0", cp.adaptation.gamma0),
+             ("theta0", cp.theta0), ("theta_prior", cp.theta_prior),
+             ("u_min", jnp.broadcast_to(cp.u_min, (2,))), ("u_max", jnp.broadcast_to(cp.u_max, (2,))),
+             ("x_mean", cp.basis.x_mean), ("x_std", cp.basis.x_std)]
+    slots = _Slots()
+    for name, value in names:
+        slots.add(name, np.zeros(np.shape(value)))
+    values = jnp.zeros(len(slots.array()), jnp.float32)
+    for name, value in names:
+        flat = jnp.asarray(value, jnp.float32).reshape(-1)
+        values = values.at[slots.index[name]:slots.index[name] + flat.shape[0]].set(flat)
+    del k
+    return slots, values
+
+
+def _padded_network(basis: MLPBasis):
+    """Weights and biases padded with zeros to powers of 2 (>= 16), the feature normalisation as (1, width) rows
+    laid out as the input z = [x, E] (x's columns: mean 0, std 1; padding: mean 0, std 1)."""
+    p = basis.params
+    depth = len(basis.hidden) + 1
+    dims = [basis.x_dim + basis.feature_dim, *basis.hidden, basis.n * basis.m * basis.n_theta]
+    pads = [_pow2(d) for d in dims]
+    layers = []
+    for i in range(depth):
+        W = jnp.asarray(p[f"dense_{i}"]["kernel"], jnp.float32)
+        b = jnp.asarray(p[f"dense_{i}"]["bias"], jnp.float32)
+        Wp = jnp.zeros((pads[i], pads[i + 1]), jnp.float32).at[:dims[i], :dims[i + 1]].set(W)
+        bp = jnp.zeros((1, pads[i + 1]), jnp.float32).at[0, :dims[i + 1]].set(b)
+        layers += [Wp, bp]
+    x_dim = basis.x_dim
+    e_mean = jnp.zeros((1, pads[0]), jnp.float32).at[0, x_dim:dims[0]].set(basis.e_mean)
+    e_std = jnp.ones((1, pads[0]), jnp.float32).at[0, x_dim:dims[0]].set(basis.e_std)
+    return layers, e_mean, e_std, pads
+
+
+def _feature_table(terrain, width: int, x_dim: int):
+    """(cells, width) rows of the feature map (row-major cells) with the features in columns x_dim: x_dim + p."""
+    h, w, p = terrain.features.shape
+    f = jnp.asarray(terrain.features, jnp.float32).reshape(h * w, p)
+    return jnp.zeros((h * w, width), jnp.float32).at[:, x_dim:x_dim + p].set(f)
+
+
+# --------------------------------------------------------------------------------------------- the kernel
+
+def _solve_2x2(a, b, c, d, r0, r1, sigma_floor):
+    """`magic_jax.laws._regularised_solve_2x2` on per-seed scalars: x with [[a, b], [c, d]] x ~= r, singular values
+    floored at sigma_floor through the closed-form SVD (M = Rot(phi) diag(s1, s2) Rot(theta))."""
+    E, F, G, H = (a + d) / 2, (a - d) / 2, (b + c) / 2, (c - b) / 2
+    Q, R = jnp.hypot(E, H), jnp.hypot(F, G)
+    alpha, beta = jnp.arctan2(H, E), jnp.arctan2(G, F)
+    s1 = Q + R
+    positive = s1 > 0
+    safe = jnp.where(positive, s1, 1.0)
+    s2 = jnp.where(positive, (a / safe) * d - (b / safe) * c, 0.0)
+    sign2 = jnp.where(s2 < 0, -1.0, 1.0)
+    inv1, inv2 = 1.0 / jnp.maximum(s1, sigma_floor), sign2 / jnp.maximum(jnp.abs(s2), sigma_floor)
+    p_ang, t_ang = (alpha + beta) / 2, (alpha - beta) / 2
+    cp_, sp_ = jnp.cos(p_ang), jnp.sin(p_ang)
+    ct, st = jnp.cos(t_ang), jnp.sin(t_ang)
+    w0 = inv1 * (cp_ * r0 + sp_ * r1)       # diag(inv) Rot(phi)^T r
+    w1 = inv2 * (-sp_ * r0 + cp_ * r1)
+    return ct * w0 + st * w1, -st * w0 + ct * w1   # Rot(theta)^T w
+
+
+def _make_kernel(*, steps, k, depth, out_pad, activation, slots, map_shape, wrap, substeps, block):
+    n, m = 2, 2
+    rows, cols = map_shape
+    act = ACTIVATIONS[activation]
+
+    def kernel(c_ref, q0_ref, ref_ref, feat_ref, eta_ref, e_mean_ref, e_std_ref, *rest):
+        layer_refs, out_ref = rest[:-1], rest[-1]
+
+        def c(name, i=0):
+            return c_ref[slots.index[name] + i]
+
+        A = [[c("A", 0), c("A", 1)], [c("A", 2), c("A", 3)]]
+        B = [[c("B", 0), c("B", 1)], [c("B", 2), c("B", 3)]]
+        A_w = [[c("A_w", 0), c("A_w", 1)], [c("A_w", 2), c("A_w", 3)]]
+        B_w = [[c("B_w", 0), c("B_w", 1)], [c("B_w", 2), c("B_w", 3)]]
+        k_d = [c("k_d", 0), c("k_d", 1)]
+        R_d = [[c("R_d", 0), c("R_d", 1)], [c("R_d", 2), c("R_d", 3)]]
+        q_int = [[c("q_int", i * k + j) for j in range(k)] for i in range(k)]
+        prior = [c("theta_prior", i) for i in range(k)]
+        u_lo, u_hi = [c("u_min", 0), c("u_min", 1)], [c("u_max", 0), c("u_max", 1)]
+        dt, decay, sigma_floor = c("dt"), c("decay"), c("sigma_floor")
+        x_icr, hw, cell = c("x_icr"), c("half_track"), c("cell")
+        ox, oy = c("origin", 0), c("origin", 1)
+        x_mean, x_std = [c("x_mean", 0), c("x_mean", 1)], [c("x_std", 0), c("x_std", 1)]
+        e_mean, e_std = e_mean_ref[...], e_std_ref[...]
+        size_x = jnp.float32(cols) * cell       # map_position's size, float32 as there
+        size_y = jnp.float32(rows) * cell
+        z_cols = jax.lax.broadcasted_iota(jnp.int32, (block, e_mean.shape[1]), 1)
+        out_cols = jax.lax.broadcasted_iota(jnp.int32, (block, out_pad), 1)
+        zeros = jnp.zeros((block,), jnp.float32)
+
+        def cell_of(x, y):
+            col = jnp.clip(jnp.floor((x - ox) / cell).astype(jnp.int32), 0, cols - 1)
+            row = jnp.clip(jnp.floor((y - oy) / cell).astype(jnp.int32), 0, rows - 1)
+            return row * cols + col
+
+        def fold(x, y):
+            if not wrap:
+                return x, y
+            return ox + jnp.mod(x - ox, size_x), oy + jnp.mod(y - oy, size_y)
+
+        def phi_of(v0, v1, px, py, psi):
+            """Phi(x, E) (`magic_jax.networks.MLPBasis`) as [n][m][k] per-seed vectors."""
+            fx, fy = fold(px, py)
+            lx, ly = -jnp.sin(psi), jnp.cos(psi)
+            left = feat_ref[cell_of(fx + hw * lx, fy + hw * ly), :]
+            right = feat_ref[cell_of(fx - hw * lx, fy - hw * ly), :]
+            E = 0.5 * (left + right)
+            z = (E - e_mean) / e_std
+            z = jnp.where(z_cols == 0, ((v0 - x_mean[0]) / x_std[0])[:, None], z)
+            z = jnp.where(z_cols == 1, ((v1 - x_mean[1]) / x_std[1])[:, None], z)
+            for i in range(depth):
+                if i:
+                    z = act(z)
+                z = jnp.dot(z, layer_refs[2 * i][...], preferred_element_type=jnp.float32) + layer_refs[2 * i + 1][...]
+            col = lambda j: jnp.sum(jnp.where(out_cols == j, z, 0.0), axis=1)  # noqa: E731
+            return [[[col(a * m * k + b * k + j) for j in range(k)] for b in range(m)] for a in range(n)]
+
+        def f(px, py, psi, v0, v1, Bu0, Bu1):
+            cs, sn = jnp.cos(psi), jnp.sin(psi)
+            return (cs * v0 + x_icr * sn * v1, sn * v0 - x_icr * cs * v1, v1,
+                    A_w[0][0] * v0 + A_w[0][1] * v1 + Bu0, A_w[1][0] * v0 + A_w[1][1] * v1 + Bu1)
+
+        def body(t, carry):
+            px, py, psi, v0, v1, vp0, vp1, up0, up1, Hp, theta, G, err, _ = carry
+            measured = (t > 0).astype(jnp.float32)
+            vr0, vr1 = ref_ref[t, 0, :], ref_ref[t, 1, :]
+            vd0, vd1 = ref_ref[t, 2, :], ref_ref[t, 3, :]
+            phi = phi_of(v0, v1, px, py, psi)
+            # residual of the last interval (`magic_jax.residual.interval_residual`), zero before the first
+            va0, va1 = 0.5 * (vp0 + v0), 0.5 * (vp1 + v1)
+            y0 = measured * ((v0 - vp0) / dt - ((A[0][0] * va0 + A[0][1] * va1) + (B[0][0] * up0 + B[0][1] * up1)))
+            y1 = measured * ((v1 - vp1) / dt - ((A[1][0] * va0 + A[1][1] * va1) + (B[1][0] * up0 + B[1][1] * up1)))
+            Hm = [[measured * Hp[a][j] for j in range(k)] for a in range(n)]
+            # the law (`eq:main_controller`)
+            s0, s1 = v0 - vr0, v1 - vr1
+            err = err + jnp.sqrt(s0 * s0 + s1 * s1)
+            Bh = [[B[a][b] + sum(phi[a][b][j] * theta[j] for j in range(k)) for b in range(m)] for a in range(n)]
+            r0 = k_d[0] * s0 + (A[0][0] * vr0 + A[0][1] * vr1) - vd0
+            r1 = k_d[1] * s1 + (A[1][0] * vr0 + A[1][1] * vr1) - vd1
+            x0, x1 = _solve_2x2(Bh[0][0], Bh[0][1], Bh[1][0], Bh[1][1], r0, r1, sigma_floor)
+            u = [jnp.clip(-x0, u_lo[0], u_hi[0]), jnp.clip(-x1, u_lo[1], u_hi[1])]
+            H = [[phi[a][0][j] * u[0] + phi[a][1][j] * u[1] for j in range(k)] for a in range(n)]
+            # adaptation: exact predict, Kalman measurement update (Joseph form), tracking term
+            theta_used = theta
+            theta = [prior[j] + decay * (theta[j] - prior[j]) for j in range(k)]
+            G = [[decay * decay * G[i][j] + q_int[i][j] for j in range(k)] for i in range(k)]
+            GH = [[sum(G[i][l] * Hm[a][l] for l in range(k)) for a in range(n)] for i in range(k)]   # Gamma H^T
+            S = [[sum(Hm[a][i] * GH[i][b] for i in range(k)) + R_d[a][b] for b in range(n)] for a in range(n)]
+            det = S[0][0] * S[1][1] - S[0][1] * S[1][0]
+            S_inv = [[S[1][1] / det, -S[0][1] / det], [-S[1][0] / det, S[0][0] / det]]
+            K = [[GH[i][0] * S_inv[0][b] + GH[i][1] * S_inv[1][b] for b in range(n)] for i in range(k)]
+            innov = [(y0, y1)[a] - sum(Hm[a][j] * theta[j] for j in range(k)) for a in range(n)]
+            theta = [theta[i] + K[i][0] * innov[0] + K[i][1] * innov[1] for i in range(k)]
+            I_KH = [[(1.0 if i == j else 0.0) - (K[i][0] * Hm[0][j] + K[i][1] * Hm[1][j]) for j in range(k)]
+                    for i in range(k)]
+            T1 = [[sum(I_KH[i][l] * G[l][j] for l in range(k)) for j in range(k)] for i in range(k)]
+            KR = [[K[i][0] * R_d[0][b] + K[i][1] * R_d[1][b] for b in range(n)] for i in range(k)]
+            G = [[sum(T1[i][l] * I_KH[j][l] for l in range(k)) + (KR[i][0] * K[j][0] + KR[i][1] * K[j][1])
+                  for j in range(k)] for i in range(k)]
+            G = [[0.5 * (G[i][j] + G[j][i]) for j in range(k)] for i in range(k)]
+            Hs = [H[0][j] * s0 + H[1][j] * s1 for j in range(k)]
+            theta = [theta[i] + dt * sum(G[i][j] * Hs[j] for j in range(k)) for i in range(k)]
+            # the world: B = eta(centre cell) B_n, RK4 with u held
+            cx, cy = fold(px, py)
+            eta = eta_ref[cell_of(cx, cy)]
+            Bu0 = eta * (B_w[0][0] * u[0] + B_w[0][1] * u[1])
+            Bu1 = eta * (B_w[1][0] * u[0] + B_w[1][1] * u[1])
+            z = (px, py, psi, v0, v1)
+            h = dt / substeps
+            for _ in range(substeps):
+                k1 = f(*z, Bu0, Bu1)
+                k2 = f(*[zi + 0.5 * h * ki for zi, ki in zip(z, k1)], Bu0, Bu1)
+                k3 = f(*[zi + 0.5 * h * ki for zi, ki in zip(z, k2)], Bu0, Bu1)
+                k4 = f(*[zi + h * ki for zi, ki in zip(z, k3)], Bu0, Bu1)
+                z = tuple(zi + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4) for zi, a1, a2, a3, a4 in zip(z, k1, k2, k3, k4))
+            return (*z, v0, v1, u[0], u[1], H, theta, G, err, theta_used)
+
+        px, py, psi = q0_ref[0, :], q0_ref[1, :], q0_ref[2, :]
+        theta0 = [zeros + c("theta0", j) for j in range(k)]
+        G0 = [[zeros + c("gamma0", i * k + j) for j in range(k)] for i in range(k)]
+        H0 = [[zeros for _ in range(k)] for _ in range(n)]
+        carry = (px, py, psi, zeros, zeros, zeros, zeros, zeros, zeros, H0, theta0, G0, zeros, theta0)
+        out = jax.lax.fori_loop(0, steps, body, carry)
+        theta, err, theta_last = out[10], out[12], out[13]
+        for j in range(k):
+            out_ref[j, :] = theta_last[j]
+            out_ref[k + j, :] = theta[j]
+        out_ref[2 * k, :] = err * dt
+
+    return kernel
+
+
+# --------------------------------------------------------------------------------------------- the entry point
+
+def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, block: int = 64, num_warps: int = 4,
+                      interpret: bool | None = None) -> dict:
+    """``monte_carlo(world, wp, cp, make_reference, keys, n_steps)``'s per-seed metrics from one fused kernel.
+
+    Each key gives the start pose (``world.reset`` on the first half of ``split(key)``) and, through
+    `magic_jax.rollout.draw_references`, the reference (a `magic_jax.reference.VelocityReference` of at least
+    ``n_steps`` samples), as in ``seeded_rollout``. Returns {"theta": (N, k), the theta_hat of the last step (the
+    trajectory's ``theta[:, -1]``); "theta_final": (N, k), after its update; "cumulative_error": (N,),
+    `magic_jax.metrics.cumulative_error` of v against v_ref}.
+
+    ``block``: seeds per kernel instance (a power of 2 >= 16; the seeds are padded to a multiple of it by repeating
+    the last, whose outputs are dropped); ``num_warps``: Triton warps per instance. ``interpret`` runs Pallas's
+    interpreter (default: on a CPU), for tests. Call it with concrete params: it checks their values
+    (`check_fusable`), then runs `fused_program`'s jitted program.
+    """
+    keys = jnp.asarray(keys) if not isinstance(keys, jax.Array) else keys
+    if keys.ndim < 1 or keys.shape[0] < 1:
+        raise ValueError(f"keys must hold at least one key, got shape {keys.shape}")
+    program = fused_program(world, wp, cp, make_reference, n_steps, block=block, num_warps=num_warps,
+                            interpret=interpret)
+    return program(wp, cp, keys)
+
+
+def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 64, num_warps: int = 4,
+                  interpret: bool | None = None):
+    """The jitted ``(wp, cp, keys) -> metrics`` of `fused_monte_carlo` after checking ``wp`` and ``cp`` (pass
+    params with the same settings to it: it does not check them again). One program per world, reference maker,
+    ``n_steps`` and kernel setting."""
+    check_fusable(world, wp, cp)
+    if not isinstance(block, (int, np.integer)) or block < 16 or block & (block - 1):
+        raise ValueError(f"block must be a power of 2 >= 16, got {block}")
+    if not isinstance(num_warps, (int, np.integer)) or num_warps < 1 or num_warps & (num_warps - 1):
+        raise ValueError(f"num_warps must be a power of 2 >= 1, got {num_warps}")
+    if int(n_steps) < 1:
+        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    interpret = jax.default_backend() == "cpu" if interpret is None else bool(interpret)
+    return _fused_program(world, make_reference, int(n_steps), int(block), int(num_warps), interpret)
+
+
+_PROGRAMS: dict = {}
+
+
+def _fused_program(world, make_reference, n_steps, block, num_warps, interpret):
+    key = (world, make_reference, n_steps, block, num_warps, interpret)
+    program = jax.jit(lambda wp, cp, keys: _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps,
+                                                      interpret))
+    try:
+        return _PROGRAMS.setdefault(key, program)
+    except TypeError:   # a reference maker that cannot be hashed: a program of its own
+        return program
+
+
+def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, interpret):
+    from jax.experimental import pallas as pl
+
+    n_seeds = keys.shape[0]
+
+    reference = draw_references(make_reference, keys)
+    if not isinstance(reference, VelocityReference):
+        raise ValueError(f"the fused closed loop needs a VelocityReference, got {type(reference).__name__}")
+    if reference.v.shape[1] < n_steps:
+        raise ValueError(f"the reference has {reference.v.shape[1]} samples, fewer than n_steps={n_steps}")
+    q0 = jax.vmap(lambda key: world.reset(wp, jax.random.split(key)[0]).q)(keys)
+
+    padded = -(-n_seeds // block) * block
+    def pad(x):   # repeat the last seed up to a multiple of the block
+        return jnp.concatenate([x, jnp.repeat(x[-1:], padded - n_seeds, axis=0)]) if padded > n_seeds else x
+
+    q0 = jnp.zeros((4, padded), jnp.float32).at[:3].set(pad(q0.astype(jnp.float32)).T)
+    ref = jnp.concatenate([reference.v[:, :n_steps], reference.v_dot[:, :n_steps]], axis=-1).astype(jnp.float32)
+    ref = jnp.transpose(pad(ref), (1, 2, 0))                          # (T, 4, N): one row per step and channel
+    basis, terrain = cp.basis, wp.terrain
+    layers, e_mean, e_std, pads = _padded_network(basis)
+    feats = _feature_table(terrain, pads[0], basis.x_dim)
+    eta = jnp.asarray(terrain.eta, jnp.float32)[jnp.asarray(terrain.terrain_ids).reshape(-1)]
+    slots, consts = _constants(world, wp, cp)
+    k = basis.n_theta
+    out_rows = _pow2(2 * k + 1, 8)
+    kernel = _make_kernel(steps=n_steps, k=k, depth=len(layers) // 2, out_pad=pads[-1], activation=basis.activation,
+                          slots=slots, map_shape=tuple(terrain.terrain_ids.shape), wrap=world.wrap_map,
+                          substeps=world.substeps, block=block)
+
+    whole = lambda x: pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)   # noqa: E731  every instance reads all of x
+    inputs = [consts, q0, ref, feats, eta, e_mean, e_std, *layers]
+    in_specs = [whole(consts), pl.BlockSpec((4, block), lambda i: (0, i)),
+                pl.BlockSpec((n_steps, 4, block), lambda i: (0, 0, i)), whole(feats), whole(eta), whole(e_mean),
+                whole(e_std), *[whole(x) for x in layers]]
+    params = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as pl_triton
+        params = {"compiler_params": pl_triton.CompilerParams(num_warps=num_warps, num_stages=1)}
+    out = pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((out_rows, padded), jnp.float32),
+                         grid=(padded // block,), in_specs=in_specs,
+                         out_specs=pl.BlockSpec((out_rows, block), lambda i: (0, i)),
+                         interpret=interpret, name="tracked_fused_closed_loop", **params)(*inputs)
+    out = out[:, :n_seeds]
+    return {"theta": out[:k].T, "theta_final": out[k:2 * k].T, "cumulative_error": out[2 * k]}

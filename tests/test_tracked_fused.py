@@ -1,0 +1,145 @@
+"""The fused GPU closed loop (envs.tracked_fused) computes what monte_carlo computes: checked by Pallas's interpreter
+on the CPU against the library's loop, on the bench's DNN problem and on a variant that takes its other branches
+(border clipping, x_icr, saturated inputs, another activation and depth, a law whose model differs from the
+world); its 2 x 2 solve against the library's; its Triton lowering; its refusals."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.terrain import TerrainMap, block_layout, relayout
+from envs.tracked_analytic import TrackedAnalyticWorld
+from envs.tracked_fused import _fused_program, _solve_2x2, check_fusable, fused_monte_carlo
+from experiments.bench_rollout import Problem
+from magic_jax.basis import constant_phi
+from magic_jax.control import make_controller
+from magic_jax.laws import _regularised_solve_2x2
+from magic_jax.metrics import cumulative_error
+from magic_jax.networks import init_mlp_basis
+from magic_jax.reference import random_velocity_reference
+from magic_jax.rollout import monte_carlo
+from magic_jax.vehicle import VehicleParams, nominal_matrices
+
+
+def _library(world, wp, cp, make_reference, keys, steps):
+    traj = jax.jit(lambda wp, cp, k: monte_carlo(world, wp, cp, make_reference, k, steps))(wp, cp, keys)
+    return traj, cumulative_error(traj.v, traj.v_ref, world.dt)
+
+
+def _assert_same(out, traj, err):
+    theta = np.asarray(traj.theta[:, -1])
+    np.testing.assert_allclose(out["theta"], theta, rtol=0, atol=2e-5 * np.abs(theta).max())
+    np.testing.assert_allclose(out["cumulative_error"], err, rtol=2e-5)
+    # theta adapted, differently per seed, so the comparison covers the adaptation
+    assert np.abs(theta - np.asarray(traj.theta[:, 0])).max() > 1e-3
+    assert np.asarray(theta).std(axis=0).max() > 1e-4
+
+
+def test_fused_loop_equals_monte_carlo_on_the_bench_problem():
+    """20 seeds (two kernel instances of 16, the second padded) x 40 steps of the bench's DNN loop."""
+    problem = Problem("dnn", steps=40)
+    keys = problem.keys(20)
+    traj, err = _library(problem.world, problem.wp, problem.cp, problem.make_reference, keys, 40)
+    out = fused_monte_carlo(problem.world, problem.wp, problem.cp, problem.make_reference, keys, 40, block=16)
+    _assert_same(out, traj, err)
+    assert out["theta"].shape == (20, 4) and out["cumulative_error"].shape == (20,)
+    # theta_final is one more update of theta: not the trajectory's last row
+    assert np.abs(np.asarray(out["theta_final"] - out["theta"])).max() > 0
+
+
+class _Ref:
+    def __init__(self, steps, dt):
+        self.steps, self.dt = steps, dt
+
+    def __call__(self, key):
+        return random_velocity_reference(key, self.steps, self.dt, v_range=(0.3, 1.5), omega_range=(-1.0, 1.0))
+
+    def __eq__(self, other):
+        return type(other) is type(self) and (other.steps, other.dt) == (self.steps, self.dt)
+
+    def __hash__(self):
+        return hash((self.steps, self.dt))
+
+
+def test_fused_loop_equals_monte_carlo_on_a_variant():
+    """No wrap (starts at the map's edge, so positions leave it and read the border), x_icr != 0, a law whose model
+    differs from the world's, R not a multiple of I, theta_prior != theta0, tanh with one hidden layer, u_max
+    clipping."""
+    steps, dt = 40, 0.05
+    world = TrackedAnalyticWorld(dt=dt, feature_dim=6, wrap_map=False)
+    ids = block_layout((8, 12), (2, 3), 3)
+    tiles = jax.random.normal(jax.random.key(3), (3, 4, 4, 6))
+    base = TerrainMap(terrain_ids=ids, features=jnp.zeros((8, 12, 6)), eta=jnp.array([0.5, 1.0, 0.3]),
+                      cell_size=jnp.asarray(0.5), origin=jnp.array([-1.0, -2.0]))
+    terrain = relayout(base, ids, tiles)
+    wp = world.default_params(terrain=terrain, vehicle=VehicleParams(x_icr=0.1)).replace(
+        start_box=jnp.array([-1.5, 0.0, -2.5, -1.0]))
+    basis = init_mlp_basis(jax.random.key(4), n=2, m=2, n_theta=3, x_dim=2, feature_dim=6, hidden=(24,),
+                           activation="tanh")
+    A, B = nominal_matrices(wp.vehicle)
+    cp = make_controller(0.9 * A, 1.2 * B, dt, basis, k_d=[0.5, 0.8], gamma0=0.05, Q=[0.5, 1.0, 2.0],
+                         R=np.array([[0.2, 0.05], [0.05, 0.1]]), lam=0.05, theta0=jnp.array([0.3, -0.2, 0.1]),
+                         theta_prior=jnp.zeros(3), u_max=0.6)
+    keys = jax.random.split(jax.random.key(5), 17)
+    make_reference = _Ref(steps, dt)
+    traj, err = _library(world, wp, cp, make_reference, keys, steps)
+    assert np.asarray(traj.saturated).any()                                  # the limits clip u somewhere
+    x = np.asarray(traj.pose[..., 0]) - (-1.0)
+    assert (x < 0).any()                                                    # and the robots leave the map
+    out = fused_monte_carlo(world, wp, cp, make_reference, keys, steps, block=16)
+    _assert_same(out, traj, err)
+
+
+def test_solve_2x2_equals_the_library_solve():
+    """The kernel's scalar closed form against `magic_jax.laws._regularised_solve_2x2`, on random matrices and on
+    singular, zero and near-singular ones (where the floor acts)."""
+    rng = np.random.default_rng(0)
+    M = rng.normal(size=(200, 2, 2)).astype(np.float32)
+    M[0] = 0
+    M[1] = [[1.0, 2.0], [2.0, 4.0]]
+    M[2] = [[1e3, 0], [0, 1.2e-3]]
+    M[3] = [[1e-4, 0], [0, -2e-4]]
+    r = rng.normal(size=(200, 2)).astype(np.float32)
+    want = jax.vmap(lambda m, v: _regularised_solve_2x2(m, v, 1e-3)[0])(M, r)
+    got = _solve_2x2(M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1], r[:, 0], r[:, 1], 1e-3)
+    got, want = np.stack(got, -1), np.asarray(want)
+    scale = np.abs(want).max(axis=-1, keepdims=True)
+    assert np.all(np.abs(got - want) <= 2e-5 * scale), np.abs(got - want).max()
+    assert scale[0] > 100 and scale[1] > 100    # the floor acts: 1 / 1e-3 along the singular directions
+
+
+def test_the_kernel_lowers_to_triton():
+    """The GPU form (no interpreter) lowers to a Triton kernel: every operation of the step has a Triton rule
+    (cross-platform lowering on this CPU; the GPU's compiler takes it from there)."""
+    problem = Problem("dnn", steps=8)
+    program = _fused_program(problem.world, problem.make_reference, 8, 64, 4, False)
+    text = program.trace(problem.wp, problem.cp, problem.keys(128)).lower(lowering_platforms=("cuda",)).as_text()
+    assert "__gpu$xla.gpu.triton" in text
+
+
+def test_refusals():
+    problem = Problem("dnn", steps=8)
+    world, wp, cp, ref = problem.world, problem.wp, problem.cp, problem.make_reference
+    keys = problem.keys(4)
+    cases = [
+        (dict(world=TrackedAnalyticWorld(dt=0.05, integrator="euler", feature_dim=40, wrap_map=True)), "integrator"),
+        (dict(wp=wp.replace(obs_noise_std=jnp.array([0.01, 0.0]))), "noise"),
+        (dict(cp=cp.replace(basis=constant_phi())), "basis"),
+        (dict(cp=cp.replace(config=cp.config.replace(law="diagonal"))), "law"),
+        (dict(cp=cp.replace(config=cp.config.replace(enabled=jnp.asarray(False)))), "adaptation"),
+        (dict(cp=cp.replace(adaptation=cp.adaptation.replace(gamma_max=jnp.asarray(5.0)))), "gamma_max"),
+        (dict(cp=cp.replace(adaptation=cp.adaptation.replace(projection_rho=jnp.asarray(0.5)))), "projection"),
+        (dict(cp=cp.replace(lpf_alpha=jnp.asarray(0.5))), "lpf_alpha"),
+    ]
+    for change, word in cases:
+        args = dict(world=world, wp=wp, cp=cp)
+        args.update(change)
+        with pytest.raises(ValueError, match=word):
+            check_fusable(**args)
+    for kwargs, word in [(dict(block=48), "block"), (dict(block=8), "block"), (dict(num_warps=3), "num_warps")]:
+        with pytest.raises(ValueError, match=word):
+            fused_monte_carlo(world, wp, cp, ref, keys, 8, **kwargs)
+    with pytest.raises(ValueError, match="n_steps"):
+        fused_monte_carlo(world, wp, cp, ref, keys, 0)
+    with pytest.raises(ValueError, match="samples"):
+        fused_monte_carlo(world, wp, cp, ref, keys, 9)
