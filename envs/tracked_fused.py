@@ -36,6 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jax.experimental import pallas as pl
+
 from envs.tracked_analytic import TrackedAnalyticWorld
 from magic_jax.adaptation import _forgetting_integral
 from magic_jax.laws import TrackedVelocityLaw
@@ -126,13 +128,18 @@ def _constants(world, wp, cp):
     return slots, values
 
 
-def _padded_network(basis: MLPBasis):
-    """Weights and biases padded with zeros to powers of 2 (>= 16), the feature normalisation as (1, width) rows
-    laid out as the input z = [x, E] (x's columns: mean 0, std 1; padding: mean 0, std 1)."""
+def _padded_width(d: int, chunk: int) -> int:
+    """A width padded for the kernel: a power of 2 (>= 16) up to ``chunk``, else a multiple of ``chunk``."""
+    return _pow2(d) if d <= chunk else -(-d // chunk) * chunk
+
+
+def _padded_network(basis: MLPBasis, chunk: int):
+    """Weights and biases padded with zeros (`_padded_width`), the feature normalisation as (1, width) rows laid
+    out as the input z = [x, E] (x's columns: mean 0, std 1; padding: mean 0, std 1)."""
     p = basis.params
     depth = len(basis.hidden) + 1
     dims = [basis.x_dim + basis.feature_dim, *basis.hidden, basis.n * basis.m * basis.n_theta]
-    pads = [_pow2(d) for d in dims]
+    pads = [_pow2(dims[0]), *[_padded_width(d, chunk) for d in dims[1:-1]], _pow2(dims[-1])]
     layers = []
     for i in range(depth):
         W = jnp.asarray(p[f"dense_{i}"]["kernel"], jnp.float32)
@@ -175,10 +182,45 @@ def _solve_2x2(a, b, c, d, r0, r1, sigma_floor):
     return ct * w0 + st * w1, -st * w0 + ct * w1   # Rot(theta)^T w
 
 
-def _make_kernel(*, steps, k, depth, out_pad, activation, slots, map_shape, wrap, substeps, block):
+def _mlp_chunks(z, layer_refs, pads, chunk, act):
+    """The MLP on a block of inputs z (block, pads[0]) with every hidden layer in column chunks of at most ``chunk``
+    (each product a (block, chunk) x (chunk, chunk) tile, so no operand outgrows shared memory), the first hidden
+    layer streamed: each of its chunks goes into the second layer's sums as soon as it is made. Returns the output
+    (block, pads[-1]) before any activation."""
+    depth = len(pads) - 1
+
+    def spans(width):
+        size = min(width, chunk)
+        return [(i, size) for i in range(0, width, size)]
+
+    def W(i, rows, cols):
+        return layer_refs[2 * i][pl.ds(rows[0], rows[1]), pl.ds(cols[0], cols[1])]
+
+    def b(i, cols):
+        return layer_refs[2 * i + 1][:, pl.ds(cols[0], cols[1])]
+
+    dot = lambda a, w: jnp.dot(a, w, preferred_element_type=jnp.float32)  # noqa: E731
+    first = lambda c: dot(z, W(0, (0, pads[0]), c)) + b(0, c)              # noqa: E731
+    if depth == 1:
+        return first((0, pads[1]))
+    # layers 0 and 1: stream layer 0's chunks into layer 1's sums
+    outs = spans(pads[2])
+    acc = [None] * len(outs)
+    for c in spans(pads[1]):
+        h = act(first(c))
+        acc = [dot(h, W(1, c, o)) + (b(1, o) if a is None else a) for a, o in zip(acc, outs)]
+    for i in range(2, depth):
+        ins, outs = outs, spans(pads[i + 1])
+        hs = [act(a) for a in acc]
+        acc = [sum(dot(h, W(i, c, o)) for h, c in zip(hs, ins)) + b(i, o) for o in outs]
+    return acc[0] if len(acc) == 1 else jnp.concatenate(acc, axis=1)
+
+
+def _make_kernel(*, steps, k, pads, chunk, activation, slots, map_shape, wrap, substeps, block):
     n, m = 2, 2
     rows, cols = map_shape
     act = ACTIVATIONS[activation]
+    out_pad = pads[-1]
 
     def kernel(c_ref, q0_ref, ref_ref, feat_ref, eta_ref, e_mean_ref, e_std_ref, *rest):
         layer_refs, out_ref = rest[:-1], rest[-1]
@@ -226,10 +268,7 @@ def _make_kernel(*, steps, k, depth, out_pad, activation, slots, map_shape, wrap
             z = (E - e_mean) / e_std
             z = jnp.where(z_cols == 0, ((v0 - x_mean[0]) / x_std[0])[:, None], z)
             z = jnp.where(z_cols == 1, ((v1 - x_mean[1]) / x_std[1])[:, None], z)
-            for i in range(depth):
-                if i:
-                    z = act(z)
-                z = jnp.dot(z, layer_refs[2 * i][...], preferred_element_type=jnp.float32) + layer_refs[2 * i + 1][...]
+            z = _mlp_chunks(z, layer_refs, pads, chunk, act)
             col = lambda j: jnp.sum(jnp.where(out_cols == j, z, 0.0), axis=1)  # noqa: E731
             return [[[col(a * m * k + b * k + j) for j in range(k)] for b in range(m)] for a in range(n)]
 
@@ -311,7 +350,7 @@ def _make_kernel(*, steps, k, depth, out_pad, activation, slots, map_shape, wrap
 # --------------------------------------------------------------------------------------------- the entry point
 
 def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, block: int = 64, num_warps: int = 4,
-                      interpret: bool | None = None) -> dict:
+                      chunk: int = 64, interpret: bool | None = None) -> dict:
     """``monte_carlo(world, wp, cp, make_reference, keys, n_steps)``'s per-seed metrics from one fused kernel.
 
     Each key gives the start pose (``world.reset`` on the first half of ``split(key)``) and, through
@@ -321,20 +360,21 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
     `magic_jax.metrics.cumulative_error` of v against v_ref}.
 
     ``block``: seeds per kernel instance (a power of 2 >= 16; the seeds are padded to a multiple of it by repeating
-    the last, whose outputs are dropped); ``num_warps``: Triton warps per instance. ``interpret`` runs Pallas's
+    the last, whose outputs are dropped); ``num_warps``: Triton warps per instance; ``chunk``: the column tile of
+    Phi's hidden layers (a power of 2 >= 16; hidden widths are padded to a multiple of it). ``interpret`` runs Pallas's
     interpreter (default: on a CPU), for tests. Call it with concrete params: it checks their values
     (`check_fusable`), then runs `fused_program`'s jitted program.
     """
     keys = jnp.asarray(keys) if not isinstance(keys, jax.Array) else keys
     if keys.ndim < 1 or keys.shape[0] < 1:
         raise ValueError(f"keys must hold at least one key, got shape {keys.shape}")
-    program = fused_program(world, wp, cp, make_reference, n_steps, block=block, num_warps=num_warps,
+    program = fused_program(world, wp, cp, make_reference, n_steps, block=block, num_warps=num_warps, chunk=chunk,
                             interpret=interpret)
     return program(wp, cp, keys)
 
 
 def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 64, num_warps: int = 4,
-                  interpret: bool | None = None):
+                  chunk: int = 64, interpret: bool | None = None):
     """The jitted ``(wp, cp, keys) -> metrics`` of `fused_monte_carlo` after checking ``wp`` and ``cp`` (pass
     params with the same settings to it: it does not check them again). One program per world, reference maker,
     ``n_steps`` and kernel setting."""
@@ -343,28 +383,28 @@ def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 6
         raise ValueError(f"block must be a power of 2 >= 16, got {block}")
     if not isinstance(num_warps, (int, np.integer)) or num_warps < 1 or num_warps & (num_warps - 1):
         raise ValueError(f"num_warps must be a power of 2 >= 1, got {num_warps}")
+    if not isinstance(chunk, (int, np.integer)) or chunk < 16 or chunk & (chunk - 1):
+        raise ValueError(f"chunk must be a power of 2 >= 16, got {chunk}")
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     interpret = jax.default_backend() == "cpu" if interpret is None else bool(interpret)
-    return _fused_program(world, make_reference, int(n_steps), int(block), int(num_warps), interpret)
+    return _fused_program(world, make_reference, int(n_steps), int(block), int(num_warps), int(chunk), interpret)
 
 
 _PROGRAMS: dict = {}
 
 
-def _fused_program(world, make_reference, n_steps, block, num_warps, interpret):
-    key = (world, make_reference, n_steps, block, num_warps, interpret)
+def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, interpret):
+    key = (world, make_reference, n_steps, block, num_warps, chunk, interpret)
     program = jax.jit(lambda wp, cp, keys: _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps,
-                                                      interpret))
+                                                      chunk, interpret))
     try:
         return _PROGRAMS.setdefault(key, program)
     except TypeError:   # a reference maker that cannot be hashed: a program of its own
         return program
 
 
-def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, interpret):
-    from jax.experimental import pallas as pl
-
+def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, chunk, interpret):
     n_seeds = keys.shape[0]
 
     reference = draw_references(make_reference, keys)
@@ -382,13 +422,13 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, i
     ref = jnp.concatenate([reference.v[:, :n_steps], reference.v_dot[:, :n_steps]], axis=-1).astype(jnp.float32)
     ref = jnp.transpose(pad(ref), (1, 2, 0))                          # (T, 4, N): one row per step and channel
     basis, terrain = cp.basis, wp.terrain
-    layers, e_mean, e_std, pads = _padded_network(basis)
+    layers, e_mean, e_std, pads = _padded_network(basis, chunk)
     feats = _feature_table(terrain, pads[0], basis.x_dim)
     eta = jnp.asarray(terrain.eta, jnp.float32)[jnp.asarray(terrain.terrain_ids).reshape(-1)]
     slots, consts = _constants(world, wp, cp)
     k = basis.n_theta
     out_rows = _pow2(2 * k + 1, 8)
-    kernel = _make_kernel(steps=n_steps, k=k, depth=len(layers) // 2, out_pad=pads[-1], activation=basis.activation,
+    kernel = _make_kernel(steps=n_steps, k=k, pads=pads, chunk=chunk, activation=basis.activation,
                           slots=slots, map_shape=tuple(terrain.terrain_ids.shape), wrap=world.wrap_map,
                           substeps=world.substeps, block=block)
 

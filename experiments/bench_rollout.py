@@ -8,7 +8,7 @@ them step for step):
 * ``dnn``: an MLP basis as trained (x_dim 2 + feature_dim 40 -> 200 -> 200 -> 16, ReLU, random weights: the
   weights change values, not cost) on the 120 x 240-cell, 3-terrain block map with 40 features per cell,
   theta_0 = 1;
-* ``dnn_fused`` (opt-in, ``--phi dnn_fused`` or ``dnn_fused:BLOCKxWARPS``): the same DNN closed loop as one
+* ``dnn_fused`` (opt-in, ``--phi dnn_fused`` or ``dnn_fused:BLOCKxWARPSxCHUNK``): the same DNN closed loop as one
   Pallas kernel for the GPU (`envs.tracked_fused`; Pallas's interpreter on a CPU, slow), its per-seed state on chip
   for the whole run. Its NumPy loop, FLOP count and roofline are the DNN's;
 * ``dnn_table`` (opt-in, ``--phi dnn_table``): the same DNN with its first layer's feature part precomputed per
@@ -59,7 +59,7 @@ MAP_ETA = (0.7, 1.0, 0.4)           # experiments.config.BlockMapConfig's sand /
 START_BOX = (10.0, 50.0, 5.0, 25.0)  # inside the map, as the training world
 CPU_BATCHES = (1, 4, 16, 40, 256, 1024)
 PHIS = ("constant", "dnn", "dnn_table", "dnn_fused")
-FUSED_DEFAULT = (64, 4)   # dnn_fused's seeds per kernel instance and Triton warps ("dnn_fused:BLOCKxWARPS" to set)
+FUSED_DEFAULT = (64, 4, 64)   # dnn_fused's seeds per kernel instance, Triton warps, column tile ("dnn_fused:BxWxC")
 GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 
@@ -73,14 +73,16 @@ class Problem:
     def __init__(self, phi: str, steps: int):
         name, _, setting = phi.partition(":")
         if name not in PHIS or (setting and name != "dnn_fused"):
-            raise ValueError(f"phi must be one of {PHIS} (dnn_fused:BLOCKxWARPS to set the kernel), got {phi!r}")
+            raise ValueError(f"phi must be one of {PHIS} (dnn_fused:BLOCKxWARPSxCHUNK to set the kernel), got {phi!r}")
         self.fused = FUSED_DEFAULT if name == "dnn_fused" else None
         if setting:
             try:
                 self.fused = tuple(int(x) for x in setting.split("x"))
-                assert len(self.fused) == 2
+                assert len(self.fused) in (2, 3)
+                self.fused += FUSED_DEFAULT[len(self.fused):]
             except (ValueError, AssertionError):
-                raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS, e.g. dnn_fused:64x4, got {phi!r}") from None
+                raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK], e.g. dnn_fused:64x4x64, got "
+                                 f"{phi!r}") from None
         self.phi, self.steps = phi, int(steps)
         if phi == "constant":
             self.world = TrackedAnalyticWorld(dt=DT)
@@ -122,7 +124,7 @@ class Problem:
             from envs.tracked_fused import fused_program
 
             program = fused_program(world, self.wp, self.cp, make_ref, steps, block=self.fused[0],
-                                    num_warps=self.fused[1])
+                                    num_warps=self.fused[1], chunk=self.fused[2])
 
             def fused(wp, cp, keys):
                 out = program(wp, cp, keys)

@@ -13,15 +13,16 @@
 # Every step has its own timeout, so one hang keeps the rest. Outputs (JSON lines, stderr, the profile's HLO) are
 # collected in /tmp/gpu_batch and come back as one archive, $OUT/gpu_batch.tgz (the device tool returns at most 8
 # files); the JSON lines are also printed.
-# Usage: bash experiments/gpu_batch.sh [full|short|tiny|micro|profile]   (DT=<s> caps the DNN bench's timeout)
+# Usage: bash experiments/gpu_batch.sh [full|short|tiny|micro|fused|profile]   (DT=<s> caps the DNN bench's timeout)
 budget=${1:-full}
 case $budget in
   full)  B=1024,16384,65536,262144,1048576; BC=1024,16384,65536,262144; R=3; SP=1000; TS=100;;
   short) B=1024,65536,262144,1048576; BC=65536;                    R=2; SP=1000; TS=60;;
   tiny)  B=65536;                   BC=;                          R=2; SP=1000; TS=0;;
   micro) B=65536;                   BC=;                          R=1; SP=1000; TS=0;;
+  fused) ;;     # the fused kernel (envs.tracked_fused): parity, settings at 262 144 seeds, bench rows beside dnn (~400 s)
   profile) ;;   # the DNN loop with MAGIC_JAX_SMALL_OPS=0 and =1: rows, device kernels, optimised HLO (420 s)
-  *) echo "budget must be full, short, tiny, micro or profile, got $budget" >&2; exit 2;;
+  *) echo "budget must be full, short, tiny, micro, fused or profile, got $budget" >&2; exit 2;;
 esac
 # MAGIC_JAX_SMALL_OPS=1 as make bench runs the closed loop (the controller and the analytic world elementwise)
 export PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 MAGIC_JAX_SMALL_OPS=1
@@ -36,6 +37,17 @@ for w in .whl/*.whl; do python3 -m pip install -q --no-index --no-deps --no-comp
 export PYTHONPATH=/tmp/site
 python3 -c "import jax, jaxlib, numpy, flax, optax; print('jax', jax.__version__, 'jaxlib', jaxlib.__version__, 'numpy', numpy.__version__, 'flax', flax.__version__, 'optax', optax.__version__, jax.devices())" 2>&1 | tail -3 | tee $O/env.txt
 el "installed"
+if [ "$budget" = fused ]; then
+  # FS=<settings> overrides the kernel settings tried (BLOCKxWARPS, comma-separated)
+  timeout 300 python3 -m experiments.bench_fused --batch 262144 --settings ${FS:-32x4,64x4,128x4,128x8,64x2} \
+    --parity-seeds 4096 --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-400
+  el "fused rc=${PIPESTATUS[0]}"; tail -5 $O/fused.err
+  best=$(cat $O/best.txt 2>/dev/null || echo 64x4)
+  timeout 200 python3 -m experiments.bench_rollout --phi dnn,dnn_fused:$best --batches 65536,262144,1048576 \
+    --numpy-max 0 --repeats 2 2>$O/rollout_fused.err | tee $O/rollout_fused.jsonl | cut -c1-400
+  el "rollout dnn,dnn_fused:$best rc=${PIPESTATUS[0]}"; tail -5 $O/rollout_fused.err
+  finish; exit 0
+fi
 if [ "$budget" = profile ]; then
   for so in 0 1; do
     MAGIC_JAX_SMALL_OPS=$so timeout 150 python3 -m experiments.bench_rollout --phi dnn --batches 65536,262144,1048576 \

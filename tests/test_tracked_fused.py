@@ -63,8 +63,8 @@ class _Ref:
 
 def test_fused_loop_equals_monte_carlo_on_a_variant():
     """No wrap (starts at the map's edge, so positions leave it and read the border), x_icr != 0, a law whose model
-    differs from the world's, R not a multiple of I, theta_prior != theta0, tanh with one hidden layer, u_max
-    clipping."""
+    differs from the world's, R not a multiple of I, theta_prior != theta0, u_max clipping; tanh with three hidden layers in tiles of 16 columns (the first streamed into the second, then a
+    layer of tiles)."""
     steps, dt = 40, 0.05
     world = TrackedAnalyticWorld(dt=dt, feature_dim=6, wrap_map=False)
     ids = block_layout((8, 12), (2, 3), 3)
@@ -74,7 +74,7 @@ def test_fused_loop_equals_monte_carlo_on_a_variant():
     terrain = relayout(base, ids, tiles)
     wp = world.default_params(terrain=terrain, vehicle=VehicleParams(x_icr=0.1)).replace(
         start_box=jnp.array([-1.5, 0.0, -2.5, -1.0]))
-    basis = init_mlp_basis(jax.random.key(4), n=2, m=2, n_theta=3, x_dim=2, feature_dim=6, hidden=(24,),
+    basis = init_mlp_basis(jax.random.key(4), n=2, m=2, n_theta=3, x_dim=2, feature_dim=6, hidden=(40, 24, 20),
                            activation="tanh")
     A, B = nominal_matrices(wp.vehicle)
     cp = make_controller(0.9 * A, 1.2 * B, dt, basis, k_d=[0.5, 0.8], gamma0=0.05, Q=[0.5, 1.0, 2.0],
@@ -86,7 +86,7 @@ def test_fused_loop_equals_monte_carlo_on_a_variant():
     assert np.asarray(traj.saturated).any()                                  # the limits clip u somewhere
     x = np.asarray(traj.pose[..., 0]) - (-1.0)
     assert (x < 0).any()                                                    # and the robots leave the map
-    out = fused_monte_carlo(world, wp, cp, make_reference, keys, steps, block=16)
+    out = fused_monte_carlo(world, wp, cp, make_reference, keys, steps, block=16, chunk=16)   # 3 x 2 tiles, then 2 x 2
     _assert_same(out, traj, err)
 
 
@@ -112,7 +112,7 @@ def test_the_kernel_lowers_to_triton():
     """The GPU form (no interpreter) lowers to a Triton kernel: every operation of the step has a Triton rule
     (cross-platform lowering on this CPU; the GPU's compiler takes it from there)."""
     problem = Problem("dnn", steps=8)
-    program = _fused_program(problem.world, problem.make_reference, 8, 64, 4, False)
+    program = _fused_program(problem.world, problem.make_reference, 8, 64, 4, 64, False)
     text = program.trace(problem.wp, problem.cp, problem.keys(128)).lower(lowering_platforms=("cuda",)).as_text()
     assert "__gpu$xla.gpu.triton" in text
 
@@ -136,7 +136,8 @@ def test_refusals():
         args.update(change)
         with pytest.raises(ValueError, match=word):
             check_fusable(**args)
-    for kwargs, word in [(dict(block=48), "block"), (dict(block=8), "block"), (dict(num_warps=3), "num_warps")]:
+    for kwargs, word in [(dict(block=48), "block"), (dict(block=8), "block"), (dict(num_warps=3), "num_warps"),
+                         (dict(chunk=24), "chunk")]:
         with pytest.raises(ValueError, match=word):
             fused_monte_carlo(world, wp, cp, ref, keys, 8, **kwargs)
     with pytest.raises(ValueError, match="n_steps"):

@@ -1,0 +1,105 @@
+"""The fused closed loop (`envs.tracked_fused`) on this device: its agreement with the library's loop, and its speed
+per kernel setting (seeds per instance x Triton warps x column tile of Phi's layers), on the bench's DNN-Phi problem (`experiments.bench_rollout`).
+
+    python -m experiments.bench_fused [--batch 262144] [--steps 1200] [--settings 64x4x64,64x4x32,128x8x64]
+                                      [--parity-seeds 4096] [--repeats 2] [--best-file PATH]
+
+Prints one JSON line per measurement:
+* ``parity``: both loops on the same ``--parity-seeds`` seeds x ``--steps`` steps; the relative difference of the
+  cumulative error and the largest difference of the last theta_hat, over seeds (max and median). On a GPU both
+  loops multiply in TF32 and sum in their own orders, so they agree to about 1e-3, not to float32's 1e-7 (the CPU
+  test, `tests/test_tracked_fused.py`, checks 2e-5);
+* ``fused``: per setting, the compile and the best of ``--repeats`` calls at ``--batch`` seeds, as steps/s and ns per
+  seed-step (a setting that fails to compile is reported with its error);
+* ``best``: the fastest setting (also written to ``--best-file``, for a later ``bench_rollout --phi dnn_fused:S``).
+It is meant for a GPU: on a CPU the kernel runs in Pallas's interpreter (use a small batch).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import numpy as np
+
+from envs.tracked_fused import fused_program
+from experiments.bench_rollout import Problem
+
+
+def parity(problem: Problem, seeds: int) -> dict:
+    keys = problem.keys(seeds)
+    theta_lib, err_lib = jax.block_until_ready(Problem("dnn", problem.steps).jax_metrics()(problem.wp, problem.cp,
+                                                                                           keys))
+    theta, err = jax.block_until_ready(problem.jax_metrics()(problem.wp, problem.cp, keys))
+    rel = np.abs(np.asarray(err) - np.asarray(err_lib)) / np.abs(np.asarray(err_lib))
+    dtheta = np.abs(np.asarray(theta) - np.asarray(theta_lib)).max(axis=-1)
+    return {"bench": "fused_parity", "seeds": seeds, "steps": problem.steps, "setting": problem.phi,
+            "cumulative_error_rel_max": float(rel.max()), "cumulative_error_rel_median": float(np.median(rel)),
+            "theta_abs_max": float(dtheta.max()), "theta_abs_median": float(np.median(dtheta)),
+            "theta_scale": float(np.abs(np.asarray(theta_lib)).max()),
+            "finite": bool(np.isfinite(np.asarray(err)).all() and np.isfinite(np.asarray(theta)).all())}
+
+
+def time_setting(setting: str, batch: int, steps: int, repeats: int) -> dict:
+    problem = Problem(f"dnn_fused:{setting}", steps)
+    block, warps, chunk = problem.fused
+    row = {"bench": "fused", "setting": setting, "block": block, "num_warps": warps, "chunk": chunk, "batch": batch,
+           "steps": steps}
+    keys = problem.keys(batch)
+    try:
+        f = fused_program(problem.world, problem.wp, problem.cp, problem.make_reference, steps, block=block,
+                          num_warps=warps, chunk=chunk)
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(problem.wp, problem.cp, keys))
+        row["compile_s"] = time.perf_counter() - t0
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(problem.wp, problem.cp, keys))
+            times.append(time.perf_counter() - t0)
+    except Exception as e:   # noqa: BLE001  a setting Triton cannot compile (e.g. out of registers) is a result
+        row["error"] = f"{type(e).__name__}: {str(e)[:400]}"
+        return row
+    t = min(times)
+    row.update(seconds=t, closed_loop_steps_per_s=batch * steps / t, ns_per_seed_step=t / (batch * steps) * 1e9)
+    return row
+
+
+def main(argv=None) -> list:
+    from magic_jax.report import device_description
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch", type=int, default=262144)
+    p.add_argument("--steps", type=int, default=1200)
+    p.add_argument("--settings", default="64x4x64,64x4x32,128x8x64")
+    p.add_argument("--parity-seeds", type=int, default=4096, help="0: no parity run")
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--best-file", default=None)
+    args = p.parse_args(argv)
+    common = {"device": device_description(), "backend": jax.default_backend(), "jax": jax.__version__}
+    settings = [s for s in args.settings.split(",") if s]
+    rows = []
+
+    def emit(row):
+        row = {**row, **common}
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+
+    if args.parity_seeds:
+        emit(parity(Problem(f"dnn_fused:{settings[0]}", args.steps), args.parity_seeds))
+    for s in settings:
+        emit(time_setting(s, args.batch, args.steps, args.repeats))
+    timed = [r for r in rows if r["bench"] == "fused" and "seconds" in r]
+    if timed:
+        best = min(timed, key=lambda r: r["seconds"])
+        emit({"bench": "fused_best", "setting": best["setting"], "closed_loop_steps_per_s":
+              best["closed_loop_steps_per_s"]})
+        if args.best_file:
+            with open(args.best_file, "w") as fh:
+                fh.write(best["setting"])
+    return rows
+
+
+if __name__ == "__main__":
+    main()
