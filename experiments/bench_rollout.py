@@ -130,7 +130,7 @@ class Problem:
                 out = program(wp, cp, keys)
                 return out["theta"], out["cumulative_error"]
 
-            return fused
+            return jax.jit(fused)   # a jitted function, as the loop's (profile_rollout lowers it)
 
         def run(wp, cp, keys):
             traj = monte_carlo(world, wp, cp, make_ref, keys, steps)

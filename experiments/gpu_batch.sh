@@ -46,6 +46,10 @@ if [ "$budget" = fused ]; then
   timeout 200 python3 -m experiments.bench_rollout --phi dnn,dnn_fused:$best --batches 65536,262144,1048576 \
     --numpy-max 0 --repeats 2 2>$O/rollout_fused.err | tee $O/rollout_fused.jsonl | cut -c1-400
   el "rollout dnn,dnn_fused:$best rc=${PIPESTATUS[0]}"; tail -5 $O/rollout_fused.err
+  XLA_FLAGS=--xla_gpu_enable_command_buffer= timeout 60 python3 -m experiments.profile_rollout --phi dnn_fused:$best \
+    --kernels --batch 262144 --steps 1200 --top 20 --hlo $O/hlo_fused.txt 2>$O/kernels_fused.err \
+    | tee $O/kernels_fused.jsonl | cut -c1-600
+  el "kernels dnn_fused:$best rc=${PIPESTATUS[0]}"; tail -3 $O/kernels_fused.err
   finish; exit 0
 fi
 if [ "$budget" = profile ]; then
