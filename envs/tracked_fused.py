@@ -182,11 +182,14 @@ def _solve_2x2(a, b, c, d, r0, r1, sigma_floor):
     return ct * w0 + st * w1, -st * w0 + ct * w1   # Rot(theta)^T w
 
 
-def _mlp_chunks(z, layer_refs, pads, chunk, act):
+def _mlp_chunks(z, layer_refs, pads, chunk, act, zero):
     """The MLP on a block of inputs z (block, pads[0]) with every hidden layer in column chunks of at most ``chunk``
     (each product a (block, chunk) x (chunk, chunk) tile, so no operand outgrows shared memory), the first hidden
     layer streamed: each of its chunks goes into the second layer's sums as soon as it is made. Returns the output
-    (block, pads[-1]) before any activation."""
+    (block, pads[-1]) before any activation. ``zero`` is a 0 that the compiler cannot see (read from memory each
+    step): added to the weights' row offsets, it keeps their loads inside the time loop. Hoisted out of it, every
+    weight tile would stay in shared memory for the whole run, 352 KB for the bench's 42-200-200-16 network, more
+    than an H100/H200 has (227 KB; the first GPU run failed so)."""
     depth = len(pads) - 1
 
     def spans(width):
@@ -194,7 +197,7 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act):
         return [(i, size) for i in range(0, width, size)]
 
     def W(i, rows, cols):
-        return layer_refs[2 * i][pl.ds(rows[0], rows[1]), pl.ds(cols[0], cols[1])]
+        return layer_refs[2 * i][pl.ds(rows[0] + zero, rows[1]), pl.ds(cols[0], cols[1])]
 
     def b(i, cols):
         return layer_refs[2 * i + 1][:, pl.ds(cols[0], cols[1])]
@@ -222,7 +225,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, slots, map_shape, wrap, s
     act = ACTIVATIONS[activation]
     out_pad = pads[-1]
 
-    def kernel(c_ref, q0_ref, ref_ref, feat_ref, eta_ref, e_mean_ref, e_std_ref, *rest):
+    def kernel(c_ref, zero_ref, q0_ref, ref_ref, feat_ref, eta_ref, e_mean_ref, e_std_ref, *rest):
         layer_refs, out_ref = rest[:-1], rest[-1]
 
         def c(name, i=0):
@@ -258,7 +261,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, slots, map_shape, wrap, s
                 return x, y
             return ox + jnp.mod(x - ox, size_x), oy + jnp.mod(y - oy, size_y)
 
-        def phi_of(v0, v1, px, py, psi):
+        def phi_of(v0, v1, px, py, psi, zero):
             """Phi(x, E) (`magic_jax.networks.MLPBasis`) as [n][m][k] per-seed vectors."""
             fx, fy = fold(px, py)
             lx, ly = -jnp.sin(psi), jnp.cos(psi)
@@ -268,7 +271,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, slots, map_shape, wrap, s
             z = (E - e_mean) / e_std
             z = jnp.where(z_cols == 0, ((v0 - x_mean[0]) / x_std[0])[:, None], z)
             z = jnp.where(z_cols == 1, ((v1 - x_mean[1]) / x_std[1])[:, None], z)
-            z = _mlp_chunks(z, layer_refs, pads, chunk, act)
+            z = _mlp_chunks(z, layer_refs, pads, chunk, act, zero)
             col = lambda j: jnp.sum(jnp.where(out_cols == j, z, 0.0), axis=1)  # noqa: E731
             return [[[col(a * m * k + b * k + j) for j in range(k)] for b in range(m)] for a in range(n)]
 
@@ -282,7 +285,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, slots, map_shape, wrap, s
             measured = (t > 0).astype(jnp.float32)
             vr0, vr1 = ref_ref[t, 0, :], ref_ref[t, 1, :]
             vd0, vd1 = ref_ref[t, 2, :], ref_ref[t, 3, :]
-            phi = phi_of(v0, v1, px, py, psi)
+            phi = phi_of(v0, v1, px, py, psi, zero_ref[t])
             # residual of the last interval (`magic_jax.residual.interval_residual`), zero before the first
             va0, va1 = 0.5 * (vp0 + v0), 0.5 * (vp1 + v1)
             y0 = measured * ((v0 - vp0) / dt - ((A[0][0] * va0 + A[0][1] * va1) + (B[0][0] * up0 + B[0][1] * up1)))
@@ -433,8 +436,9 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
                           substeps=world.substeps, block=block)
 
     whole = lambda x: pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)   # noqa: E731  every instance reads all of x
-    inputs = [consts, q0, ref, feats, eta, e_mean, e_std, *layers]
-    in_specs = [whole(consts), pl.BlockSpec((4, block), lambda i: (0, i)),
+    zero = jnp.zeros((n_steps,), jnp.int32)    # one 0 per step, read in the loop (_mlp_chunks)
+    inputs = [consts, zero, q0, ref, feats, eta, e_mean, e_std, *layers]
+    in_specs = [whole(consts), whole(zero), pl.BlockSpec((4, block), lambda i: (0, i)),
                 pl.BlockSpec((n_steps, 4, block), lambda i: (0, 0, i)), whole(feats), whole(eta), whole(e_mean),
                 whole(e_std), *[whole(x) for x in layers]]
     params = {}

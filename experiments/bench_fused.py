@@ -86,10 +86,15 @@ def main(argv=None) -> list:
         print(json.dumps(row), flush=True)
         rows.append(row)
 
-    if args.parity_seeds:
-        emit(parity(Problem(f"dnn_fused:{settings[0]}", args.steps), args.parity_seeds))
     for s in settings:
         emit(time_setting(s, args.batch, args.steps, args.repeats))
+    timed = [r for r in rows if r["bench"] == "fused" and "seconds" in r]
+    if args.parity_seeds and timed:   # with the fastest setting (each setting sums in its own order)
+        best = min(timed, key=lambda r: r["seconds"])["setting"]
+        try:
+            emit(parity(Problem(f"dnn_fused:{best}", args.steps), args.parity_seeds))
+        except Exception as e:  # noqa: BLE001  reported, and the best setting is still written
+            emit({"bench": "fused_parity", "setting": best, "error": f"{type(e).__name__}: {str(e)[:400]}"})
     timed = [r for r in rows if r["bench"] == "fused" and "seconds" in r]
     if timed:
         best = min(timed, key=lambda r: r["seconds"])
