@@ -27,17 +27,26 @@ from envs.tracked_fused import fused_program
 from experiments.bench_rollout import Problem
 
 
-def parity(problem: Problem, seeds: int) -> dict:
+def parity(problem: Problem, seeds: int, against: str = "library") -> dict:
+    """The fused loop (``problem``) against the library's loop on the same seeds; with ``against="highest"``
+    instead the library's loop at XLA's default matmul precision against itself at "highest" (float32 products,
+    not TF32): how far the loop's own sensitivity carries a change of rounding, to read the first against."""
     keys = problem.keys(seeds)
-    theta_lib, err_lib = jax.block_until_ready(Problem("dnn", problem.steps).jax_metrics()(problem.wp, problem.cp,
-                                                                                           keys))
-    theta, err = jax.block_until_ready(problem.jax_metrics()(problem.wp, problem.cp, keys))
+    lib = Problem("dnn", problem.steps)
+    theta_lib, err_lib = jax.block_until_ready(lib.jax_metrics()(lib.wp, lib.cp, keys))
+    if against == "highest":
+        with jax.default_matmul_precision("highest"):
+            theta, err = jax.block_until_ready(lib.jax_metrics()(lib.wp, lib.cp, keys))
+    else:
+        theta, err = jax.block_until_ready(problem.jax_metrics()(problem.wp, problem.cp, keys))
     rel = np.abs(np.asarray(err) - np.asarray(err_lib)) / np.abs(np.asarray(err_lib))
     dtheta = np.abs(np.asarray(theta) - np.asarray(theta_lib)).max(axis=-1)
-    return {"bench": "fused_parity", "seeds": seeds, "steps": problem.steps, "setting": problem.phi,
+    return {"bench": "fused_parity" if against == "library" else "library_precision", "seeds": seeds,
+            "steps": problem.steps, "setting": problem.phi if against == "library" else "default vs highest",
             "cumulative_error_rel_max": float(rel.max()), "cumulative_error_rel_median": float(np.median(rel)),
             "theta_abs_max": float(dtheta.max()), "theta_abs_median": float(np.median(dtheta)),
             "theta_scale": float(np.abs(np.asarray(theta_lib)).max()),
+            "seeds_rel_above_1e-3": int((rel > 1e-3).sum()), "worst_seeds": np.argsort(-rel)[:5].tolist(),
             "finite": bool(np.isfinite(np.asarray(err)).all() and np.isfinite(np.asarray(theta)).all())}
 
 
@@ -76,6 +85,8 @@ def main(argv=None) -> list:
     p.add_argument("--parity-seeds", type=int, default=4096, help="0: no parity run")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--best-file", default=None)
+    p.add_argument("--precision-check", action="store_true",
+                   help="also the library's loop at default against highest matmul precision, same seeds")
     args = p.parse_args(argv)
     common = {"device": device_description(), "backend": jax.default_backend(), "jax": jax.__version__}
     settings = [s for s in args.settings.split(",") if s]
@@ -95,6 +106,8 @@ def main(argv=None) -> list:
             emit(parity(Problem(f"dnn_fused:{best}", args.steps), args.parity_seeds))
         except Exception as e:  # noqa: BLE001  reported, and the best setting is still written
             emit({"bench": "fused_parity", "setting": best, "error": f"{type(e).__name__}: {str(e)[:400]}"})
+    if args.precision_check and args.parity_seeds:
+        emit(parity(Problem("dnn", args.steps), args.parity_seeds, against="highest"))
     timed = [r for r in rows if r["bench"] == "fused" and "seconds" in r]
     if timed:
         best = min(timed, key=lambda r: r["seconds"])

@@ -38,11 +38,13 @@ export PYTHONPATH=/tmp/site
 python3 -c "import jax, jaxlib, numpy, flax, optax; print('jax', jax.__version__, 'jaxlib', jaxlib.__version__, 'numpy', numpy.__version__, 'flax', flax.__version__, 'optax', optax.__version__, jax.devices())" 2>&1 | tail -3 | tee $O/env.txt
 el "installed"
 if [ "$budget" = fused ]; then
-  # FS=<settings> overrides the kernel settings tried (BLOCKxWARPS, comma-separated)
-  timeout 300 python3 -m experiments.bench_fused --batch 262144 --settings ${FS:-32x4,64x4,128x4,128x8,64x2} \
-    --parity-seeds 4096 --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-400
+  # FS=<settings> overrides the kernel settings tried (BLOCKxWARPSxCHUNK, comma-separated); ROWS=0 skips the
+  # bench_rollout rows and the profile
+  timeout ${FT:-300} python3 -m experiments.bench_fused --batch 262144 --settings ${FS:-64x4x64,64x4x32,128x4x64} \
+    --parity-seeds 4096 --precision-check --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-600
   el "fused rc=${PIPESTATUS[0]}"; tail -5 $O/fused.err
-  best=$(cat $O/best.txt 2>/dev/null || echo 64x4)
+  [ "${ROWS:-1}" = 0 ] && { finish; exit 0; }
+  best=$(cat $O/best.txt 2>/dev/null || echo 64x4x64)
   timeout 200 python3 -m experiments.bench_rollout --phi dnn,dnn_fused:$best --batches 65536,262144,1048576 \
     --numpy-max 0 --repeats 2 2>$O/rollout_fused.err | tee $O/rollout_fused.jsonl | cut -c1-400
   el "rollout dnn,dnn_fused:$best rc=${PIPESTATUS[0]}"; tail -5 $O/rollout_fused.err
