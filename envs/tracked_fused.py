@@ -4,8 +4,14 @@
 GPU, is about 90 kernels per step, each reading and writing the seeds' state in HBM, and Phi's hidden layers go
 through HBM as well (BENCHMARKS.md, issue 14's profile: 3.2 ns per seed-step, 8-9 % of the roofline). Here one
 kernel runs a block of seeds through every step: the state (pose, velocity, theta_hat, Gamma, the last interval's
-u and H) stays in registers for the whole run, Phi's layers in registers and shared memory, and each step reads
-only the reference sample, the feature rows under the tracks and the weights (from L2).
+u and H) stays on chip for the whole run, Phi's layers in registers and shared memory, and each step reads only
+the reference sample, the feature rows under the tracks and the weights (from L2).
+
+Measured on an H200 (BENCHMARKS.md, fifteenth session): 2.3e8 closed-loop steps/s from 65 536 seeds on, 1.4x the
+XLA loop at 65 536 seeds but 0.9x at 262 144, about 8 % of the roofline. Its HBM traffic is a few floats per
+seed-step, so HBM does not bound it; where the time goes inside the kernel was not profiled (each step reloads the
+272 KB of padded weights per block of seeds from L2 and runs 63 tile products of 128 x 32 x 32 with the default
+setting). It is opt-in (``bench_rollout --phi dnn_fused``) and no experiment uses it.
 
 It computes what ``monte_carlo`` computes for this one configuration, in other words:
 * the world: `envs.tracked_analytic.TrackedAnalyticWorld` with RK4, no sensor noise, any terrain map (clipped at
@@ -352,8 +358,8 @@ def _make_kernel(*, steps, k, pads, chunk, activation, slots, map_shape, wrap, s
 
 # --------------------------------------------------------------------------------------------- the entry point
 
-def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, block: int = 64, num_warps: int = 4,
-                      chunk: int = 64, interpret: bool | None = None) -> dict:
+def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, block: int = 128, num_warps: int = 4,
+                      chunk: int = 32, interpret: bool | None = None) -> dict:
     """``monte_carlo(world, wp, cp, make_reference, keys, n_steps)``'s per-seed metrics from one fused kernel.
 
     Each key gives the start pose (``world.reset`` on the first half of ``split(key)``) and, through
@@ -364,8 +370,9 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
 
     ``block``: seeds per kernel instance (a power of 2 >= 16; the seeds are padded to a multiple of it by repeating
     the last, whose outputs are dropped); ``num_warps``: Triton warps per instance; ``chunk``: the column tile of
-    Phi's hidden layers (a power of 2 >= 16; hidden widths are padded to a multiple of it). ``interpret`` runs Pallas's
-    interpreter (default: on a CPU), for tests. Call it with concrete params: it checks their values
+    Phi's hidden layers (a power of 2 >= 16; hidden widths are padded to a multiple of it). The defaults (128 seeds,
+    4 warps, tiles of 32) were the fastest of the 9 settings timed on H200s (BENCHMARKS.md, fifteenth session).
+    ``interpret`` runs Pallas's interpreter (default: on a CPU), for tests. Call it with concrete params: it checks their values
     (`check_fusable`), then runs `fused_program`'s jitted program.
     """
     keys = jnp.asarray(keys) if not isinstance(keys, jax.Array) else keys
@@ -376,8 +383,8 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
     return program(wp, cp, keys)
 
 
-def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 64, num_warps: int = 4,
-                  chunk: int = 64, interpret: bool | None = None):
+def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 128, num_warps: int = 4,
+                  chunk: int = 32, interpret: bool | None = None):
     """The jitted ``(wp, cp, keys) -> metrics`` of `fused_monte_carlo` after checking ``wp`` and ``cp`` (pass
     params with the same settings to it: it does not check them again). One program per world, reference maker,
     ``n_steps`` and kernel setting."""

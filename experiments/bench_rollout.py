@@ -59,7 +59,7 @@ MAP_ETA = (0.7, 1.0, 0.4)           # experiments.config.BlockMapConfig's sand /
 START_BOX = (10.0, 50.0, 5.0, 25.0)  # inside the map, as the training world
 CPU_BATCHES = (1, 4, 16, 40, 256, 1024)
 PHIS = ("constant", "dnn", "dnn_table", "dnn_fused")
-FUSED_DEFAULT = (64, 4, 64)   # dnn_fused's seeds per kernel instance, Triton warps, column tile ("dnn_fused:BxWxC")
+FUSED_DEFAULT = (128, 4, 32)   # dnn_fused's seeds per kernel instance, Triton warps, column tile ("dnn_fused:BxWxC")
 GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 
