@@ -8,7 +8,7 @@ u and H) stays on chip for the whole run, Phi's layers in registers and shared m
 the reference sample, the feature rows under the tracks and the weights (from L2).
 
 Measured on an H200 (BENCHMARKS.md, fifteenth session): 2.3e8 closed-loop steps/s from 65 536 seeds on, 1.4x the
-XLA loop at 65 536 seeds but 0.9x at 262 144, about 8 % of the roofline. Its HBM traffic is a few floats per
+XLA loop at 65 536 seeds but 0.85x at 262 144, about 8 % of the roofline. Its HBM traffic is a few floats per
 seed-step, so HBM does not bound it; where the time goes inside the kernel was not profiled (each step reloads the
 272 KB of padded weights per block of seeds from L2 and runs 63 tile products of 128 x 32 x 32 with the default
 setting). It is opt-in (``bench_rollout --phi dnn_fused``) and no experiment uses it.
