@@ -5,13 +5,15 @@ GPU, is about 90 kernels per step, each reading and writing the seeds' state in 
 through HBM as well (BENCHMARKS.md, issue 14's profile: 3.2 ns per seed-step, 8-9 % of the roofline). Here one
 kernel runs a block of seeds through every step: the state (pose, velocity, theta_hat, Gamma, the last interval's
 u and H) stays on chip for the whole run, Phi's layers in registers and shared memory, and each step reads only
-the reference sample, the feature rows under the tracks and the weights (from L2).
+the reference sample, the feature rows under the tracks, eta under the centre and the weights (from L2).
 
-Measured on an H200 (BENCHMARKS.md, fifteenth session): 2.3e8 closed-loop steps/s from 65 536 seeds on, 1.4x the
-XLA loop at 65 536 seeds but 0.85x at 262 144, about 8 % of the roofline. Its HBM traffic is a few floats per
-seed-step, so HBM does not bound it; where the time goes inside the kernel was not profiled (each step reloads the
-272 KB of padded weights per block of seeds from L2 and runs 63 tile products of 128 x 32 x 32 with the default
-setting). It is opt-in (``bench_rollout --phi dnn_fused``) and no experiment uses it.
+Measured on H200s (BENCHMARKS.md, fifteenth session): with 128 seeds x 4 warps x tiles of 64, 2.3e8 closed-loop
+steps/s from 65 536 seeds on, 1.4x the XLA loop at 65 536 seeds but 0.85x at 262 144 (one call, one machine); the
+default setting (tiles of 32) ran 2.5e8 at 262 144 seeds in another call, about 8 % of the roofline. Its HBM
+traffic is a few floats per seed-step, so HBM does not bound it; where the time goes inside the kernel was not
+profiled (with the default setting each step reloads the 272 KB of padded weights per block of seeds from L2 and
+runs 63 tile products, 49 of them 128 x 32 x 32). It is opt-in (``bench_rollout --phi dnn_fused``) and no
+experiment uses it.
 
 It computes what ``monte_carlo`` computes for this one configuration, in other words:
 * the world: `envs.tracked_analytic.TrackedAnalyticWorld` with RK4, no sensor noise, any terrain map (clipped at
@@ -20,7 +22,10 @@ It computes what ``monte_carlo`` computes for this one configuration, in other w
 * the controller: `magic_jax.control.make_controller` (the tracked law `eq:main_controller` with its regularised
   2 x 2 solve, input limits), the full law `eq:adapt_law_new` in the exact discretisation with the Kalman sign,
   no Gamma bound, no projection, no low-pass filter.
-Anything else raises ``ValueError`` (`fused_monte_carlo` names the field); use ``monte_carlo`` for it.
+Anything else raises ``ValueError`` (`check_fusable` names the field; the classes must be these exactly, not
+subclasses, whose methods the kernel would not see), as do the inputs `magic_jax.rollout.validate_run` refuses
+(e.g. a controller dt other than the world's); use ``monte_carlo`` for them. The kernel computes in float32, also
+under ``jax_enable_x64`` (where the library's loop runs in float64).
 
 The arithmetic is the same up to float32 rounding, with two forms that differ from the library's code but not in
 exact arithmetic: the 2 x 2 solve of B_hat is the library's closed-form SVD (`magic_jax.laws`) written on scalars,
@@ -31,12 +36,11 @@ precision, as XLA's do (TF32 on an H100). ``tests/test_tracked_fused.py`` checks
 interpreter on the CPU, against ``monte_carlo``.
 
 Layout: each per-seed scalar is a vector over the block's seeds (``block``, a power of 2 >= 16); the network's
-widths are padded with zeros to powers of 2 (the padding adds exact zeros); the features are gathered as rows of a
+widths are padded with zeros (the padding adds exact zeros): the input and output to powers of 2 (>= 16), the hidden
+widths to a power of 2 up to ``chunk`` and to a multiple of ``chunk`` above it (200 -> 224 for 32); the features are gathered as rows of a
 (cells, width) table whose first ``x_dim`` columns are zero, so the input z = [x, E] is one row per seed.
 """
 from __future__ import annotations
-
-import math
 
 import jax
 import jax.numpy as jnp
@@ -49,7 +53,7 @@ from magic_jax.adaptation import _forgetting_integral
 from magic_jax.laws import TrackedVelocityLaw
 from magic_jax.networks import ACTIVATIONS, MLPBasis
 from magic_jax.reference import VelocityReference
-from magic_jax.rollout import draw_references
+from magic_jax.rollout import check_keys, draw_references, validate_run
 from magic_jax.vehicle import nominal_matrices
 
 
@@ -63,14 +67,14 @@ def check_fusable(world, wp, cp) -> None:
         raise ValueError(f"the fused closed loop (envs.tracked_fused) does not run {what}; use "
                          f"magic_jax.rollout.monte_carlo")
 
-    if not isinstance(world, TrackedAnalyticWorld):
-        no(f"the world {type(world).__name__} (only TrackedAnalyticWorld)")
+    if type(world) is not TrackedAnalyticWorld:
+        no(f"the world {type(world).__name__} (only TrackedAnalyticWorld itself)")
     if world.integrator != "rk4":
         no(f"integrator={world.integrator!r} (only rk4)")
     if np.any(np.asarray(wp.obs_noise_std) != 0):
         no("sensor noise (obs_noise_std must be 0)")
-    if not isinstance(cp.basis, MLPBasis):
-        no(f"the basis {type(cp.basis).__name__} (only MLPBasis)")
+    if type(cp.basis) is not MLPBasis:
+        no(f"the basis {type(cp.basis).__name__} (only MLPBasis itself)")
     if cp.basis.n != 2 or cp.basis.m != 2 or cp.basis.x_dim != 2:
         no(f"a basis of shape {cp.basis.shape} with x_dim {cp.basis.x_dim} (the tracked vehicle's is (2, 2, k), x_dim 2)")
     if cp.basis.feature_dim != wp.terrain.features.shape[-1]:
@@ -86,8 +90,23 @@ def check_fusable(world, wp, cp) -> None:
         no("a Gamma bound or the control-matrix projection (gamma_max and projection_rho must be inf)")
     if np.any(np.asarray(cp.lpf_alpha) != 1):
         no("the residual low-pass filter (lpf_alpha must be 1)")
-    if not isinstance(cp.law, TrackedVelocityLaw):
-        no(f"the law {type(cp.law).__name__} (only TrackedVelocityLaw)")
+    if type(cp.law) is not TrackedVelocityLaw:
+        no(f"the law {type(cp.law).__name__} (only TrackedVelocityLaw itself)")
+    validate_run(world, wp, cp)   # the library's own checks: gains, shapes, dt equal to the world's
+    k = cp.theta0.shape[0]
+    if cp.basis.n_theta != k:
+        raise ValueError(f"basis.n_theta {cp.basis.n_theta} != len(theta0) {k}")
+    shapes = {"law.A": (cp.law.A, (2, 2)), "law.B": (cp.law.B, (2, 2)), "law.k_d": (cp.law.k_d, (2,)),
+              "law.sigma_floor": (cp.law.sigma_floor, ()), "adaptation.Q": (cp.adaptation.Q, (k, k)),
+              "adaptation.R": (cp.adaptation.R, (2, 2)), "adaptation.gamma0": (cp.adaptation.gamma0, (k, k)),
+              "theta_prior": (cp.theta_prior, (k,)), "basis.x_mean": (cp.basis.x_mean, (2,)),
+              "basis.x_std": (cp.basis.x_std, (2,)), "terrain.origin": (wp.terrain.origin, (2,))}
+    for name, (value, shape) in shapes.items():
+        if np.shape(value) != shape:
+            raise ValueError(f"{name} must have shape {shape} for the fused closed loop, got {np.shape(value)}")
+    for name, value in (("u_min", cp.u_min), ("u_max", cp.u_max)):
+        if np.shape(value) not in ((), (2,)):
+            raise ValueError(f"{name} must be a scalar or have shape (2,), got {np.shape(value)}")
 
 
 # --------------------------------------------------------------------------------------------- constants
@@ -111,7 +130,6 @@ class _Slots:
 
 def _constants(world, wp, cp):
     """Every scalar of the loop, as (slots, values) with the values a traced float32 vector."""
-    k = cp.theta0.shape[0]
     A_w, B_w = nominal_matrices(wp.vehicle)
     t = wp.terrain
     names = [("A", cp.law.A), ("B", cp.law.B), ("k_d", cp.law.k_d), ("sigma_floor", cp.law.sigma_floor),
@@ -130,7 +148,6 @@ def _constants(world, wp, cp):
     for name, value in names:
         flat = jnp.asarray(value, jnp.float32).reshape(-1)
         values = values.at[slots.index[name]:slots.index[name] + flat.shape[0]].set(flat)
-    del k
     return slots, values
 
 
@@ -375,9 +392,7 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
     ``interpret`` runs Pallas's interpreter (default: on a CPU), for tests. Call it with concrete params: it checks their values
     (`check_fusable`), then runs `fused_program`'s jitted program.
     """
-    keys = jnp.asarray(keys) if not isinstance(keys, jax.Array) else keys
-    if keys.ndim < 1 or keys.shape[0] < 1:
-        raise ValueError(f"keys must hold at least one key, got shape {keys.shape}")
+    keys = check_keys(keys)
     program = fused_program(world, wp, cp, make_reference, n_steps, block=block, num_warps=num_warps, chunk=chunk,
                             interpret=interpret)
     return program(wp, cp, keys)
@@ -418,7 +433,7 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     n_seeds = keys.shape[0]
 
     reference = draw_references(make_reference, keys)
-    if not isinstance(reference, VelocityReference):
+    if type(reference) is not VelocityReference:
         raise ValueError(f"the fused closed loop needs a VelocityReference, got {type(reference).__name__}")
     if reference.v.shape[1] < n_steps:
         raise ValueError(f"the reference has {reference.v.shape[1]} samples, fewer than n_steps={n_steps}")

@@ -14,7 +14,7 @@ from experiments.bench_rollout import Problem
 from magic_jax.basis import constant_phi
 from magic_jax.control import make_controller
 from magic_jax.laws import _regularised_solve_2x2
-from magic_jax.metrics import cumulative_error
+from magic_jax.metrics import cumulative_error_curve
 from magic_jax.networks import init_mlp_basis
 from magic_jax.reference import random_velocity_reference
 from magic_jax.rollout import monte_carlo
@@ -22,13 +22,16 @@ from magic_jax.vehicle import VehicleParams, nominal_matrices
 
 
 def _library(world, wp, cp, make_reference, keys, steps):
-    traj = jax.jit(lambda wp, cp, k: monte_carlo(world, wp, cp, make_reference, k, steps))(wp, cp, keys)
-    return traj, cumulative_error(traj.v, traj.v_ref, world.dt)
+    """The library's loop one step longer than the fused one (its theta at ``steps`` is the fused theta_final),
+    and its cumulative error over the first ``steps`` steps."""
+    traj = jax.jit(lambda wp, cp, k: monte_carlo(world, wp, cp, make_reference, k, steps + 1))(wp, cp, keys)
+    return traj, cumulative_error_curve(traj.v, traj.v_ref, world.dt)[:, steps - 1]
 
 
-def _assert_same(out, traj, err):
-    theta = np.asarray(traj.theta[:, -1])
+def _assert_same(out, traj, err, steps):
+    theta, final = np.asarray(traj.theta[:, steps - 1]), np.asarray(traj.theta[:, steps])
     np.testing.assert_allclose(out["theta"], theta, rtol=0, atol=2e-5 * np.abs(theta).max())
+    np.testing.assert_allclose(out["theta_final"], final, rtol=0, atol=2e-5 * np.abs(final).max())
     np.testing.assert_allclose(out["cumulative_error"], err, rtol=2e-5)
     # theta adapted, differently per seed, so the comparison covers the adaptation
     assert np.abs(theta - np.asarray(traj.theta[:, 0])).max() > 1e-3
@@ -36,23 +39,25 @@ def _assert_same(out, traj, err):
 
 
 def test_fused_loop_equals_monte_carlo_on_the_bench_problem():
-    """20 seeds (two kernel instances of 16, the second padded) x 40 steps of the bench's DNN loop."""
-    problem = Problem("dnn", steps=40)
+    """20 seeds (two kernel instances of 16, the second padded) x 40 steps of the bench's DNN loop, started across
+    the wrapped map's x seam (a 60 m x 30 m map, so x and y fold differently) and a row of terrain blocks."""
+    problem = Problem("dnn", steps=41)
+    wp = problem.wp.replace(start_box=jnp.array([-1.0, 1.0, 6.5, 8.5]))
     keys = problem.keys(20)
-    traj, err = _library(problem.world, problem.wp, problem.cp, problem.make_reference, keys, 40)
-    out = fused_monte_carlo(problem.world, problem.wp, problem.cp, problem.make_reference, keys, 40, block=16)
-    _assert_same(out, traj, err)
+    traj, err = _library(problem.world, wp, problem.cp, problem.make_reference, keys, 40)
+    assert (np.asarray(traj.pose[:, :40, 0]) < 0).any()                  # positions that wrap
+    out = fused_monte_carlo(problem.world, wp, problem.cp, problem.make_reference, keys, 40, block=16)
+    _assert_same(out, traj, err, 40)
     assert out["theta"].shape == (20, 4) and out["cumulative_error"].shape == (20,)
-    # theta_final is one more update of theta: not the trajectory's last row
-    assert np.abs(np.asarray(out["theta_final"] - out["theta"])).max() > 0
 
 
 class _Ref:
     def __init__(self, steps, dt):
         self.steps, self.dt = steps, dt
 
-    def __call__(self, key):
-        return random_velocity_reference(key, self.steps, self.dt, v_range=(0.3, 1.5), omega_range=(-1.0, 1.0))
+    def __call__(self, key):   # not from rest: v_ref[0] != 0, so step 0's tracking error counts
+        return random_velocity_reference(key, self.steps, self.dt, v_range=(0.3, 1.5), omega_range=(-1.0, 1.0),
+                                         start_from_rest=False)
 
     def __eq__(self, other):
         return type(other) is type(self) and (other.steps, other.dt) == (self.steps, self.dt)
@@ -62,8 +67,9 @@ class _Ref:
 
 
 def test_fused_loop_equals_monte_carlo_on_a_variant():
-    """No wrap (starts at the map's edge, so positions leave it and read the border), x_icr != 0, a law whose model
-    differs from the world's, R not a multiple of I, theta_prior != theta0, u_max clipping; tanh with three hidden layers in tiles of 16 columns (the first streamed into the second, then a
+    """No wrap (starts at the map's edge, so positions leave it and read the border), x_icr != 0, a coupled
+    non-symmetric law model that differs from the world's, R not a multiple of I, theta_prior != theta0, u_max
+    clipping, x_mean != 0, a reference that does not start from rest; tanh with three hidden layers in tiles of 16 columns (the first streamed into the second, then a
     layer of tiles)."""
     steps, dt = 40, 0.05
     world = TrackedAnalyticWorld(dt=dt, feature_dim=6, wrap_map=False)
@@ -75,19 +81,21 @@ def test_fused_loop_equals_monte_carlo_on_a_variant():
     wp = world.default_params(terrain=terrain, vehicle=VehicleParams(x_icr=0.1)).replace(
         start_box=jnp.array([-1.5, 0.0, -2.5, -1.0]))
     basis = init_mlp_basis(jax.random.key(4), n=2, m=2, n_theta=3, x_dim=2, feature_dim=6, hidden=(40, 24, 20),
-                           activation="tanh")
+                           activation="tanh", x_mean=jnp.array([0.4, -0.2]))
     A, B = nominal_matrices(wp.vehicle)
-    cp = make_controller(0.9 * A, 1.2 * B, dt, basis, k_d=[0.5, 0.8], gamma0=0.05, Q=[0.5, 1.0, 2.0],
+    A = 0.9 * A + jnp.array([[0.0, 0.3], [-0.1, 0.0]])
+    B = 1.2 * B + jnp.array([[0.0, 0.4], [-0.2, 0.0]])
+    cp = make_controller(A, B, dt, basis, k_d=[0.5, 0.8], gamma0=0.05, Q=[0.5, 1.0, 2.0],
                          R=np.array([[0.2, 0.05], [0.05, 0.1]]), lam=0.05, theta0=jnp.array([0.3, -0.2, 0.1]),
                          theta_prior=jnp.zeros(3), u_max=0.6)
     keys = jax.random.split(jax.random.key(5), 17)
-    make_reference = _Ref(steps, dt)
+    make_reference = _Ref(steps + 1, dt)
     traj, err = _library(world, wp, cp, make_reference, keys, steps)
     assert np.asarray(traj.saturated).any()                                  # the limits clip u somewhere
     x = np.asarray(traj.pose[..., 0]) - (-1.0)
     assert (x < 0).any()                                                    # and the robots leave the map
     out = fused_monte_carlo(world, wp, cp, make_reference, keys, steps, block=16, chunk=16)   # 3 x 2 tiles, then 2 x 2
-    _assert_same(out, traj, err)
+    _assert_same(out, traj, err, steps)
 
 
 def test_solve_2x2_equals_the_library_solve():
@@ -112,8 +120,8 @@ def test_the_kernel_lowers_to_triton():
     """The GPU form (no interpreter) lowers to a Triton kernel: every operation of the step has a Triton rule
     (cross-platform lowering on this CPU; the GPU's compiler takes it from there)."""
     problem = Problem("dnn", steps=8)
-    program = _fused_program(problem.world, problem.make_reference, 8, 64, 4, 64, False)
-    text = program.trace(problem.wp, problem.cp, problem.keys(128)).lower(lowering_platforms=("cuda",)).as_text()
+    program = _fused_program(problem.world, problem.make_reference, 8, 128, 4, 32, False)   # the default setting
+    text = program.trace(problem.wp, problem.cp, problem.keys(256)).lower(lowering_platforms=("cuda",)).as_text()
     assert "__gpu$xla.gpu.triton" in text
 
 
@@ -130,6 +138,15 @@ def test_refusals():
         (dict(cp=cp.replace(adaptation=cp.adaptation.replace(gamma_max=jnp.asarray(5.0)))), "gamma_max"),
         (dict(cp=cp.replace(adaptation=cp.adaptation.replace(projection_rho=jnp.asarray(0.5)))), "projection"),
         (dict(cp=cp.replace(lpf_alpha=jnp.asarray(0.5))), "lpf_alpha"),
+        (dict(cp=cp.replace(config=cp.config.replace(gamma_sign=1))), "gamma_sign"),
+        (dict(cp=cp.replace(config=cp.config.replace(discretisation="euler"))), "discretisation"),
+        (dict(cp=cp.replace(basis=init_mlp_basis(jax.random.key(0), n=2, m=2, n_theta=4, x_dim=3, feature_dim=40,
+                                                 hidden=(8,)))), "x_dim"),
+        (dict(cp=cp.replace(basis=init_mlp_basis(jax.random.key(0), n=2, m=2, n_theta=4, x_dim=2, feature_dim=39,
+                                                 hidden=(8,)))), "feature_dim"),
+        (dict(cp=cp.replace(dt=jnp.asarray(0.04))), "dt"),                         # the world steps 0.05
+        (dict(cp=cp.replace(law=cp.law.replace(k_d=jnp.asarray(0.05)))), "k_d"),    # a hand-built law
+        (dict(world=type("Sub", (TrackedAnalyticWorld,), {})(dt=0.05, feature_dim=40, wrap_map=True)), "itself"),
     ]
     for change, word in cases:
         args = dict(world=world, wp=wp, cp=cp)
