@@ -67,6 +67,10 @@ def check_fusable(world, wp, cp) -> None:
         raise ValueError(f"the fused closed loop (envs.tracked_fused) does not run {what}; use "
                          f"magic_jax.rollout.monte_carlo")
 
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((wp, cp))):
+        raise ValueError("check_fusable (and fused_monte_carlo, fused_program) read the params' values: call them "
+                         "outside jit, with concrete params (the program they return is jitted)")
+
     if type(world) is not TrackedAnalyticWorld:
         no(f"the world {type(world).__name__} (only TrackedAnalyticWorld itself)")
     if world.integrator != "rk4":

@@ -65,24 +65,33 @@ GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 # ------------------------------------------------------------------------------------------- problems
 
+def parse_phi(phi: str) -> tuple:
+    """(name, fused setting or None) of a ``--phi`` entry: one of PHIS, or ``dnn_fused:BLOCKxWARPS[xCHUNK]``
+    (missing fields from FUSED_DEFAULT); ``ValueError`` for anything else."""
+    name, _, setting = phi.partition(":")
+    if name not in PHIS or (setting and name != "dnn_fused"):
+        raise ValueError(f"phi must be one of {PHIS} (dnn_fused:BLOCKxWARPSxCHUNK to set the kernel), got {phi!r}")
+    if name != "dnn_fused":
+        return name, None
+    if not setting:
+        return name, FUSED_DEFAULT
+    try:
+        fused = tuple(int(x) for x in setting.split("x"))
+    except ValueError:
+        fused = ()
+    if len(fused) not in (2, 3):
+        raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK], e.g. dnn_fused:128x4x32, got {phi!r}")
+    return name, fused + FUSED_DEFAULT[len(fused):]
+
+
 class Problem:
-    """World, params, controller and reference of one closed loop (``phi``: "constant", "dnn", or "dnn_table": the
-    same DNN with its first layer's feature part precomputed on the map, `magic_jax.networks.first_layer_table`;
-    its NumPy loop is the DNN's)."""
+    """World, params, controller and reference of one closed loop (``phi``: "constant", "dnn", "dnn_table": the
+    same DNN with its first layer's feature part precomputed on the map, `magic_jax.networks.first_layer_table`, or
+    "dnn_fused[:BxWxC]": the same DNN loop run by `envs.tracked_fused` (``self.fused`` its setting); the NumPy loop
+    of both is the DNN's)."""
 
     def __init__(self, phi: str, steps: int):
-        name, _, setting = phi.partition(":")
-        if name not in PHIS or (setting and name != "dnn_fused"):
-            raise ValueError(f"phi must be one of {PHIS} (dnn_fused:BLOCKxWARPSxCHUNK to set the kernel), got {phi!r}")
-        self.fused = FUSED_DEFAULT if name == "dnn_fused" else None
-        if setting:
-            try:
-                self.fused = tuple(int(x) for x in setting.split("x"))
-                assert len(self.fused) in (2, 3)
-                self.fused += FUSED_DEFAULT[len(self.fused):]
-            except (ValueError, AssertionError):
-                raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK], e.g. dnn_fused:64x4x64, got "
-                                 f"{phi!r}") from None
+        self.fused = parse_phi(phi)[1]
         self.phi, self.steps = phi, int(steps)
         if phi == "constant":
             self.world = TrackedAnalyticWorld(dt=DT)
@@ -457,6 +466,11 @@ def main(argv=None) -> list:
     p.add_argument("--sweep-seeds", type=int, default=40)
     p.add_argument("--sweep-budget-gib", type=float, default=2.0, help="run_sweep's memory budget")
     args = p.parse_args(argv)
+    for phi in [x for x in args.phi.split(",") if x]:
+        try:
+            parse_phi(phi)
+        except ValueError as e:
+            p.error(str(e))
     backend = jax.default_backend()
     batches = args.batches or ",".join(map(str, CPU_BATCHES if backend == "cpu" else GPU_BATCHES))
     peaks = measured_peaks()

@@ -157,6 +157,8 @@ def test_refusals():
                          (dict(chunk=24), "chunk")]:
         with pytest.raises(ValueError, match=word):
             fused_monte_carlo(world, wp, cp, ref, keys, 8, **kwargs)
+    with pytest.raises(ValueError, match="outside jit"):
+        jax.jit(lambda wp: check_fusable(world, wp, cp))(wp)
     with pytest.raises(ValueError, match="n_steps"):
         fused_monte_carlo(world, wp, cp, ref, keys, 0)
     with pytest.raises(ValueError, match="samples"):
