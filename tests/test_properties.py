@@ -138,10 +138,13 @@ def check_theta_step(theta, Gamma, H, y, H_t, s, dt, lam, Q, R, prior, theta_nex
         r = y - H @ t
         return d @ np.linalg.solve(Gamma_m, d) + dt * r @ R_inv @ r
 
-    # float32 rounding of theta and of the tracking step (~1e-6 relative), amplified by Gamma_m^-1, limits how well
-    # J(theta_p) is known
+    # float32 rounding of theta and of the tracking step (~1e-6 relative in each of the k entries) limits how well
+    # J(theta_p) is known: an error d adds up to d' (Gamma_m^-1 + dt H' R^-1 H) d to J near its minimum, so both
+    # terms of J's curvature count (with only the first, a step whose prediction term cancels its tracking term to
+    # 3e-6 of 2.5 failed by J = 1.1e-11, all of it the residual term's rounding)
     scale = np.abs(theta_next).max() + np.abs(theta_m).max() + np.abs(track).max() + 1.0
-    rounding = (1e-6 * scale) ** 2 / np.linalg.eigvalsh(Gamma_m).min()
+    curvature = np.linalg.inv(Gamma_m) + dt * H.T @ R_inv @ H
+    rounding = len(theta) * (1e-6 * scale) ** 2 * np.linalg.eigvalsh(0.5 * (curvature + curvature.T)).max()
     budget = J(theta_m)
     assert J(theta_p) <= budget * (1 + 1e-4) + 10 * rounding, f"{where}: theta left its trust region"
 
