@@ -50,7 +50,7 @@ from jax.experimental import pallas as pl
 
 from envs.tracked_analytic import TrackedAnalyticWorld
 from magic_jax.adaptation import _forgetting_integral
-from magic_jax.laws import TrackedVelocityLaw
+from magic_jax.laws import TrackedVelocityLaw, floored_svd_2x2
 from magic_jax.networks import ACTIVATIONS, MLPBasis
 from magic_jax.reference import VelocityReference
 from magic_jax.rollout import check_keys, draw_references, validate_run
@@ -190,20 +190,11 @@ def _feature_table(terrain, width: int, x_dim: int):
 # --------------------------------------------------------------------------------------------- the kernel
 
 def _solve_2x2(a, b, c, d, r0, r1, sigma_floor):
-    """`magic_jax.laws._regularised_solve_2x2` on per-seed scalars: x with [[a, b], [c, d]] x ~= r, singular values
-    floored at sigma_floor through the closed-form SVD (M = Rot(phi) diag(s1, s2) Rot(theta))."""
-    E, F, G, H = (a + d) / 2, (a - d) / 2, (b + c) / 2, (c - b) / 2
-    Q, R = jnp.hypot(E, H), jnp.hypot(F, G)
-    alpha, beta = jnp.arctan2(H, E), jnp.arctan2(G, F)
-    s1 = Q + R
-    positive = s1 > 0
-    safe = jnp.where(positive, s1, 1.0)
-    s2 = jnp.where(positive, (a / safe) * d - (b / safe) * c, 0.0)
-    sign2 = jnp.where(s2 < 0, -1.0, 1.0)
-    inv1, inv2 = 1.0 / jnp.maximum(s1, sigma_floor), sign2 / jnp.maximum(jnp.abs(s2), sigma_floor)
-    p_ang, t_ang = (alpha + beta) / 2, (alpha - beta) / 2
-    cp_, sp_ = jnp.cos(p_ang), jnp.sin(p_ang)
-    ct, st = jnp.cos(t_ang), jnp.sin(t_ang)
+    """`magic_jax.laws._regularised_solve_2x2` on per-seed scalars: x with [[a, b], [c, d]] x ~= r through the
+    library's closed-form SVD (`magic_jax.laws.floored_svd_2x2`), its two rotations written out."""
+    inv1, inv2, phi, theta, _ = floored_svd_2x2(a, b, c, d, sigma_floor)
+    cp_, sp_ = jnp.cos(phi), jnp.sin(phi)
+    ct, st = jnp.cos(theta), jnp.sin(theta)
     w0 = inv1 * (cp_ * r0 + sp_ * r1)       # diag(inv) Rot(phi)^T r
     w1 = inv2 * (-sp_ * r0 + cp_ * r1)
     return ct * w0 + st * w1, -st * w0 + ct * w1   # Rot(theta)^T w

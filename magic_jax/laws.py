@@ -45,7 +45,17 @@ def _rotation(angle):
 
 
 def _regularised_solve_2x2(M, r, sigma_floor):
-    """``regularised_solve`` for a 2 x 2 matrix by its closed-form SVD, M = Rot(phi) diag(s1, s2) Rot(theta).
+    """``regularised_solve`` for a 2 x 2 matrix by its closed-form SVD (`floored_svd_2x2`):
+    x = Rot(theta)^T diag(1 / s1, 1 / s2) Rot(phi)^T r with the singular values floored."""
+    inv1, inv2, phi, theta, floored = floored_svd_2x2(M[0, 0], M[0, 1], M[1, 0], M[1, 1], sigma_floor)
+    x = _rotation(theta).T @ (jnp.stack([inv1, inv2]) * (_rotation(phi).T @ r))
+    return x, floored
+
+
+def floored_svd_2x2(a, b, c, d, sigma_floor):
+    """The closed-form SVD of M = [[a, b], [c, d]] = Rot(phi) diag(s1, s2) Rot(theta), elementwise in its arguments
+    (scalars, or per-seed vectors as in `envs.tracked_fused`): (1 / max(s1, floor), sign(s2) / max(|s2|, floor),
+    phi, theta, whether the floor acts).
 
     Split M = [[E, -H], [H, E]] + [[F, G], [G, -F]] (a scaled rotation plus a scaled reflection) with
     Q = |(E, H)|, R = |(F, G)|, alpha = atan2(H, E), beta = atan2(G, F); then s1 = Q + R >= 0 and the signed
@@ -54,7 +64,6 @@ def _regularised_solve_2x2(M, r, sigma_floor):
     s2 << s1 instead of cancelling in Q - R (for diag(1e3, 1.2e-3) the solve gives 583.3, not 573.4). No
     division by a small singular value, so M = 0 is as well defined as in the SVD.
     """
-    a, b, c, d = M[0, 0], M[0, 1], M[1, 0], M[1, 1]
     E, F, G, H = (a + d) / 2, (a - d) / 2, (b + c) / 2, (c - b) / 2
     Q, R = jnp.hypot(E, H), jnp.hypot(F, G)
     alpha, beta = jnp.arctan2(H, E), jnp.arctan2(G, F)
@@ -62,10 +71,9 @@ def _regularised_solve_2x2(M, r, sigma_floor):
     positive = s1 > 0
     safe = jnp.where(positive, s1, 1.0)
     s2 = jnp.where(positive, (a / safe) * d - (b / safe) * c, 0.0)   # det / s1 without overflowing a * d
-    sign2 = jnp.where(s2 < 0, -1.0, 1.0).astype(M.dtype)
-    inv = jnp.stack([1.0 / jnp.maximum(s1, sigma_floor), sign2 / jnp.maximum(jnp.abs(s2), sigma_floor)])
-    x = _rotation((alpha - beta) / 2).T @ (inv * (_rotation((alpha + beta) / 2).T @ r))
-    return x, jnp.minimum(s1, jnp.abs(s2)) < sigma_floor
+    sign2 = jnp.where(s2 < 0, -1.0, 1.0).astype(s2.dtype)
+    inv1, inv2 = 1.0 / jnp.maximum(s1, sigma_floor), sign2 / jnp.maximum(jnp.abs(s2), sigma_floor)
+    return inv1, inv2, (alpha + beta) / 2, (alpha - beta) / 2, jnp.minimum(s1, jnp.abs(s2)) < sigma_floor
 
 
 def tracking_control(A, B_hat, k_d, s, v_ref, v_ref_dot, sigma_floor):
