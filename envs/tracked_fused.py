@@ -115,25 +115,9 @@ def check_fusable(world, wp, cp) -> None:
 
 # --------------------------------------------------------------------------------------------- constants
 
-class _Slots:
-    """Named slots of one flat float32 vector of the loop's constants (read in the kernel as scalars)."""
-
-    def __init__(self):
-        self.values, self.index = [], {}
-
-    def add(self, name, value):
-        flat = np.asarray(value, np.float32).reshape(-1)
-        self.index[name] = len(self.values)
-        self.values.extend(flat.tolist())
-
-    def array(self):
-        out = np.zeros(_pow2(len(self.values), 128), np.float32)
-        out[:len(self.values)] = self.values
-        return out
-
-
 def _constants(world, wp, cp):
-    """Every scalar of the loop, as (slots, values) with the values a traced float32 vector."""
+    """Every scalar of the loop in one flat float32 vector (read in the kernel as scalars): (offset of each named
+    constant, the vector, padded to a power of 2 >= 128)."""
     A_w, B_w = nominal_matrices(wp.vehicle)
     t = wp.terrain
     names = [("A", cp.law.A), ("B", cp.law.B), ("k_d", cp.law.k_d), ("sigma_floor", cp.law.sigma_floor),
@@ -145,14 +129,10 @@ def _constants(world, wp, cp):
              ("theta0", cp.theta0), ("theta_prior", cp.theta_prior),
              ("u_min", jnp.broadcast_to(cp.u_min, (2,))), ("u_max", jnp.broadcast_to(cp.u_max, (2,))),
              ("x_mean", cp.basis.x_mean), ("x_std", cp.basis.x_std)]
-    slots = _Slots()
-    for name, value in names:
-        slots.add(name, np.zeros(np.shape(value)))
-    values = jnp.zeros(len(slots.array()), jnp.float32)
-    for name, value in names:
-        flat = jnp.asarray(value, jnp.float32).reshape(-1)
-        values = values.at[slots.index[name]:slots.index[name] + flat.shape[0]].set(flat)
-    return slots, values
+    flats = [jnp.asarray(value, jnp.float32).reshape(-1) for _, value in names]
+    offsets = dict(zip([name for name, _ in names], np.cumsum([0] + [f.shape[0] for f in flats[:-1]]).tolist()))
+    values = jnp.concatenate(flats)
+    return offsets, jnp.pad(values, (0, _pow2(values.shape[0], 128) - values.shape[0]))
 
 
 def _padded_width(d: int, chunk: int) -> int:
@@ -237,7 +217,7 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero):
     return acc[0] if len(acc) == 1 else jnp.concatenate(acc, axis=1)
 
 
-def _make_kernel(*, steps, k, pads, chunk, activation, slots, map_shape, wrap, substeps, block):
+def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap, substeps, block):
     n, m = 2, 2
     rows, cols = map_shape
     act = ACTIVATIONS[activation]
@@ -247,7 +227,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, slots, map_shape, wrap, s
         layer_refs, out_ref = rest[:-1], rest[-1]
 
         def c(name, i=0):
-            return c_ref[slots.index[name] + i]
+            return c_ref[offsets[name] + i]
 
         A = [[c("A", 0), c("A", 1)], [c("A", 2), c("A", 3)]]
         B = [[c("B", 0), c("B", 1)], [c("B", 2), c("B", 3)]]
@@ -279,9 +259,9 @@ def _make_kernel(*, steps, k, pads, chunk, activation, slots, map_shape, wrap, s
                 return x, y
             return ox + jnp.mod(x - ox, size_x), oy + jnp.mod(y - oy, size_y)
 
-        def phi_of(v0, v1, px, py, psi, zero):
-            """Phi(x, E) (`magic_jax.networks.MLPBasis`) as [n][m][k] per-seed vectors."""
-            fx, fy = fold(px, py)
+        def phi_of(v0, v1, fx, fy, psi, zero):
+            """Phi(x, E) (`magic_jax.networks.MLPBasis`) as [n][m][k] per-seed vectors; (fx, fy) the position on
+            the map (`fold`)."""
             lx, ly = -jnp.sin(psi), jnp.cos(psi)
             left = feat_ref[cell_of(fx + hw * lx, fy + hw * ly), :]
             right = feat_ref[cell_of(fx - hw * lx, fy - hw * ly), :]
@@ -303,7 +283,8 @@ def _make_kernel(*, steps, k, pads, chunk, activation, slots, map_shape, wrap, s
             measured = (t > 0).astype(jnp.float32)
             vr0, vr1 = ref_ref[t, 0, :], ref_ref[t, 1, :]
             vd0, vd1 = ref_ref[t, 2, :], ref_ref[t, 3, :]
-            phi = phi_of(v0, v1, px, py, psi, zero_ref[t])
+            fx, fy = fold(px, py)    # the map position, for the features now and for eta at the world step
+            phi = phi_of(v0, v1, fx, fy, psi, zero_ref[t])
             # residual of the last interval (`magic_jax.residual.interval_residual`), zero before the first
             va0, va1 = 0.5 * (vp0 + v0), 0.5 * (vp1 + v1)
             y0 = measured * ((v0 - vp0) / dt - ((A[0][0] * va0 + A[0][1] * va1) + (B[0][0] * up0 + B[0][1] * up1)))
@@ -339,8 +320,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, slots, map_shape, wrap, s
             Hs = [H[0][j] * s0 + H[1][j] * s1 for j in range(k)]
             theta = [theta[i] + dt * sum(G[i][j] * Hs[j] for j in range(k)) for i in range(k)]
             # the world: B = eta(centre cell) B_n, RK4 with u held
-            cx, cy = fold(px, py)
-            eta = eta_ref[cell_of(cx, cy)]
+            eta = eta_ref[cell_of(fx, fy)]
             Bu0 = eta * (B_w[0][0] * u[0] + B_w[0][1] * u[1])
             Bu1 = eta * (B_w[1][0] * u[0] + B_w[1][1] * u[1])
             z = (px, py, psi, v0, v1)
@@ -416,12 +396,17 @@ _PROGRAMS: dict = {}
 
 def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, interpret):
     key = (world, make_reference, n_steps, block, num_warps, chunk, interpret)
+    try:
+        return _PROGRAMS[key]
+    except TypeError:   # a reference maker that cannot be hashed: a program of its own, not cached
+        key = None
+    except KeyError:
+        pass
     program = jax.jit(lambda wp, cp, keys: _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps,
                                                       chunk, interpret))
-    try:
-        return _PROGRAMS.setdefault(key, program)
-    except TypeError:   # a reference maker that cannot be hashed: a program of its own
-        return program
+    if key is not None:
+        _PROGRAMS[key] = program
+    return program
 
 
 def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, chunk, interpret):
@@ -445,11 +430,11 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     layers, e_mean, e_std, pads = _padded_network(basis, chunk)
     feats = _feature_table(terrain, pads[0], basis.x_dim)
     eta = jnp.asarray(terrain.eta, jnp.float32)[jnp.asarray(terrain.terrain_ids).reshape(-1)]
-    slots, consts = _constants(world, wp, cp)
+    offsets, consts = _constants(world, wp, cp)
     k = basis.n_theta
     out_rows = _pow2(2 * k + 1, 8)
     kernel = _make_kernel(steps=n_steps, k=k, pads=pads, chunk=chunk, activation=basis.activation,
-                          slots=slots, map_shape=tuple(terrain.terrain_ids.shape), wrap=world.wrap_map,
+                          offsets=offsets, map_shape=tuple(terrain.terrain_ids.shape), wrap=world.wrap_map,
                           substeps=world.substeps, block=block)
 
     whole = lambda x: pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)   # noqa: E731  every instance reads all of x

@@ -23,7 +23,6 @@ import time
 import jax
 import numpy as np
 
-from envs.tracked_fused import fused_program
 from experiments.bench_rollout import Problem
 
 
@@ -57,8 +56,7 @@ def time_setting(setting: str, batch: int, steps: int, repeats: int) -> dict:
            "steps": steps}
     keys = problem.keys(batch)
     try:
-        f = fused_program(problem.world, problem.wp, problem.cp, problem.make_reference, steps, block=block,
-                          num_warps=warps, chunk=chunk)
+        f = problem.jax_metrics()
         t0 = time.perf_counter()
         jax.block_until_ready(f(problem.wp, problem.cp, keys))
         row["compile_s"] = time.perf_counter() - t0
