@@ -37,8 +37,9 @@ interpreter on the CPU, against ``monte_carlo``.
 
 Layout: each per-seed scalar is a vector over the block's seeds (``block``, a power of 2 >= 16); the network's
 widths are padded with zeros (the padding adds exact zeros): the input and output to powers of 2 (>= 16), the hidden
-widths to a power of 2 up to ``chunk`` and to a multiple of ``chunk`` above it (200 -> 224 for 32); the features are gathered as rows of a
-(cells, width) table whose first ``x_dim`` columns are zero, so the input z = [x, E] is one row per seed.
+widths to a power of 2 up to ``chunk`` and to a multiple of ``chunk`` above it (200 -> 224 for 32); the features
+are gathered as rows of a (cells, width) table whose first ``x_dim`` columns are zero, so the input z = [x, E] is
+one row per seed.
 """
 from __future__ import annotations
 
@@ -80,7 +81,8 @@ def check_fusable(world, wp, cp) -> None:
     if type(cp.basis) is not MLPBasis:
         no(f"the basis {type(cp.basis).__name__} (only MLPBasis itself)")
     if cp.basis.n != 2 or cp.basis.m != 2 or cp.basis.x_dim != 2:
-        no(f"a basis of shape {cp.basis.shape} with x_dim {cp.basis.x_dim} (the tracked vehicle's is (2, 2, k), x_dim 2)")
+        no(f"a basis of shape {cp.basis.shape} with x_dim {cp.basis.x_dim} (the tracked vehicle's is (2, 2, k), "
+           f"x_dim 2)")
     if cp.basis.feature_dim != wp.terrain.features.shape[-1]:
         raise ValueError(f"basis.feature_dim {cp.basis.feature_dim} != the map's {wp.terrain.features.shape[-1]}")
     c = cp.config
@@ -364,8 +366,8 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
     the last, whose outputs are dropped); ``num_warps``: Triton warps per instance; ``chunk``: the column tile of
     Phi's hidden layers (a power of 2 >= 16; hidden widths are padded to a multiple of it). The defaults (128 seeds,
     4 warps, tiles of 32) were the fastest of the 9 settings timed on H200s (BENCHMARKS.md, fifteenth session).
-    ``interpret`` runs Pallas's interpreter (default: on a CPU), for tests. Call it with concrete params: it checks their values
-    (`check_fusable`), then runs `fused_program`'s jitted program.
+    ``interpret`` runs Pallas's interpreter (default: on a CPU), for tests. Call it with concrete params: it checks
+    their values (`check_fusable`), then runs `fused_program`'s jitted program.
     """
     keys = check_keys(keys)
     program = fused_program(world, wp, cp, make_reference, n_steps, block=block, num_warps=num_warps, chunk=chunk,

@@ -1,5 +1,6 @@
 """The fused closed loop (`envs.tracked_fused`) on this device: its agreement with the library's loop, and its speed
-per kernel setting (seeds per instance x Triton warps x column tile of Phi's layers), on the bench's DNN-Phi problem (`experiments.bench_rollout`).
+per kernel setting (seeds per instance x Triton warps x column tile of Phi's layers), on the bench's DNN-Phi
+problem (`experiments.bench_rollout`).
 
     python -m experiments.bench_fused [--batch 262144] [--steps 1200] [--settings 64x4x64,64x4x32,128x8x64]
                                       [--parity-seeds 4096] [--repeats 2] [--best-file PATH]

@@ -69,8 +69,8 @@ class _Ref:
 def test_fused_loop_equals_monte_carlo_on_a_variant():
     """No wrap (starts at the map's edge, so positions leave it and read the border), x_icr != 0, a coupled
     non-symmetric law model that differs from the world's, R not a multiple of I, theta_prior != theta0, u_max
-    clipping, x_mean != 0, a reference that does not start from rest; tanh with three hidden layers in tiles of 16 columns (the first streamed into the second, then a
-    layer of tiles)."""
+    clipping, x_mean != 0, a reference that does not start from rest; tanh with three hidden layers in tiles of 16
+    columns (the first streamed into the second, then a layer of tiles)."""
     steps, dt = 40, 0.05
     world = TrackedAnalyticWorld(dt=dt, feature_dim=6, wrap_map=False)
     ids = block_layout((8, 12), (2, 3), 3)
