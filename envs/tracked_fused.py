@@ -182,14 +182,26 @@ def _solve_2x2(a, b, c, d, r0, r1, sigma_floor):
     return ct * w0 + st * w1, -st * w0 + ct * w1   # Rot(theta)^T w
 
 
-def _mlp_chunks(z, layer_refs, pads, chunk, act, zero):
+MLP_ORDERS = ("stream", "loop", "tiled")
+
+
+def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream"):
     """The MLP on a block of inputs z (block, pads[0]) with every hidden layer in column chunks of at most ``chunk``
     (each product a (block, chunk) x (chunk, chunk) tile, so no operand outgrows shared memory), the first hidden
     layer streamed: each of its chunks goes into the second layer's sums as soon as it is made. Returns the output
     (block, pads[-1]) before any activation. ``zero`` is a 0 that the compiler cannot see (read from memory each
     step): added to the weights' row offsets, it keeps their loads inside the time loop. Hoisted out of it, every
     weight tile would stay in shared memory for the whole run, 352 KB for the bench's 42-200-200-16 network, more
-    than an H100/H200 has (227 KB; the first GPU run failed so)."""
+    than an H100/H200 has (227 KB; the first GPU run failed so).
+
+    ``order`` (`MLP_ORDERS`) arranges the products, always with the same sums in the same order:
+    * "stream": unrolled, the second layer's sums over all its output chunks live at once (block x 224 floats for
+      the bench's network);
+    * "loop": the same with the streamed first layer as a ``lax.fori_loop`` over its chunks (a loop whose weight
+      loads Triton's software pipeliner can issue ahead of the products, ``num_stages`` > 1);
+    * "tiled" (two hidden layers only): a ``lax.fori_loop`` over the second layer's output chunks, each summed over
+      the first layer's chunks, recomputed for each (more products: the first layer's once per output chunk), and
+      put through the output layer at once, so only one chunk of each layer's sums is live."""
     depth = len(pads) - 1
 
     def spans(width):
@@ -208,10 +220,38 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero):
         return first((0, pads[1]))
     # layers 0 and 1: stream layer 0's chunks into layer 1's sums
     outs = spans(pads[2])
-    acc = [None] * len(outs)
-    for c in spans(pads[1]):
-        h = act(first(c))
-        acc = [dot(h, W(1, c, o)) + (b(1, o) if a is None else a) for a, o in zip(acc, outs)]
+    ins = spans(pads[1])
+    if order == "tiled":
+        if depth != 3:
+            raise ValueError(f"the tiled order needs two hidden layers, got {depth - 1}")
+        size, finals = outs[0][1], spans(pads[3])
+
+        def tile(j, out):
+            o = (j * size, size)
+            a = dot(act(first(ins[0])), W(1, ins[0], o)) + b(1, o)
+            for c in ins[1:]:
+                a = dot(act(first(c)), W(1, c, o)) + a
+            h = act(a)
+            return tuple(y + dot(h, W(2, o, f)) for y, f in zip(out, finals))
+
+        out = jax.lax.fori_loop(0, len(outs), tile, tuple(jnp.zeros((z.shape[0], f[1]), jnp.float32) for f in finals))
+        out = [y + b(2, f) for y, f in zip(out, finals)]
+        return out[0] if len(out) == 1 else jnp.concatenate(out, axis=1)
+    h = act(first(ins[0]))
+    acc = [dot(h, W(1, ins[0], o)) + b(1, o) for o in outs]
+    if order == "loop" and len(ins) > 1:
+        size = ins[0][1]
+
+        def stream(j, acc):
+            c = (j * size, size)
+            h = act(first(c))
+            return tuple(dot(h, W(1, c, o)) + a for a, o in zip(acc, outs))
+
+        acc = list(jax.lax.fori_loop(1, len(ins), stream, tuple(acc)))
+    else:
+        for c in ins[1:]:
+            h = act(first(c))
+            acc = [dot(h, W(1, c, o)) + a for a, o in zip(acc, outs)]
     for i in range(2, depth):
         ins, outs = outs, spans(pads[i + 1])
         hs = [act(a) for a in acc]
@@ -219,7 +259,7 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero):
     return acc[0] if len(acc) == 1 else jnp.concatenate(acc, axis=1)
 
 
-def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap, substeps, block):
+def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap, substeps, block, order):
     n, m = 2, 2
     rows, cols = map_shape
     act = ACTIVATIONS[activation]
@@ -271,7 +311,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
             z = (E - e_mean) / e_std
             z = jnp.where(z_cols == 0, ((v0 - x_mean[0]) / x_std[0])[:, None], z)
             z = jnp.where(z_cols == 1, ((v1 - x_mean[1]) / x_std[1])[:, None], z)
-            z = _mlp_chunks(z, layer_refs, pads, chunk, act, zero)
+            z = _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order)
             col = lambda j: jnp.sum(jnp.where(out_cols == j, z, 0.0), axis=1)  # noqa: E731
             return [[[col(a * m * k + b * k + j) for j in range(k)] for b in range(m)] for a in range(n)]
 
@@ -353,7 +393,8 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
 # --------------------------------------------------------------------------------------------- the entry point
 
 def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, block: int = 128, num_warps: int = 4,
-                      chunk: int = 32, interpret: bool | None = None) -> dict:
+                      chunk: int = 32, num_stages: int = 1, order: str = "stream",
+                      interpret: bool | None = None) -> dict:
     """``monte_carlo(world, wp, cp, make_reference, keys, n_steps)``'s per-seed metrics from one fused kernel.
 
     Each key gives the start pose (``world.reset`` on the first half of ``split(key)``) and, through
@@ -366,17 +407,18 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
     the last, whose outputs are dropped); ``num_warps``: Triton warps per instance; ``chunk``: the column tile of
     Phi's hidden layers (a power of 2 >= 16; hidden widths are padded to a multiple of it). The defaults (128 seeds,
     4 warps, tiles of 32) were the fastest of the 9 settings timed on H200s (BENCHMARKS.md, fifteenth session).
-    ``interpret`` runs Pallas's interpreter (default: on a CPU), for tests. Call it with concrete params: it checks
+    ``num_stages``: Triton's software-pipelining depth (1: none); ``order``: how Phi's products are arranged
+    (`_mlp_chunks`: "stream", "loop" or "tiled"; the same sums in the same order). ``interpret`` runs Pallas's interpreter (default: on a CPU), for tests. Call it with concrete params: it checks
     their values (`check_fusable`), then runs `fused_program`'s jitted program.
     """
     keys = check_keys(keys)
     program = fused_program(world, wp, cp, make_reference, n_steps, block=block, num_warps=num_warps, chunk=chunk,
-                            interpret=interpret)
+                            num_stages=num_stages, order=order, interpret=interpret)
     return program(wp, cp, keys)
 
 
 def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 128, num_warps: int = 4,
-                  chunk: int = 32, interpret: bool | None = None):
+                  chunk: int = 32, num_stages: int = 1, order: str = "stream", interpret: bool | None = None):
     """The jitted ``(wp, cp, keys) -> metrics`` of `fused_monte_carlo` after checking ``wp`` and ``cp`` (pass
     params with the same settings to it: it does not check them again). One program per world, reference maker,
     ``n_steps`` and kernel setting."""
@@ -387,17 +429,24 @@ def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 1
         raise ValueError(f"num_warps must be a power of 2 >= 1, got {num_warps}")
     if not isinstance(chunk, (int, np.integer)) or chunk < 16 or chunk & (chunk - 1):
         raise ValueError(f"chunk must be a power of 2 >= 16, got {chunk}")
+    if not isinstance(num_stages, (int, np.integer)) or num_stages < 1:
+        raise ValueError(f"num_stages must be an integer >= 1, got {num_stages}")
+    if order not in MLP_ORDERS:
+        raise ValueError(f"order must be one of {MLP_ORDERS}, got {order!r}")
+    if order == "tiled" and len(cp.basis.hidden) != 2:
+        raise ValueError(f"the tiled order needs an MLP with two hidden layers, got {len(cp.basis.hidden)}")
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     interpret = jax.default_backend() == "cpu" if interpret is None else bool(interpret)
-    return _fused_program(world, make_reference, int(n_steps), int(block), int(num_warps), int(chunk), interpret)
+    return _fused_program(world, make_reference, int(n_steps), int(block), int(num_warps), int(chunk),
+                          int(num_stages), order, interpret)
 
 
 _PROGRAMS: dict = {}
 
 
-def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, interpret):
-    key = (world, make_reference, n_steps, block, num_warps, chunk, interpret)
+def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, interpret):
+    key = (world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, interpret)
     try:
         return _PROGRAMS[key]
     except TypeError:   # a reference maker that cannot be hashed: a program of its own, not cached
@@ -405,13 +454,13 @@ def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, inte
     except KeyError:
         pass
     program = jax.jit(lambda wp, cp, keys: _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps,
-                                                      chunk, interpret))
+                                                      chunk, num_stages, order, interpret))
     if key is not None:
         _PROGRAMS[key] = program
     return program
 
 
-def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, chunk, interpret):
+def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, chunk, num_stages, order, interpret):
     n_seeds = keys.shape[0]
 
     reference = draw_references(make_reference, keys)
@@ -437,7 +486,7 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     out_rows = _pow2(2 * k + 1, 8)
     kernel = _make_kernel(steps=n_steps, k=k, pads=pads, chunk=chunk, activation=basis.activation,
                           offsets=offsets, map_shape=tuple(terrain.terrain_ids.shape), wrap=world.wrap_map,
-                          substeps=world.substeps, block=block)
+                          substeps=world.substeps, block=block, order=order)
 
     whole = lambda x: pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)   # noqa: E731  every instance reads all of x
     zero = jnp.zeros((n_steps,), jnp.int32)    # one 0 per step, read in the loop (_mlp_chunks)
@@ -448,7 +497,7 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     params = {}
     if not interpret:
         from jax.experimental.pallas import triton as pl_triton
-        params = {"compiler_params": pl_triton.CompilerParams(num_warps=num_warps, num_stages=1)}
+        params = {"compiler_params": pl_triton.CompilerParams(num_warps=num_warps, num_stages=num_stages)}
     out = pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((out_rows, padded), jnp.float32),
                          grid=(padded // block,), in_specs=in_specs,
                          out_specs=pl.BlockSpec((out_rows, block), lambda i: (0, i)),

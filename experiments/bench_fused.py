@@ -1,5 +1,5 @@
 """The fused closed loop (`envs.tracked_fused`) on this device: its agreement with the library's loop, and its speed
-per kernel setting (seeds per instance x Triton warps x column tile of Phi's layers), on the bench's DNN-Phi
+per kernel setting (seeds per instance x Triton warps x column tile of Phi's layers [x pipeline stages][-ORDER]), on the bench's DNN-Phi
 problem (`experiments.bench_rollout`).
 
     python -m experiments.bench_fused [--batch 262144] [--steps 1200] [--settings 64x4x64,64x4x32,128x8x64]
@@ -52,9 +52,9 @@ def parity(problem: Problem, seeds: int, against: str = "library") -> dict:
 
 def time_setting(setting: str, batch: int, steps: int, repeats: int) -> dict:
     problem = Problem(f"dnn_fused:{setting}", steps)
-    block, warps, chunk = problem.fused
-    row = {"bench": "fused", "setting": setting, "block": block, "num_warps": warps, "chunk": chunk, "batch": batch,
-           "steps": steps}
+    block, warps, chunk, stages, order = problem.fused
+    row = {"bench": "fused", "setting": setting, "block": block, "num_warps": warps, "chunk": chunk,
+           "num_stages": stages, "order": order, "batch": batch, "steps": steps}
     keys = problem.keys(batch)
     try:
         f = problem.jax_metrics()

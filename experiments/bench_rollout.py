@@ -59,15 +59,18 @@ MAP_ETA = (0.7, 1.0, 0.4)           # experiments.config.BlockMapConfig's sand /
 START_BOX = (10.0, 50.0, 5.0, 25.0)  # inside the map, as the training world
 CPU_BATCHES = (1, 4, 16, 40, 256, 1024)
 PHIS = ("constant", "dnn", "dnn_table", "dnn_fused")
-FUSED_DEFAULT = (128, 4, 32)   # dnn_fused's seeds per kernel instance, Triton warps, column tile ("dnn_fused:BxWxC")
+# dnn_fused's seeds per kernel instance, Triton warps, column tile, pipeline stages and order of Phi's products
+# ("dnn_fused:BxWxC[xS][-ORDER]", `envs.tracked_fused.fused_program`)
+FUSED_DEFAULT = (128, 4, 32, 1, "stream")
 GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 
 # ------------------------------------------------------------------------------------------- problems
 
 def parse_phi(phi: str) -> tuple:
-    """(name, fused setting or None) of a ``--phi`` entry: one of PHIS, or ``dnn_fused:BLOCKxWARPS[xCHUNK]``
-    (missing fields from FUSED_DEFAULT); ``ValueError`` for anything else."""
+    """(name, fused setting or None) of a ``--phi`` entry: one of PHIS, or ``dnn_fused:BLOCKxWARPS[xCHUNK[xSTAGES]]``
+    with an optional ``-ORDER`` (the fused kernel's settings, `envs.tracked_fused.fused_program`; missing fields from
+    FUSED_DEFAULT); ``ValueError`` for anything else."""
     name, _, setting = phi.partition(":")
     if name not in PHIS or (setting and name != "dnn_fused"):
         raise ValueError(f"phi must be one of {PHIS} (dnn_fused:BLOCKxWARPSxCHUNK to set the kernel), got {phi!r}")
@@ -75,19 +78,23 @@ def parse_phi(phi: str) -> tuple:
         return name, None
     if not setting:
         return name, FUSED_DEFAULT
+    from envs.tracked_fused import MLP_ORDERS
+
+    numbers, dash, mode = setting.partition("-")
     try:
-        fused = tuple(int(x) for x in setting.split("x"))
+        fused = tuple(int(x) for x in numbers.split("x"))
     except ValueError:
         fused = ()
-    if len(fused) not in (2, 3):
-        raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK], e.g. dnn_fused:128x4x32, got {phi!r}")
-    return name, fused + FUSED_DEFAULT[len(fused):]
+    if len(fused) not in (2, 3, 4) or (dash and mode not in MLP_ORDERS):
+        raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK[xSTAGES]][-ORDER] with ORDER one of "
+                         f"{MLP_ORDERS}, e.g. dnn_fused:128x4x32 or dnn_fused:128x4x32x3-loop, got {phi!r}")
+    return name, fused + FUSED_DEFAULT[len(fused):4] + (mode or FUSED_DEFAULT[4],)
 
 
 class Problem:
     """World, params, controller and reference of one closed loop (``phi``: "constant", "dnn", "dnn_table": the
     same DNN with its first layer's feature part precomputed on the map, `magic_jax.networks.first_layer_table`, or
-    "dnn_fused[:BxWxC]": the same DNN loop run by `envs.tracked_fused` (``self.fused`` its setting); the NumPy loop
+    "dnn_fused[:BxWxC[xS][-ORDER]]": the same DNN loop run by `envs.tracked_fused` (``self.fused`` its setting); the NumPy loop
     of both is the DNN's)."""
 
     def __init__(self, phi: str, steps: int):
@@ -132,8 +139,9 @@ class Problem:
         if self.fused:
             from envs.tracked_fused import fused_program
 
-            program = fused_program(world, self.wp, self.cp, make_ref, steps, block=self.fused[0],
-                                    num_warps=self.fused[1], chunk=self.fused[2])
+            block, warps, chunk, stages, order = self.fused
+            program = fused_program(world, self.wp, self.cp, make_ref, steps, block=block, num_warps=warps,
+                                    chunk=chunk, num_stages=stages, order=order)
 
             def fused(wp, cp, keys):
                 out = program(wp, cp, keys)

@@ -13,16 +13,18 @@
 # Every step has its own timeout, so one hang keeps the rest. Outputs (JSON lines, stderr, the profile's HLO) are
 # collected in /tmp/gpu_batch and come back as one archive, $OUT/gpu_batch.tgz (the device tool returns at most 8
 # files); the JSON lines are also printed.
-# Usage: bash experiments/gpu_batch.sh [full|short|tiny|micro|fused|profile]   (DT=<s> caps the DNN bench's timeout)
+# Usage: bash experiments/gpu_batch.sh [full|short|tiny|micro|kernel|fused|profile]   (DT=<s> caps the DNN bench's timeout)
 budget=${1:-full}
 case $budget in
   full)  B=1024,16384,65536,262144,1048576; BC=1024,16384,65536,262144; R=3; SP=1000; TS=100;;
   short) B=1024,65536,262144,1048576; BC=65536;                    R=2; SP=1000; TS=60;;
   tiny)  B=65536;                   BC=;                          R=2; SP=1000; TS=0;;
   micro) B=65536;                   BC=;                          R=1; SP=1000; TS=0;;
+  kernel) ;;    # the fused kernel's diagnostics: tools present, settings timed with the PTX dumped, ptxas's
+                # registers and spills per setting, Nsight Compute sections where ncu exists (~450 s)
   fused) ;;     # the fused kernel (envs.tracked_fused): parity, settings at 262 144 seeds, bench rows beside dnn (~400 s)
   profile) ;;   # the DNN loop with MAGIC_JAX_SMALL_OPS=0 and =1: rows, device kernels, optimised HLO (420 s)
-  *) echo "budget must be full, short, tiny, micro, fused or profile, got $budget" >&2; exit 2;;
+  *) echo "budget must be full, short, tiny, micro, kernel, fused or profile, got $budget" >&2; exit 2;;
 esac
 # MAGIC_JAX_SMALL_OPS=1 as make bench runs the closed loop (the controller and the analytic world elementwise)
 export PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 MAGIC_JAX_SMALL_OPS=1
@@ -37,6 +39,40 @@ for w in .whl/*.whl; do python3 -m pip install -q --no-index --no-deps --no-comp
 export PYTHONPATH=/tmp/site
 python3 -c "import jax, jaxlib, numpy, flax, optax; print('jax', jax.__version__, 'jaxlib', jaxlib.__version__, 'numpy', numpy.__version__, 'flax', flax.__version__, 'optax', optax.__version__, jax.devices())" 2>&1 | tail -3 | tee $O/env.txt
 el "installed"
+if [ "$budget" = kernel ]; then
+  # FS=<settings> (BLOCKxWARPSxCHUNK[xSTAGES][-ORDER], comma-separated), FT=<s> the timing step's timeout, NS=<settings>
+  # the ncu step's (first two launches of each)
+  { command -v ncu nsys ptxas; ls -d /usr/local/cuda*/bin /opt/nvidia* 2>/dev/null; nvidia-smi --query-gpu=name,clocks.max.sm --format=csv
+    python3 -c "import triton, os; print('triton', triton.__version__, os.path.dirname(triton.__file__))"
+    timeout 40 find / -xdev \( -name ptxas -o -name ncu \) -type f 2>/dev/null | head -8 >$O/found.txt; cat $O/found.txt
+  } 2>&1 | tee $O/tools.txt
+  PTXAS=$(command -v ptxas || grep -m1 '/ptxas$' $O/found.txt); NCU=$(command -v ncu || grep -m1 '/ncu$' $O/found.txt)
+  el "tools: ptxas=$PTXAS ncu=$NCU"
+  FS=${FS:-128x4x32,128x4x32x2-loop,128x4x32x3-loop,128x4x32-tiled,128x4x32x3-tiled,128x4x64x3-tiled,256x8x32x3-tiled}
+  XLA_FLAGS=--xla_dump_to=$O/dump timeout ${FT:-320} python3 -m experiments.bench_fused --batch 262144 --settings $FS \
+    --parity-seeds ${PS:-4096} --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-600
+  el "fused rc=${PIPESTATUS[0]}"; tail -3 $O/fused.err
+  mkdir -p $O/ptx
+  ls -la $O/dump | head -5; ls $O/dump | grep -c ptx
+  # per function of every dumped PTX module: registers, stack, spills, shared memory (ptxas -v)
+  for f in $(ls -S $O/dump/*.ptx 2>/dev/null | head -12); do
+    arch=$(grep -m1 -oE '^\.target sm_[0-9a-z]+' $f | cut -d' ' -f2)
+    echo "== $(basename $f) $arch $(wc -c <$f) bytes"; grep -q tracked_fused $f && cp $f $O/ptx/
+    [ -n "$PTXAS" ] && timeout 60 $PTXAS -arch=$arch -v $f -o /dev/null 2>&1 | \
+      awk '/Compiling entry function/ {fn=$NF} /spill/ {sp=$0} /Used/ {print fn, $0, sp}' | grep -v " Used [0-9] registers"
+  done 2>&1 | tee $O/ptxas.txt | cut -c1-400
+  rm -rf $O/dump; el "ptxas"
+  if [ -n "$NCU" ]; then
+    for s in $(echo ${NS:-128x4x32,$(cat $O/best.txt 2>/dev/null)} | tr , ' ' | awk '!seen[$0]++'); do
+      timeout 120 $NCU --target-processes all -k regex:tracked -c 2 --section SpeedOfLight --section Occupancy \
+        --section LaunchStats --section WarpStateStats --section SchedulerStats --section ComputeWorkloadAnalysis \
+        --section MemoryWorkloadAnalysis python3 -m experiments.bench_fused --batch 16384 --steps 100 --settings $s \
+        --repeats 1 --parity-seeds 0 >$O/ncu_$s.txt 2>&1
+      el "ncu $s rc=$?"; grep -E "Duration|Registers Per|Achieved Occupancy|Theoretical Occupancy|Stall|Issued Ipc|Compute \(SM\)|Block Limit|Shared Memory Config|Dynamic Shared|Static Shared|Warp Cycles Per Issued|No Eligible|ERR|==PROF==" $O/ncu_$s.txt | head -40
+    done
+  fi
+  finish; exit 0
+fi
 if [ "$budget" = fused ]; then
   # FS=<settings> overrides the kernel settings tried (BLOCKxWARPSxCHUNK, comma-separated); ROWS=0 skips the
   # bench_rollout rows and the profile
