@@ -142,13 +142,16 @@ def _padded_width(d: int, chunk: int) -> int:
     return _pow2(d) if d <= chunk else -(-d // chunk) * chunk
 
 
-def _padded_network(basis: MLPBasis, chunk: int):
-    """Weights and biases padded with zeros (`_padded_width`), the feature normalisation as (1, width) rows laid
-    out as the input z = [x, E] (x's columns: mean 0, std 1; padding: mean 0, std 1)."""
+def _padded_network(basis: MLPBasis, chunk: int, tile: int | None = None):
+    """Weights and biases padded with zeros (`_padded_width`; the second hidden layer's width to a multiple of
+    ``tile`` if given), the feature normalisation as (1, width) rows laid out as the input z = [x, E] (x's columns:
+    mean 0, std 1; padding: mean 0, std 1)."""
     p = basis.params
     depth = len(basis.hidden) + 1
     dims = [basis.x_dim + basis.feature_dim, *basis.hidden, basis.n * basis.m * basis.n_theta]
     pads = [_pow2(dims[0]), *[_padded_width(d, chunk) for d in dims[1:-1]], _pow2(dims[-1])]
+    if tile is not None:
+        pads[2] = _padded_width(dims[2], tile)
     layers = []
     for i in range(depth):
         W = jnp.asarray(p[f"dense_{i}"]["kernel"], jnp.float32)
@@ -185,7 +188,7 @@ def _solve_2x2(a, b, c, d, r0, r1, sigma_floor):
 MLP_ORDERS = ("stream", "loop", "tiled")
 
 
-def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream"):
+def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None):
     """The MLP on a block of inputs z (block, pads[0]) with every hidden layer in column chunks of at most ``chunk``
     (each product a (block, chunk) x (chunk, chunk) tile, so no operand outgrows shared memory), the first hidden
     layer streamed: each of its chunks goes into the second layer's sums as soon as it is made. Returns the output
@@ -199,12 +202,13 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream"):
       the bench's network);
     * "loop": the same with the streamed first layer as a ``lax.fori_loop`` over its chunks (a loop whose weight
       loads Triton's software pipeliner can issue ahead of the products, ``num_stages`` > 1);
-    * "tiled" (two hidden layers only): a ``lax.fori_loop`` over the second layer's output chunks, each summed over
-      the first layer's chunks, recomputed for each (more products: the first layer's once per output chunk), and
-      put through the output layer at once, so only one chunk of each layer's sums is live."""
+    * "tiled" (two hidden layers only): a ``lax.fori_loop`` over the second layer's output tiles (``tile`` columns,
+      default ``chunk``), each summed over the first layer's chunks, recomputed for each (more products: the first
+      layer's once per output tile), and put through the output layer at once, so only one tile of the second
+      layer's sums is live. With ``tile`` > ``chunk`` the output layer sums in tiles of ``tile``, not ``chunk``."""
     depth = len(pads) - 1
 
-    def spans(width):
+    def spans(width, chunk=chunk):
         size = min(width, chunk)
         return [(i, size) for i in range(0, width, size)]
 
@@ -224,6 +228,7 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream"):
     if order == "tiled":
         if depth != 3:
             raise ValueError(f"the tiled order needs two hidden layers, got {depth - 1}")
+        outs = spans(pads[2], tile or chunk)
         size, finals = outs[0][1], spans(pads[3])
 
         def tile(j, out):
@@ -259,7 +264,7 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream"):
     return acc[0] if len(acc) == 1 else jnp.concatenate(acc, axis=1)
 
 
-def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap, substeps, block, order):
+def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap, substeps, block, order, tile):
     n, m = 2, 2
     rows, cols = map_shape
     act = ACTIVATIONS[activation]
@@ -311,7 +316,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
             z = (E - e_mean) / e_std
             z = jnp.where(z_cols == 0, ((v0 - x_mean[0]) / x_std[0])[:, None], z)
             z = jnp.where(z_cols == 1, ((v1 - x_mean[1]) / x_std[1])[:, None], z)
-            z = _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order)
+            z = _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order, tile)
             col = lambda j: jnp.sum(jnp.where(out_cols == j, z, 0.0), axis=1)  # noqa: E731
             return [[[col(a * m * k + b * k + j) for j in range(k)] for b in range(m)] for a in range(n)]
 
@@ -394,7 +399,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
 
 def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, block: int = 128, num_warps: int = 4,
                       chunk: int = 32, num_stages: int = 1, order: str = "stream",
-                      interpret: bool | None = None) -> dict:
+                      tile: int | None = None, interpret: bool | None = None) -> dict:
     """``monte_carlo(world, wp, cp, make_reference, keys, n_steps)``'s per-seed metrics from one fused kernel.
 
     Each key gives the start pose (``world.reset`` on the first half of ``split(key)``) and, through
@@ -408,17 +413,19 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
     Phi's hidden layers (a power of 2 >= 16; hidden widths are padded to a multiple of it). The defaults (128 seeds,
     4 warps, tiles of 32) were the fastest of the 9 settings timed on H200s (BENCHMARKS.md, fifteenth session).
     ``num_stages``: Triton's software-pipelining depth (1: none); ``order``: how Phi's products are arranged
-    (`_mlp_chunks`: "stream", "loop" or "tiled"; the same sums in the same order). ``interpret`` runs Pallas's interpreter (default: on a CPU), for tests. Call it with concrete params: it checks
+    (`_mlp_chunks`: "stream", "loop" or "tiled"; the same sums in the same order); ``tile``: the tiled order's
+    output tile (a power of 2 >= 16; default ``chunk``). ``interpret`` runs Pallas's interpreter (default: on a CPU), for tests. Call it with concrete params: it checks
     their values (`check_fusable`), then runs `fused_program`'s jitted program.
     """
     keys = check_keys(keys)
     program = fused_program(world, wp, cp, make_reference, n_steps, block=block, num_warps=num_warps, chunk=chunk,
-                            num_stages=num_stages, order=order, interpret=interpret)
+                            num_stages=num_stages, order=order, tile=tile, interpret=interpret)
     return program(wp, cp, keys)
 
 
 def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 128, num_warps: int = 4,
-                  chunk: int = 32, num_stages: int = 1, order: str = "stream", interpret: bool | None = None):
+                  chunk: int = 32, num_stages: int = 1, order: str = "stream", tile: int | None = None,
+                  interpret: bool | None = None):
     """The jitted ``(wp, cp, keys) -> metrics`` of `fused_monte_carlo` after checking ``wp`` and ``cp`` (pass
     params with the same settings to it: it does not check them again). One program per world, reference maker,
     ``n_steps`` and kernel setting."""
@@ -435,18 +442,21 @@ def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 1
         raise ValueError(f"order must be one of {MLP_ORDERS}, got {order!r}")
     if order == "tiled" and len(cp.basis.hidden) != 2:
         raise ValueError(f"the tiled order needs an MLP with two hidden layers, got {len(cp.basis.hidden)}")
+    if tile is not None and (order != "tiled" or not isinstance(tile, (int, np.integer)) or tile < 16
+                             or tile & (tile - 1)):
+        raise ValueError(f"tile must be a power of 2 >= 16 and only with order='tiled', got {tile!r} with {order!r}")
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     interpret = jax.default_backend() == "cpu" if interpret is None else bool(interpret)
     return _fused_program(world, make_reference, int(n_steps), int(block), int(num_warps), int(chunk),
-                          int(num_stages), order, interpret)
+                          int(num_stages), order, None if tile is None else int(tile), interpret)
 
 
 _PROGRAMS: dict = {}
 
 
-def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, interpret):
-    key = (world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, interpret)
+def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret):
+    key = (world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret)
     try:
         return _PROGRAMS[key]
     except TypeError:   # a reference maker that cannot be hashed: a program of its own, not cached
@@ -454,13 +464,14 @@ def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, num_
     except KeyError:
         pass
     program = jax.jit(lambda wp, cp, keys: _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps,
-                                                      chunk, num_stages, order, interpret))
+                                                      chunk, num_stages, order, tile, interpret))
     if key is not None:
         _PROGRAMS[key] = program
     return program
 
 
-def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, chunk, num_stages, order, interpret):
+def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, chunk, num_stages, order, tile,
+               interpret):
     n_seeds = keys.shape[0]
 
     reference = draw_references(make_reference, keys)
@@ -478,7 +489,7 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     ref = jnp.concatenate([reference.v[:, :n_steps], reference.v_dot[:, :n_steps]], axis=-1).astype(jnp.float32)
     ref = jnp.transpose(pad(ref), (1, 2, 0))                          # (T, 4, N): one row per step and channel
     basis, terrain = cp.basis, wp.terrain
-    layers, e_mean, e_std, pads = _padded_network(basis, chunk)
+    layers, e_mean, e_std, pads = _padded_network(basis, chunk, tile)
     feats = _feature_table(terrain, pads[0], basis.x_dim)
     eta = jnp.asarray(terrain.eta, jnp.float32)[jnp.asarray(terrain.terrain_ids).reshape(-1)]
     offsets, consts = _constants(world, wp, cp)
@@ -486,7 +497,7 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     out_rows = _pow2(2 * k + 1, 8)
     kernel = _make_kernel(steps=n_steps, k=k, pads=pads, chunk=chunk, activation=basis.activation,
                           offsets=offsets, map_shape=tuple(terrain.terrain_ids.shape), wrap=world.wrap_map,
-                          substeps=world.substeps, block=block, order=order)
+                          substeps=world.substeps, block=block, order=order, tile=tile)
 
     whole = lambda x: pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)   # noqa: E731  every instance reads all of x
     zero = jnp.zeros((n_steps,), jnp.int32)    # one 0 per step, read in the loop (_mlp_chunks)

@@ -52,9 +52,9 @@ def parity(problem: Problem, seeds: int, against: str = "library") -> dict:
 
 def time_setting(setting: str, batch: int, steps: int, repeats: int) -> dict:
     problem = Problem(f"dnn_fused:{setting}", steps)
-    block, warps, chunk, stages, order = problem.fused
+    block, warps, chunk, stages, order, tile = problem.fused
     row = {"bench": "fused", "setting": setting, "block": block, "num_warps": warps, "chunk": chunk,
-           "num_stages": stages, "order": order, "batch": batch, "steps": steps}
+           "num_stages": stages, "order": order, "tile": tile, "batch": batch, "steps": steps}
     keys = problem.keys(batch)
     try:
         f = problem.jax_metrics()

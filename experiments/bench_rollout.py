@@ -61,7 +61,7 @@ CPU_BATCHES = (1, 4, 16, 40, 256, 1024)
 PHIS = ("constant", "dnn", "dnn_table", "dnn_fused")
 # dnn_fused's seeds per kernel instance, Triton warps, column tile, pipeline stages and order of Phi's products
 # ("dnn_fused:BxWxC[xS][-ORDER]", `envs.tracked_fused.fused_program`)
-FUSED_DEFAULT = (128, 4, 32, 1, "stream")
+FUSED_DEFAULT = (128, 4, 32, 1, "stream", None)   # the last: the tiled order's output tile ("-tiled128")
 GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 
@@ -85,10 +85,12 @@ def parse_phi(phi: str) -> tuple:
         fused = tuple(int(x) for x in numbers.split("x"))
     except ValueError:
         fused = ()
-    if len(fused) not in (2, 3, 4) or (dash and mode not in MLP_ORDERS):
+    order, tile = mode.rstrip("0123456789"), mode[len(mode.rstrip("0123456789")):]
+    if len(fused) not in (2, 3, 4) or (dash and order not in MLP_ORDERS) or (tile and order != "tiled"):
         raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK[xSTAGES]][-ORDER] with ORDER one of "
-                         f"{MLP_ORDERS}, e.g. dnn_fused:128x4x32 or dnn_fused:128x4x32x3-loop, got {phi!r}")
-    return name, fused + FUSED_DEFAULT[len(fused):4] + (mode or FUSED_DEFAULT[4],)
+                         f"{MLP_ORDERS} (tiled with an optional output tile, tiled128), e.g. dnn_fused:128x4x32 or "
+                         f"dnn_fused:128x4x32x3-loop, got {phi!r}")
+    return name, fused + FUSED_DEFAULT[len(fused):4] + (order or FUSED_DEFAULT[4], int(tile) if tile else None)
 
 
 class Problem:
@@ -139,9 +141,9 @@ class Problem:
         if self.fused:
             from envs.tracked_fused import fused_program
 
-            block, warps, chunk, stages, order = self.fused
+            block, warps, chunk, stages, order, tile = self.fused
             program = fused_program(world, self.wp, self.cp, make_ref, steps, block=block, num_warps=warps,
-                                    chunk=chunk, num_stages=stages, order=order)
+                                    chunk=chunk, num_stages=stages, order=order, tile=tile)
 
             def fused(wp, cp, keys):
                 out = program(wp, cp, keys)

@@ -53,18 +53,26 @@ if [ "$budget" = kernel ]; then
     --parity-seeds ${PS:-4096} --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-600
   el "fused rc=${PIPESTATUS[0]}"; tail -3 $O/fused.err
   mkdir -p $O/ptx
-  ls -la $O/dump | head -5; ls $O/dump | grep -c ptx
-  # per function of every dumped PTX module: registers, stack, spills, shared memory (ptxas -v)
-  for f in $(ls -S $O/dump/*.ptx 2>/dev/null | head -12); do
+  find $O/dump -type f | sed 's/.*\.//' | sort | uniq -c | sort -rn | head -8   # what the dump holds, by extension
+  # per function of the dumped PTX modules that hold the kernel: registers, stack, spills (ptxas -v)
+  for f in $(grep -rl tracked_fused $O/dump --include='*.ptx' 2>/dev/null | head -12); do
     arch=$(grep -m1 -oE '^\.target sm_[0-9a-z]+' $f | cut -d' ' -f2)
-    echo "== $(basename $f) $arch $(wc -c <$f) bytes"; grep -q tracked_fused $f && cp $f $O/ptx/
+    echo "== $(basename $f) $arch $(wc -c <$f) bytes"; cp $f $O/ptx/
     [ -n "$PTXAS" ] && timeout 60 $PTXAS -arch=$arch -v $f -o /dev/null 2>&1 | \
-      awk '/Compiling entry function/ {fn=$NF} /spill/ {sp=$0} /Used/ {print fn, $0, sp}' | grep -v " Used [0-9] registers"
+      awk '/Compiling entry function/ {fn=$NF} /spill/ {sp=$0} /Used/ {print fn, $0, sp}' | grep -i "tracked\|fused"
   done 2>&1 | tee $O/ptxas.txt | cut -c1-400
   rm -rf $O/dump; el "ptxas"
   if [ -n "$NCU" ]; then
+    export XLA_PYTHON_CLIENT_PREALLOCATE=false
+    $NCU --version | tail -1
+    for n in $NCU /opt/nvidia/nsight-compute/*/ncu; do for tp in all application-only; do
+      timeout 40 $n --target-processes $tp -c 1 python3 -c "import jax.numpy as j; print(float(j.ones(8).sum()))" \
+        >$O/ncu_probe.txt 2>&1; echo "probe $n $tp rc=$?"; grep -E "==PROF==|==ERROR==|8.0|Duration" $O/ncu_probe.txt | head -4
+      grep -q "Duration" $O/ncu_probe.txt && { NCU=$n; NTP=$tp; break 2; }
+    done; done
     for s in $(echo ${NS:-128x4x32,$(cat $O/best.txt 2>/dev/null)} | tr , ' ' | awk '!seen[$0]++'); do
-      timeout 120 $NCU --target-processes all -k regex:tracked -c 2 --section SpeedOfLight --section Occupancy \
+      [ -n "$NTP" ] || break
+      timeout 120 $NCU --target-processes $NTP -k regex:tracked -c 2 --section SpeedOfLight --section Occupancy \
         --section LaunchStats --section WarpStateStats --section SchedulerStats --section ComputeWorkloadAnalysis \
         --section MemoryWorkloadAnalysis python3 -m experiments.bench_fused --batch 16384 --steps 100 --settings $s \
         --repeats 1 --parity-seeds 0 >$O/ncu_$s.txt 2>&1
