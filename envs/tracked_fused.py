@@ -188,7 +188,7 @@ def _solve_2x2(a, b, c, d, r0, r1, sigma_floor):
 MLP_ORDERS = ("stream", "loop", "tiled")
 
 
-def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None):
+def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None, zero_at=None):
     """The MLP on a block of inputs z (block, pads[0]) with every hidden layer in column chunks of at most ``chunk``
     (each product a (block, chunk) x (chunk, chunk) tile, so no operand outgrows shared memory), the first hidden
     layer streamed: each of its chunks goes into the second layer's sums as soon as it is made. Returns the output
@@ -205,21 +205,23 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
     * "tiled" (two hidden layers only): a ``lax.fori_loop`` over the second layer's output tiles (``tile`` columns,
       default ``chunk``), each summed over the first layer's chunks, recomputed for each (more products: the first
       layer's once per output tile), and put through the output layer at once, so only one tile of the second
-      layer's sums is live. With ``tile`` > ``chunk`` the output layer sums in tiles of ``tile``, not ``chunk``."""
+      layer's sums is live. With ``tile`` > ``chunk`` the output layer sums in tiles of ``tile``, not ``chunk``.
+      ``zero_at(j)`` is another unseen 0, read in its loop: the offsets of the loads there add it, so that they are
+      made in the loop, not hoisted out of it and kept in registers (56 for the bench's W1 row offsets alone)."""
     depth = len(pads) - 1
 
     def spans(width, chunk=chunk):
         size = min(width, chunk)
         return [(i, size) for i in range(0, width, size)]
 
-    def W(i, rows, cols):
+    def W(i, rows, cols, zero=zero):
         return layer_refs[2 * i][pl.ds(rows[0] + zero, rows[1]), pl.ds(cols[0], cols[1])]
 
-    def b(i, cols):
-        return layer_refs[2 * i + 1][:, pl.ds(cols[0], cols[1])]
+    def b(i, cols, zero=zero):
+        return layer_refs[2 * i + 1][:, pl.ds(cols[0] + zero, cols[1])]
 
     dot = lambda a, w: jnp.dot(a, w, preferred_element_type=jnp.float32)  # noqa: E731
-    first = lambda c: dot(z, W(0, (0, pads[0]), c)) + b(0, c)              # noqa: E731
+    first = lambda c, bz=zero: dot(z, W(0, (0, pads[0]), c)) + b(0, c, bz)  # noqa: E731
     if depth == 1:
         return first((0, pads[1]))
     # layers 0 and 1: stream layer 0's chunks into layer 1's sums
@@ -232,12 +234,12 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
         size, finals = outs[0][1], spans(pads[3])
 
         def tile(j, out):
-            o = (j * size, size)
-            a = dot(act(first(ins[0])), W(1, ins[0], o)) + b(1, o)
+            o, zj = (j * size, size), zero_at(j)
+            a = dot(act(first(ins[0], zj)), W(1, ins[0], o, zj)) + b(1, o, zj)
             for c in ins[1:]:
-                a = dot(act(first(c)), W(1, c, o)) + a
+                a = dot(act(first(c, zj)), W(1, c, o, zj)) + a
             h = act(a)
-            return tuple(y + dot(h, W(2, o, f)) for y, f in zip(out, finals))
+            return tuple(y + dot(h, W(2, o, f, zj)) for y, f in zip(out, finals))
 
         out = jax.lax.fori_loop(0, len(outs), tile, tuple(jnp.zeros((z.shape[0], f[1]), jnp.float32) for f in finals))
         out = [y + b(2, f) for y, f in zip(out, finals)]
@@ -273,65 +275,72 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
     def kernel(c_ref, zero_ref, q0_ref, ref_ref, feat_ref, eta_ref, e_mean_ref, e_std_ref, *rest):
         layer_refs, out_ref = rest[:-1], rest[-1]
 
-        def c(name, i=0):
+        def c0(name, i=0):
             return c_ref[offsets[name] + i]
 
-        A = [[c("A", 0), c("A", 1)], [c("A", 2), c("A", 3)]]
-        B = [[c("B", 0), c("B", 1)], [c("B", 2), c("B", 3)]]
-        A_w = [[c("A_w", 0), c("A_w", 1)], [c("A_w", 2), c("A_w", 3)]]
-        B_w = [[c("B_w", 0), c("B_w", 1)], [c("B_w", 2), c("B_w", 3)]]
-        k_d = [c("k_d", 0), c("k_d", 1)]
-        R_d = [[c("R_d", 0), c("R_d", 1)], [c("R_d", 2), c("R_d", 3)]]
-        q_int = [[c("q_int", i * k + j) for j in range(k)] for i in range(k)]
-        prior = [c("theta_prior", i) for i in range(k)]
-        u_lo, u_hi = [c("u_min", 0), c("u_min", 1)], [c("u_max", 0), c("u_max", 1)]
-        dt, decay, sigma_floor = c("dt"), c("decay"), c("sigma_floor")
-        x_icr, hw, cell = c("x_icr"), c("half_track"), c("cell")
-        ox, oy = c("origin", 0), c("origin", 1)
-        x_mean, x_std = [c("x_mean", 0), c("x_mean", 1)], [c("x_std", 0), c("x_std", 1)]
-        e_mean, e_std = e_mean_ref[...], e_std_ref[...]
-        size_x = jnp.float32(cols) * cell       # map_position's size, float32 as there
-        size_y = jnp.float32(rows) * cell
-        z_cols = jax.lax.broadcasted_iota(jnp.int32, (block, e_mean.shape[1]), 1)
-        out_cols = jax.lax.broadcasted_iota(jnp.int32, (block, out_pad), 1)
         zeros = jnp.zeros((block,), jnp.float32)
 
-        def cell_of(x, y):
-            col = jnp.clip(jnp.floor((x - ox) / cell).astype(jnp.int32), 0, cols - 1)
-            row = jnp.clip(jnp.floor((y - oy) / cell).astype(jnp.int32), 0, rows - 1)
-            return row * cols + col
-
-        def fold(x, y):
-            if not wrap:
-                return x, y
-            return ox + jnp.mod(x - ox, size_x), oy + jnp.mod(y - oy, size_y)
-
-        def phi_of(v0, v1, fx, fy, psi, zero):
-            """Phi(x, E) (`magic_jax.networks.MLPBasis`) as [n][m][k] per-seed vectors; (fx, fy) the position on
-            the map (`fold`)."""
-            lx, ly = -jnp.sin(psi), jnp.cos(psi)
-            left = feat_ref[cell_of(fx + hw * lx, fy + hw * ly), :]
-            right = feat_ref[cell_of(fx - hw * lx, fy - hw * ly), :]
-            E = 0.5 * (left + right)
-            z = (E - e_mean) / e_std
-            z = jnp.where(z_cols == 0, ((v0 - x_mean[0]) / x_std[0])[:, None], z)
-            z = jnp.where(z_cols == 1, ((v1 - x_mean[1]) / x_std[1])[:, None], z)
-            z = _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order, tile)
-            col = lambda j: jnp.sum(jnp.where(out_cols == j, z, 0.0), axis=1)  # noqa: E731
-            return [[[col(a * m * k + b * k + j) for j in range(k)] for b in range(m)] for a in range(n)]
-
-        def f(px, py, psi, v0, v1, Bu0, Bu1):
-            cs, sn = jnp.cos(psi), jnp.sin(psi)
-            return (cs * v0 + x_icr * sn * v1, sn * v0 - x_icr * cs * v1, v1,
-                    A_w[0][0] * v0 + A_w[0][1] * v1 + Bu0, A_w[1][0] * v0 + A_w[1][1] * v1 + Bu1)
-
         def body(t, carry):
+            zero = zero_ref[t]
+
+            def c(name, i=0):   # read each step (zero): hoisted out of the loop, the constants pin registers
+                return c_ref[offsets[name] + i + zero]
+
+            hw, cell = c("half_track"), c("cell")     # the rest after Phi, so that they are not live across it
+            ox, oy = c("origin", 0), c("origin", 1)
+            x_mean, x_std = [c("x_mean", 0), c("x_mean", 1)], [c("x_std", 0), c("x_std", 1)]
+            size_x = jnp.float32(cols) * cell       # map_position's size, float32 as there
+            size_y = jnp.float32(rows) * cell
+            z_cols = jax.lax.broadcasted_iota(jnp.int32, (block, e_mean_ref.shape[1]), 1)
+            out_cols = jax.lax.broadcasted_iota(jnp.int32, (block, out_pad), 1)
+
+            def cell_of(x, y):
+                col = jnp.clip(jnp.floor((x - ox) / cell).astype(jnp.int32), 0, cols - 1)
+                row = jnp.clip(jnp.floor((y - oy) / cell).astype(jnp.int32), 0, rows - 1)
+                return row * cols + col
+
+            def fold(x, y):
+                if not wrap:
+                    return x, y
+                return ox + jnp.mod(x - ox, size_x), oy + jnp.mod(y - oy, size_y)
+
+            def phi_of(v0, v1, fx, fy, psi, zero):
+                """Phi(x, E) (`magic_jax.networks.MLPBasis`) as [n][m][k] per-seed vectors; (fx, fy) the position on
+                the map (`fold`)."""
+                lx, ly = -jnp.sin(psi), jnp.cos(psi)
+                left = feat_ref[cell_of(fx + hw * lx, fy + hw * ly), :]
+                right = feat_ref[cell_of(fx - hw * lx, fy - hw * ly), :]
+                E = 0.5 * (left + right)
+                width = e_mean_ref.shape[1]     # the normalisation read each step (zero): hoisted, it pins registers
+                z = (E - e_mean_ref[:, pl.ds(zero, width)]) / e_std_ref[:, pl.ds(zero, width)]
+                z = jnp.where(z_cols == 0, ((v0 - x_mean[0]) / x_std[0])[:, None], z)
+                z = jnp.where(z_cols == 1, ((v1 - x_mean[1]) / x_std[1])[:, None], z)
+                z = _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order, tile, lambda j: zero_ref[j])
+                col = lambda j: jnp.sum(jnp.where(out_cols == j, z, 0.0), axis=1)  # noqa: E731
+                return [[[col(a * m * k + b * k + j) for j in range(k)] for b in range(m)] for a in range(n)]
+
+            def f(px, py, psi, v0, v1, Bu0, Bu1):
+                cs, sn = jnp.cos(psi), jnp.sin(psi)
+                return (cs * v0 + x_icr * sn * v1, sn * v0 - x_icr * cs * v1, v1,
+                        A_w[0][0] * v0 + A_w[0][1] * v1 + Bu0, A_w[1][0] * v0 + A_w[1][1] * v1 + Bu1)
+
             px, py, psi, v0, v1, vp0, vp1, up0, up1, Hp, theta, G, err, _ = carry
+            fx, fy = fold(px, py)    # the map position, for the features now and for eta at the world step
+            phi = phi_of(v0, v1, fx, fy, psi, zero)
+            A = [[c("A", 0), c("A", 1)], [c("A", 2), c("A", 3)]]
+            B = [[c("B", 0), c("B", 1)], [c("B", 2), c("B", 3)]]
+            A_w = [[c("A_w", 0), c("A_w", 1)], [c("A_w", 2), c("A_w", 3)]]
+            B_w = [[c("B_w", 0), c("B_w", 1)], [c("B_w", 2), c("B_w", 3)]]
+            k_d = [c("k_d", 0), c("k_d", 1)]
+            R_d = [[c("R_d", 0), c("R_d", 1)], [c("R_d", 2), c("R_d", 3)]]
+            q_int = [[c("q_int", i * k + j) for j in range(k)] for i in range(k)]
+            prior = [c("theta_prior", i) for i in range(k)]
+            u_lo, u_hi = [c("u_min", 0), c("u_min", 1)], [c("u_max", 0), c("u_max", 1)]
+            dt, decay, sigma_floor = c("dt"), c("decay"), c("sigma_floor")
+            x_icr = c("x_icr")
             measured = (t > 0).astype(jnp.float32)
             vr0, vr1 = ref_ref[t, 0, :], ref_ref[t, 1, :]
             vd0, vd1 = ref_ref[t, 2, :], ref_ref[t, 3, :]
-            fx, fy = fold(px, py)    # the map position, for the features now and for eta at the world step
-            phi = phi_of(v0, v1, fx, fy, psi, zero_ref[t])
             # residual of the last interval (`magic_jax.residual.interval_residual`), zero before the first
             va0, va1 = 0.5 * (vp0 + v0), 0.5 * (vp1 + v1)
             y0 = measured * ((v0 - vp0) / dt - ((A[0][0] * va0 + A[0][1] * va1) + (B[0][0] * up0 + B[0][1] * up1)))
@@ -381,8 +390,8 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
             return (*z, v0, v1, u[0], u[1], H, theta, G, err, theta_used)
 
         px, py, psi = q0_ref[0, :], q0_ref[1, :], q0_ref[2, :]
-        theta0 = [zeros + c("theta0", j) for j in range(k)]
-        G0 = [[zeros + c("gamma0", i * k + j) for j in range(k)] for i in range(k)]
+        theta0 = [zeros + c0("theta0", j) for j in range(k)]
+        G0 = [[zeros + c0("gamma0", i * k + j) for j in range(k)] for i in range(k)]
         H0 = [[zeros for _ in range(k)] for _ in range(n)]
         carry = (px, py, psi, zeros, zeros, zeros, zeros, zeros, zeros, H0, theta0, G0, zeros, theta0)
         out = jax.lax.fori_loop(0, steps, body, carry)
@@ -390,7 +399,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
         for j in range(k):
             out_ref[j, :] = theta_last[j]
             out_ref[k + j, :] = theta[j]
-        out_ref[2 * k, :] = err * dt
+        out_ref[2 * k, :] = err * c0("dt")
 
     return kernel
 
@@ -500,7 +509,7 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
                           substeps=world.substeps, block=block, order=order, tile=tile)
 
     whole = lambda x: pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)   # noqa: E731  every instance reads all of x
-    zero = jnp.zeros((n_steps,), jnp.int32)    # one 0 per step, read in the loop (_mlp_chunks)
+    zero = jnp.zeros((max(n_steps, pads[2]),), jnp.int32)   # one 0 per step (and per tile), read in the loops
     inputs = [consts, zero, q0, ref, feats, eta, e_mean, e_std, *layers]
     in_specs = [whole(consts), whole(zero), pl.BlockSpec((4, block), lambda i: (0, i)),
                 pl.BlockSpec((n_steps, 4, block), lambda i: (0, 0, i)), whole(feats), whole(eta), whole(e_mean),

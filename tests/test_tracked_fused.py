@@ -116,13 +116,32 @@ def test_solve_2x2_equals_the_library_solve():
     assert scale[0] > 100 and scale[1] > 100    # the floor acts: 1 / 1e-3 along the singular directions
 
 
-def test_the_kernel_lowers_to_triton():
-    """The GPU form (no interpreter) lowers to a Triton kernel: every operation of the step has a Triton rule
-    (cross-platform lowering on this CPU; the GPU's compiler takes it from there)."""
+@pytest.mark.parametrize("order,stages,tile", [("stream", 1, None), ("loop", 2, None), ("tiled", 1, None),
+                                               ("tiled", 1, 128)])
+def test_the_kernel_lowers_to_triton(order, stages, tile):
+    """The GPU form (no interpreter) lowers to a Triton kernel in every order of Phi's products: every operation of
+    the step has a Triton rule (cross-platform lowering on this CPU; the GPU's compiler takes it from there)."""
     problem = Problem("dnn", steps=8)
-    program = _fused_program(problem.world, problem.make_reference, 8, 128, 4, 32, False)   # the default setting
+    program = _fused_program(problem.world, problem.make_reference, 8, 128, 4, 32, stages, order, tile, False)
     text = program.trace(problem.wp, problem.cp, problem.keys(256)).lower(lowering_platforms=("cuda",)).as_text()
     assert "__gpu$xla.gpu.triton" in text
+
+
+def test_the_orders_of_phis_products_agree():
+    """"loop" and "tiled" make the same sums in the same order as "stream": bit-identical in the interpreter; the
+    tiled order with a wider output tile (the output layer summed in tiles of 64, the second layer padded to 256)
+    agrees to float32 rounding, and with the library's loop."""
+    problem = Problem("dnn", steps=25)
+    world, wp, cp, ref = problem.world, problem.wp, problem.cp, problem.make_reference
+    keys = problem.keys(24)
+    run = lambda **kw: fused_monte_carlo(world, wp, cp, ref, keys, 24, block=16, **kw)   # noqa: E731
+    stream = run()
+    for kwargs in (dict(order="loop"), dict(order="tiled")):
+        out = run(**kwargs)
+        for name in stream:
+            np.testing.assert_array_equal(out[name], stream[name], err_msg=f"{kwargs} {name}")
+    traj, err = _library(world, wp, cp, ref, keys, 24)
+    _assert_same(run(order="tiled", tile=64), traj, err, 24)
 
 
 def test_refusals():
@@ -154,9 +173,14 @@ def test_refusals():
         with pytest.raises(ValueError, match=word):
             check_fusable(**args)
     for kwargs, word in [(dict(block=48), "block"), (dict(block=8), "block"), (dict(num_warps=3), "num_warps"),
-                         (dict(chunk=24), "chunk")]:
+                         (dict(chunk=24), "chunk"), (dict(num_stages=0), "num_stages"), (dict(order="ring"), "order"),
+                         (dict(tile=48, order="tiled"), "tile"), (dict(tile=64), "tile")]:
         with pytest.raises(ValueError, match=word):
             fused_monte_carlo(world, wp, cp, ref, keys, 8, **kwargs)
+    deep = cp.replace(basis=init_mlp_basis(jax.random.key(0), n=2, m=2, n_theta=4, x_dim=2, feature_dim=40,
+                                           hidden=(16, 16, 16)))
+    with pytest.raises(ValueError, match="two hidden layers"):
+        fused_monte_carlo(world, wp, deep, ref, keys, 8, order="tiled")
     with pytest.raises(ValueError, match="outside jit"):
         jax.jit(lambda wp: check_fusable(world, wp, cp))(wp)
     with pytest.raises(ValueError, match="n_steps"):
