@@ -142,10 +142,11 @@ def _padded_width(d: int, chunk: int) -> int:
     return _pow2(d) if d <= chunk else -(-d // chunk) * chunk
 
 
-def _padded_network(basis: MLPBasis, chunk: int, tile: int | None = None):
+def _padded_network(basis: MLPBasis, chunk: int, tile: int | None = None, transposed: bool = False):
     """Weights and biases padded with zeros (`_padded_width`; the second hidden layer's width to a multiple of
-    ``tile`` if given), the feature normalisation as (1, width) rows laid out as the input z = [x, E] (x's columns:
-    mean 0, std 1; padding: mean 0, std 1)."""
+    ``tile`` if given; ``transposed``: each layer's W^T and b as a column, for the transposed order), the feature
+    normalisation as (1, width) rows laid out as the input z = [x, E] (x's columns: mean 0, std 1; padding: mean 0,
+    std 1)."""
     p = basis.params
     depth = len(basis.hidden) + 1
     dims = [basis.x_dim + basis.feature_dim, *basis.hidden, basis.n * basis.m * basis.n_theta]
@@ -158,7 +159,7 @@ def _padded_network(basis: MLPBasis, chunk: int, tile: int | None = None):
         b = jnp.asarray(p[f"dense_{i}"]["bias"], jnp.float32)
         Wp = jnp.zeros((pads[i], pads[i + 1]), jnp.float32).at[:dims[i], :dims[i + 1]].set(W)
         bp = jnp.zeros((1, pads[i + 1]), jnp.float32).at[0, :dims[i + 1]].set(b)
-        layers += [Wp, bp]
+        layers += [Wp.T, bp.T] if transposed else [Wp, bp]
     x_dim = basis.x_dim
     e_mean = jnp.zeros((1, pads[0]), jnp.float32).at[0, x_dim:dims[0]].set(basis.e_mean)
     e_std = jnp.ones((1, pads[0]), jnp.float32).at[0, x_dim:dims[0]].set(basis.e_std)
@@ -185,7 +186,7 @@ def _solve_2x2(a, b, c, d, r0, r1, sigma_floor):
     return ct * w0 + st * w1, -st * w0 + ct * w1   # Rot(theta)^T w
 
 
-MLP_ORDERS = ("stream", "loop", "tiled")
+MLP_ORDERS = ("stream", "loop", "tiled", "transposed")
 
 
 def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None, zero_at=None):
@@ -207,7 +208,11 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
       layer's once per output tile), and put through the output layer at once, so only one tile of the second
       layer's sums is live. With ``tile`` > ``chunk`` the output layer sums in tiles of ``tile``, not ``chunk``.
       ``zero_at(j)`` is another unseen 0, read in its loop: the offsets of the loads there add it, so that they are
-      made in the loop, not hoisted out of it and kept in registers (56 for the bench's W1 row offsets alone)."""
+      made in the loop, not hoisted out of it and kept in registers (56 for the bench's W1 row offsets alone);
+    * "transposed" (two hidden layers only): the tiled order on the transposed layers, h^T = W^T z^T, the seeds as
+      the products' columns, so that the weights are the left operand (read from shared memory) and z^T and each
+      chunk of the first layer the right one (also in shared memory), not registers; ``layer_refs`` hold W^T and
+      the biases as columns (`_padded_network`)."""
     depth = len(pads) - 1
 
     def spans(width, chunk=chunk):
@@ -227,6 +232,34 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
     # layers 0 and 1: stream layer 0's chunks into layer 1's sums
     outs = spans(pads[2])
     ins = spans(pads[1])
+    if order == "transposed":
+        if depth != 3:
+            raise ValueError(f"the transposed order needs two hidden layers, got {depth - 1}")
+        outs = spans(pads[2], tile or chunk)
+        size, finals = outs[0][1], spans(pads[3])
+        zT = z.T
+
+        def Wt(i, rows, cols, zero=zero):
+            return layer_refs[2 * i][pl.ds(rows[0] + zero, rows[1]), pl.ds(cols[0], cols[1])]
+
+        def bt(i, rows, zero=zero):
+            return layer_refs[2 * i + 1][pl.ds(rows[0] + zero, rows[1]), :]
+
+        def firstT(c, zj):   # W0^T read in the tile loop too: hoisted, its tiles would hold 64 KB of shared memory
+            return dot(Wt(0, c, (0, pads[0]), zj), zT) + bt(0, c, zj)
+
+        def tileT(j, out):
+            o, zj = (j * size, size), zero_at(j)
+            a = dot(Wt(1, o, ins[0], zj), act(firstT(ins[0], zj))) + bt(1, o, zj)
+            for c in ins[1:]:
+                a = dot(Wt(1, o, c, zj), act(firstT(c, zj))) + a
+            h = act(a)
+            return tuple(y + dot(Wt(2, f, o, zj), h) for y, f in zip(out, finals))
+
+        out = jax.lax.fori_loop(0, len(outs), tileT,
+                                tuple(jnp.zeros((f[1], z.shape[0]), jnp.float32) for f in finals))
+        out = [y + bt(2, f) for y, f in zip(out, finals)]
+        return (out[0] if len(out) == 1 else jnp.concatenate(out, axis=0)).T
     if order == "tiled":
         if depth != 3:
             raise ValueError(f"the tiled order needs two hidden layers, got {depth - 1}")
@@ -449,11 +482,12 @@ def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 1
         raise ValueError(f"num_stages must be an integer >= 1, got {num_stages}")
     if order not in MLP_ORDERS:
         raise ValueError(f"order must be one of {MLP_ORDERS}, got {order!r}")
-    if order == "tiled" and len(cp.basis.hidden) != 2:
-        raise ValueError(f"the tiled order needs an MLP with two hidden layers, got {len(cp.basis.hidden)}")
-    if tile is not None and (order != "tiled" or not isinstance(tile, (int, np.integer)) or tile < 16
+    if order in ("tiled", "transposed") and len(cp.basis.hidden) != 2:
+        raise ValueError(f"the {order} order needs an MLP with two hidden layers, got {len(cp.basis.hidden)}")
+    if tile is not None and (order not in ("tiled", "transposed") or not isinstance(tile, (int, np.integer)) or tile < 16
                              or tile & (tile - 1)):
-        raise ValueError(f"tile must be a power of 2 >= 16 and only with order='tiled', got {tile!r} with {order!r}")
+        raise ValueError(f"tile must be a power of 2 >= 16 and only with order 'tiled' or 'transposed', got {tile!r} "
+                         f"with {order!r}")
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     interpret = jax.default_backend() == "cpu" if interpret is None else bool(interpret)
@@ -498,7 +532,7 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     ref = jnp.concatenate([reference.v[:, :n_steps], reference.v_dot[:, :n_steps]], axis=-1).astype(jnp.float32)
     ref = jnp.transpose(pad(ref), (1, 2, 0))                          # (T, 4, N): one row per step and channel
     basis, terrain = cp.basis, wp.terrain
-    layers, e_mean, e_std, pads = _padded_network(basis, chunk, tile)
+    layers, e_mean, e_std, pads = _padded_network(basis, chunk, tile, transposed=order == "transposed")
     feats = _feature_table(terrain, pads[0], basis.x_dim)
     eta = jnp.asarray(terrain.eta, jnp.float32)[jnp.asarray(terrain.terrain_ids).reshape(-1)]
     offsets, consts = _constants(world, wp, cp)

@@ -86,9 +86,9 @@ def parse_phi(phi: str) -> tuple:
     except ValueError:
         fused = ()
     order, tile = mode.rstrip("0123456789"), mode[len(mode.rstrip("0123456789")):]
-    if len(fused) not in (2, 3, 4) or (dash and order not in MLP_ORDERS) or (tile and order != "tiled"):
+    if len(fused) not in (2, 3, 4) or (dash and order not in MLP_ORDERS) or (tile and order not in ("tiled", "transposed")):
         raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK[xSTAGES]][-ORDER] with ORDER one of "
-                         f"{MLP_ORDERS} (tiled with an optional output tile, tiled128), e.g. dnn_fused:128x4x32 or "
+                         f"{MLP_ORDERS} (tiled and transposed with an optional output tile, tiled128), e.g. dnn_fused:128x4x32 or "
                          f"dnn_fused:128x4x32x3-loop, got {phi!r}")
     return name, fused + FUSED_DEFAULT[len(fused):4] + (order or FUSED_DEFAULT[4], int(tile) if tile else None)
 
