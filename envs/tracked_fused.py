@@ -144,13 +144,13 @@ def _padded_width(d: int, chunk: int) -> int:
 
 def _padded_network(basis: MLPBasis, chunk: int, tile: int | None = None, transposed: bool = False):
     """Weights and biases padded with zeros (`_padded_width`; the second hidden layer's width to a multiple of
-    ``tile`` if given; ``transposed``: each layer's W^T and b as a column, for the transposed order), the feature
-    normalisation as (1, width) rows laid out as the input z = [x, E] (x's columns: mean 0, std 1; padding: mean 0,
-    std 1)."""
+    ``tile`` if given; ``transposed``: each layer's W^T and b as a column, for the transposed order, and the first
+    layer's bias folded into W0^T as two more input columns, `_bias_columns`), the feature normalisation as (1,
+    width) rows laid out as the input z = [x, E] (x's columns: mean 0, std 1; padding: mean 0, std 1)."""
     p = basis.params
     depth = len(basis.hidden) + 1
     dims = [basis.x_dim + basis.feature_dim, *basis.hidden, basis.n * basis.m * basis.n_theta]
-    pads = [_pow2(dims[0]), *[_padded_width(d, chunk) for d in dims[1:-1]], _pow2(dims[-1])]
+    pads = [_pow2(dims[0] + 2 * transposed), *[_padded_width(d, chunk) for d in dims[1:-1]], _pow2(dims[-1])]
     if tile is not None:
         pads[2] = _padded_width(dims[2], tile)
     layers = []
@@ -159,6 +159,10 @@ def _padded_network(basis: MLPBasis, chunk: int, tile: int | None = None, transp
         b = jnp.asarray(p[f"dense_{i}"]["bias"], jnp.float32)
         Wp = jnp.zeros((pads[i], pads[i + 1]), jnp.float32).at[:dims[i], :dims[i + 1]].set(W)
         bp = jnp.zeros((1, pads[i + 1]), jnp.float32).at[0, :dims[i + 1]].set(b)
+        if transposed and i == 0:   # z's columns dims[0] and dims[0] + 1 are 1 (`_feature_table`)
+            hi, lo = _bias_columns(b)
+            Wp = Wp.at[dims[0], :dims[1]].set(hi).at[dims[0] + 1, :dims[1]].set(lo)
+            bp = jnp.zeros_like(bp)
         layers += [Wp.T, bp.T] if transposed else [Wp, bp]
     x_dim = basis.x_dim
     e_mean = jnp.zeros((1, pads[0]), jnp.float32).at[0, x_dim:dims[0]].set(basis.e_mean)
@@ -166,11 +170,22 @@ def _padded_network(basis: MLPBasis, chunk: int, tile: int | None = None, transp
     return layers, e_mean, e_std, pads
 
 
-def _feature_table(terrain, width: int, x_dim: int):
-    """(cells, width) rows of the feature map (row-major cells) with the features in columns x_dim: x_dim + p."""
+def _bias_columns(b):
+    """b as hi + lo (exactly, in float32) with hi a TF32 number (its low 13 mantissa bits zero), so that a TF32
+    product with two inputs of 1 adds b to about 2^-21 of it, not TF32's 2^-11: the transposed order's first layer
+    adds its bias so, inside the product (`_padded_network`)."""
+    hi = jax.lax.bitcast_convert_type(jax.lax.bitcast_convert_type(b, jnp.uint32) & jnp.uint32(0xFFFFE000),
+                                      jnp.float32)
+    return hi, b - hi
+
+
+def _feature_table(terrain, width: int, x_dim: int, ones: int | None = None):
+    """(cells, width) rows of the feature map (row-major cells) with the features in columns x_dim: x_dim + p (and
+    ones in columns ``ones`` and ``ones + 1``, the transposed order's bias inputs)."""
     h, w, p = terrain.features.shape
     f = jnp.asarray(terrain.features, jnp.float32).reshape(h * w, p)
-    return jnp.zeros((h * w, width), jnp.float32).at[:, x_dim:x_dim + p].set(f)
+    table = jnp.zeros((h * w, width), jnp.float32).at[:, x_dim:x_dim + p].set(f)
+    return table if ones is None else table.at[:, ones:ones + 2].set(1.0)
 
 
 # --------------------------------------------------------------------------------------------- the kernel
@@ -246,7 +261,7 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
             return layer_refs[2 * i + 1][pl.ds(rows[0] + zero, rows[1]), :]
 
         def firstT(c, zj):   # W0^T read in the tile loop too: hoisted, its tiles would hold 64 KB of shared memory
-            return dot(Wt(0, c, (0, pads[0]), zj), zT) + bt(0, c, zj)
+            return dot(Wt(0, c, (0, pads[0]), zj), zT)   # the bias is in W0^T (`_padded_network`)
 
         def tileT(j, out):
             o, zj = (j * size, size), zero_at(j)
@@ -533,7 +548,8 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     ref = jnp.transpose(pad(ref), (1, 2, 0))                          # (T, 4, N): one row per step and channel
     basis, terrain = cp.basis, wp.terrain
     layers, e_mean, e_std, pads = _padded_network(basis, chunk, tile, transposed=order == "transposed")
-    feats = _feature_table(terrain, pads[0], basis.x_dim)
+    feats = _feature_table(terrain, pads[0], basis.x_dim,
+                           basis.x_dim + basis.feature_dim if order == "transposed" else None)
     eta = jnp.asarray(terrain.eta, jnp.float32)[jnp.asarray(terrain.terrain_ids).reshape(-1)]
     offsets, consts = _constants(world, wp, cp)
     k = basis.n_theta

@@ -116,8 +116,8 @@ def test_solve_2x2_equals_the_library_solve():
     assert scale[0] > 100 and scale[1] > 100    # the floor acts: 1 / 1e-3 along the singular directions
 
 
-@pytest.mark.parametrize("order,stages,tile", [("stream", 1, None), ("loop", 2, None), ("tiled", 1, None),
-                                               ("tiled", 1, 128)])
+@pytest.mark.parametrize("order,stages,tile", [("stream", 1, None), ("loop", 2, None), ("tiled", 1, 128),
+                                               ("transposed", 1, 64)])
 def test_the_kernel_lowers_to_triton(order, stages, tile):
     """The GPU form (no interpreter) lowers to a Triton kernel in every order of Phi's products: every operation of
     the step has a Triton rule (cross-platform lowering on this CPU; the GPU's compiler takes it from there)."""
@@ -142,6 +142,24 @@ def test_the_orders_of_phis_products_agree():
             np.testing.assert_array_equal(out[name], stream[name], err_msg=f"{kwargs} {name}")
     traj, err = _library(world, wp, cp, ref, keys, 24)
     _assert_same(run(order="tiled", tile=64), traj, err, 24)
+
+
+def test_the_transposed_order_equals_monte_carlo():
+    """The transposed order (W^T z^T, the first layer's bias folded into W0^T as hi + lo columns against inputs of
+    1) on the bench problem with random biases in every layer (the bench's are zero), with tiles of 32 and 64."""
+    problem = Problem("dnn", steps=25)
+    world, wp, cp, ref = problem.world, problem.wp, problem.cp, problem.make_reference
+    params = dict(cp.basis.params)
+    for i, key in enumerate(jax.random.split(jax.random.key(3), 3)):
+        layer = dict(params[f"dense_{i}"])
+        layer["bias"] = 0.3 * jax.random.normal(key, layer["bias"].shape)
+        params[f"dense_{i}"] = layer
+    cp = cp.replace(basis=cp.basis.replace(params=params))
+    keys = problem.keys(24)
+    traj, err = _library(world, wp, cp, ref, keys, 24)
+    for kwargs in (dict(), dict(chunk=64, tile=64)):
+        _assert_same(fused_monte_carlo(world, wp, cp, ref, keys, 24, block=16, order="transposed", **kwargs), traj,
+                     err, 24)
 
 
 def test_refusals():
