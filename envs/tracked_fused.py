@@ -455,7 +455,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
 # --------------------------------------------------------------------------------------------- the entry point
 
 def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, block: int = 128, num_warps: int = 4,
-                      chunk: int = 32, num_stages: int = 1, order: str = "stream",
+                      chunk: int = 64, num_stages: int = 1, order: str = "transposed",
                       tile: int | None = None, interpret: bool | None = None) -> dict:
     """``monte_carlo(world, wp, cp, make_reference, keys, n_steps)``'s per-seed metrics from one fused kernel.
 
@@ -481,7 +481,7 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
 
 
 def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 128, num_warps: int = 4,
-                  chunk: int = 32, num_stages: int = 1, order: str = "stream", tile: int | None = None,
+                  chunk: int = 64, num_stages: int = 1, order: str = "transposed", tile: int | None = None,
                   interpret: bool | None = None):
     """The jitted ``(wp, cp, keys) -> metrics`` of `fused_monte_carlo` after checking ``wp`` and ``cp`` (pass
     params with the same settings to it: it does not check them again). One program per world, reference maker,

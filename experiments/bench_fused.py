@@ -2,7 +2,7 @@
 per kernel setting (seeds per instance x Triton warps x column tile of Phi's layers [x pipeline stages][-ORDER]), on the bench's DNN-Phi
 problem (`experiments.bench_rollout`).
 
-    python -m experiments.bench_fused [--batch 262144] [--steps 1200] [--settings 64x4x64,64x4x32,128x8x64]
+    python -m experiments.bench_fused [--batch 262144] [--steps 1200] [--settings 128x4x64-transposed64,128x4x32-tiled]
                                       [--parity-seeds 4096] [--repeats 2] [--best-file PATH]
 
 Prints one JSON line per measurement:
@@ -80,7 +80,7 @@ def main(argv=None) -> list:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch", type=int, default=262144)
     p.add_argument("--steps", type=int, default=1200)
-    p.add_argument("--settings", default="64x4x64,64x4x32,128x8x64")
+    p.add_argument("--settings", default="128x4x64-transposed64,128x4x32-tiled,128x4x32-stream")
     p.add_argument("--parity-seeds", type=int, default=4096, help="0: no parity run")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--best-file", default=None)

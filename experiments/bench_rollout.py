@@ -61,7 +61,7 @@ CPU_BATCHES = (1, 4, 16, 40, 256, 1024)
 PHIS = ("constant", "dnn", "dnn_table", "dnn_fused")
 # dnn_fused's seeds per kernel instance, Triton warps, column tile, pipeline stages and order of Phi's products
 # ("dnn_fused:BxWxC[xS][-ORDER]", `envs.tracked_fused.fused_program`)
-FUSED_DEFAULT = (128, 4, 32, 1, "stream", None)   # the last: the tiled order's output tile ("-tiled128")
+FUSED_DEFAULT = (128, 4, 64, 1, "transposed", None)   # the last: the output tile (None: CHUNK; "-tiled128")
 GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 
@@ -90,7 +90,7 @@ def parse_phi(phi: str) -> tuple:
         raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK[xSTAGES]][-ORDER] with ORDER one of "
                          f"{MLP_ORDERS} (tiled and transposed with an optional output tile, tiled128), e.g. dnn_fused:128x4x32 or "
                          f"dnn_fused:128x4x32x3-loop, got {phi!r}")
-    return name, fused + FUSED_DEFAULT[len(fused):4] + (order or FUSED_DEFAULT[4], int(tile) if tile else None)
+    return name, fused + FUSED_DEFAULT[len(fused):4] + (order, int(tile) if tile else None)
 
 
 class Problem:

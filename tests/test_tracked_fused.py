@@ -94,7 +94,8 @@ def test_fused_loop_equals_monte_carlo_on_a_variant():
     assert np.asarray(traj.saturated).any()                                  # the limits clip u somewhere
     x = np.asarray(traj.pose[..., 0]) - (-1.0)
     assert (x < 0).any()                                                    # and the robots leave the map
-    out = fused_monte_carlo(world, wp, cp, make_reference, keys, steps, block=16, chunk=16)   # 3 x 2 tiles, then 2 x 2
+    out = fused_monte_carlo(world, wp, cp, make_reference, keys, steps, block=16, chunk=16,   # 3 x 2 tiles, then 2 x 2
+                            order="stream")
     _assert_same(out, traj, err, steps)
 
 
@@ -134,8 +135,8 @@ def test_the_orders_of_phis_products_agree():
     problem = Problem("dnn", steps=25)
     world, wp, cp, ref = problem.world, problem.wp, problem.cp, problem.make_reference
     keys = problem.keys(24)
-    run = lambda **kw: fused_monte_carlo(world, wp, cp, ref, keys, 24, block=16, **kw)   # noqa: E731
-    stream = run()
+    run = lambda **kw: fused_monte_carlo(world, wp, cp, ref, keys, 24, block=16, chunk=32, **kw)   # noqa: E731
+    stream = run(order="stream")
     for kwargs in (dict(order="loop"), dict(order="tiled")):
         out = run(**kwargs)
         for name in stream:
@@ -192,7 +193,7 @@ def test_refusals():
             check_fusable(**args)
     for kwargs, word in [(dict(block=48), "block"), (dict(block=8), "block"), (dict(num_warps=3), "num_warps"),
                          (dict(chunk=24), "chunk"), (dict(num_stages=0), "num_stages"), (dict(order="ring"), "order"),
-                         (dict(tile=48, order="tiled"), "tile"), (dict(tile=64), "tile")]:
+                         (dict(tile=48, order="tiled"), "tile"), (dict(tile=64, order="stream"), "tile")]:
         with pytest.raises(ValueError, match=word):
             fused_monte_carlo(world, wp, cp, ref, keys, 8, **kwargs)
     deep = cp.replace(basis=init_mlp_basis(jax.random.key(0), n=2, m=2, n_theta=4, x_dim=2, feature_dim=40,
