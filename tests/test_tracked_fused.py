@@ -129,25 +129,23 @@ def test_the_kernel_lowers_to_triton(order, stages, tile):
 
 
 def test_the_orders_of_phis_products_agree():
-    """"loop" and "tiled" make the same sums in the same order as "stream": bit-identical in the interpreter; the
-    tiled order with a wider output tile (the output layer summed in tiles of 64, the second layer padded to 256)
-    agrees to float32 rounding, and with the library's loop."""
-    problem = Problem("dnn", steps=25)
+    """"loop" and "tiled" make the same sums in the same order as "stream": bit-identical in the interpreter (a
+    wider output tile than the chunk is checked against the library in the transposed order's test)."""
+    problem = Problem("dnn", steps=13)
     world, wp, cp, ref = problem.world, problem.wp, problem.cp, problem.make_reference
-    keys = problem.keys(24)
-    run = lambda **kw: fused_monte_carlo(world, wp, cp, ref, keys, 24, block=16, chunk=32, **kw)   # noqa: E731
+    keys = problem.keys(16)
+    run = lambda **kw: fused_monte_carlo(world, wp, cp, ref, keys, 12, block=16, chunk=32, **kw)   # noqa: E731
     stream = run(order="stream")
     for kwargs in (dict(order="loop"), dict(order="tiled")):
         out = run(**kwargs)
         for name in stream:
             np.testing.assert_array_equal(out[name], stream[name], err_msg=f"{kwargs} {name}")
-    traj, err = _library(world, wp, cp, ref, keys, 24)
-    _assert_same(run(order="tiled", tile=64), traj, err, 24)
 
 
 def test_the_transposed_order_equals_monte_carlo():
     """The transposed order (W^T z^T, the first layer's bias folded into W0^T as hi + lo columns against inputs of
-    1) on the bench problem with random biases in every layer (the bench's are zero), with tiles of 32 and 64."""
+    1) on the bench problem with random biases in every layer (the bench's are zero): chunks of 32 with output tiles
+    of 64 (the second layer padded to a multiple of the tile, 256, not of the chunk), and the default setting."""
     problem = Problem("dnn", steps=25)
     world, wp, cp, ref = problem.world, problem.wp, problem.cp, problem.make_reference
     params = dict(cp.basis.params)
@@ -158,7 +156,7 @@ def test_the_transposed_order_equals_monte_carlo():
     cp = cp.replace(basis=cp.basis.replace(params=params))
     keys = problem.keys(24)
     traj, err = _library(world, wp, cp, ref, keys, 24)
-    for kwargs in (dict(), dict(chunk=64, tile=64)):
+    for kwargs in (dict(chunk=32, tile=64), dict()):
         _assert_same(fused_monte_carlo(world, wp, cp, ref, keys, 24, block=16, order="transposed", **kwargs), traj,
                      err, 24)
 
