@@ -7,13 +7,13 @@ kernel runs a block of seeds through every step: the state (pose, velocity, thet
 u and H) stays on chip for the whole run, Phi's layers in registers and shared memory, and each step reads only
 the reference sample, the feature rows under the tracks, eta under the centre and the weights (from L2).
 
-Measured on H200s (BENCHMARKS.md, fifteenth session): with 128 seeds x 4 warps x tiles of 64, 2.3e8 closed-loop
-steps/s from 65 536 seeds on, 1.4x the XLA loop at 65 536 seeds but 0.85x at 262 144 (one call, one machine); the
-default setting (tiles of 32) ran 2.5e8 at 262 144 seeds in another call, about 8 % of the roofline. Its HBM
-traffic is a few floats per seed-step, so HBM does not bound it; where the time goes inside the kernel was not
-profiled (with the default setting each step reloads the 272 KB of padded weights per block of seeds from L2 and
-runs 63 tile products, 49 of them 128 x 32 x 32). It is opt-in (``bench_rollout --phi dnn_fused``) and no
-experiment uses it.
+Measured on an H100 (BENCHMARKS.md, sixteenth session), with the default setting (128 seeds x 4 warps, the
+transposed order in tiles of 64): 5.3e8 closed-loop steps/s at 65 536 seeds, 5.6e8 at 262 144 (2.3x the XLA loop in
+the same run) and 5.7e8 at 1 048 576, 18 % of the roofline. Its HBM traffic is a few floats per seed-step; it is
+bound by latency: 255 registers per thread (with spills) allow two blocks per SM, and each step's 32 warpgroup
+products (64 x 64 x 128, the first layer recomputed for each of the second layer's 4 output tiles) are waited on
+one by one. It is opt-in (``bench_rollout --phi dnn_fused``) and no experiment uses it;
+``python -m experiments.fused_sass SETTING`` reports registers, spills and SASS per step without a GPU.
 
 It computes what ``monte_carlo`` computes for this one configuration, in other words:
 * the world: `envs.tracked_analytic.TrackedAnalyticWorld` with RK4, no sensor noise, any terrain map (clipped at
@@ -467,12 +467,14 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
 
     ``block``: seeds per kernel instance (a power of 2 >= 16; the seeds are padded to a multiple of it by repeating
     the last, whose outputs are dropped); ``num_warps``: Triton warps per instance; ``chunk``: the column tile of
-    Phi's hidden layers (a power of 2 >= 16; hidden widths are padded to a multiple of it). The defaults (128 seeds,
-    4 warps, tiles of 32) were the fastest of the 9 settings timed on H200s (BENCHMARKS.md, fifteenth session).
-    ``num_stages``: Triton's software-pipelining depth (1: none); ``order``: how Phi's products are arranged
-    (`_mlp_chunks`: "stream", "loop" or "tiled"; the same sums in the same order); ``tile``: the tiled order's
-    output tile (a power of 2 >= 16; default ``chunk``). ``interpret`` runs Pallas's interpreter (default: on a CPU), for tests. Call it with concrete params: it checks
-    their values (`check_fusable`), then runs `fused_program`'s jitted program.
+    Phi's hidden layers (a power of 2 >= 16; hidden widths are padded to a multiple of it). ``num_stages``: Triton's
+    software-pipelining depth (1: none); ``order``: how Phi's products are arranged (`_mlp_chunks`: "stream",
+    "loop", "tiled" or "transposed"; the same sums, the transposed order with the first layer's bias inside its
+    product); ``tile``: the tiled and transposed orders' output tile (a power of 2 >= 16; default ``chunk``). The
+    defaults (128 seeds, 4 warps, chunks of 64, transposed) were the fastest of the settings timed on H100s and
+    H200s (BENCHMARKS.md, sixteenth session). ``interpret`` runs Pallas's interpreter (default: on a CPU), for
+    tests. Call it with concrete params: it checks their values (`check_fusable`), then runs `fused_program`'s
+    jitted program.
     """
     keys = check_keys(keys)
     program = fused_program(world, wp, cp, make_reference, n_steps, block=block, num_warps=num_warps, chunk=chunk,
@@ -499,8 +501,8 @@ def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 1
         raise ValueError(f"order must be one of {MLP_ORDERS}, got {order!r}")
     if order in ("tiled", "transposed") and len(cp.basis.hidden) != 2:
         raise ValueError(f"the {order} order needs an MLP with two hidden layers, got {len(cp.basis.hidden)}")
-    if tile is not None and (order not in ("tiled", "transposed") or not isinstance(tile, (int, np.integer)) or tile < 16
-                             or tile & (tile - 1)):
+    tiled = order in ("tiled", "transposed")
+    if tile is not None and (not tiled or not isinstance(tile, (int, np.integer)) or tile < 16 or tile & (tile - 1)):
         raise ValueError(f"tile must be a power of 2 >= 16 and only with order 'tiled' or 'transposed', got {tile!r} "
                          f"with {order!r}")
     if int(n_steps) < 1:

@@ -1,6 +1,6 @@
 """The fused closed loop (`envs.tracked_fused`) on this device: its agreement with the library's loop, and its speed
-per kernel setting (seeds per instance x Triton warps x column tile of Phi's layers [x pipeline stages][-ORDER]), on the bench's DNN-Phi
-problem (`experiments.bench_rollout`).
+per kernel setting (seeds per instance x Triton warps x column tile of Phi's layers [x pipeline stages][-ORDER of
+the products, with an optional output tile]), on the bench's DNN-Phi problem (`experiments.bench_rollout`).
 
     python -m experiments.bench_fused [--batch 262144] [--steps 1200] [--settings 128x4x64-transposed64,128x4x32-tiled]
                                       [--parity-seeds 4096] [--repeats 2] [--best-file PATH]

@@ -86,18 +86,19 @@ def parse_phi(phi: str) -> tuple:
     except ValueError:
         fused = ()
     order, tile = mode.rstrip("0123456789"), mode[len(mode.rstrip("0123456789")):]
-    if len(fused) not in (2, 3, 4) or (dash and order not in MLP_ORDERS) or (tile and order not in ("tiled", "transposed")):
+    tiled = order in ("tiled", "transposed")
+    if len(fused) not in (2, 3, 4) or (dash and order not in MLP_ORDERS) or (tile and not tiled):
         raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK[xSTAGES]][-ORDER] with ORDER one of "
-                         f"{MLP_ORDERS} (tiled and transposed with an optional output tile, tiled128), e.g. dnn_fused:128x4x32 or "
-                         f"dnn_fused:128x4x32x3-loop, got {phi!r}")
-    return name, fused + FUSED_DEFAULT[len(fused):4] + (order, int(tile) if tile else None)
+                         f"{MLP_ORDERS} (tiled and transposed with an optional output tile, tiled128), e.g. "
+                         f"dnn_fused:128x4x32 or dnn_fused:128x4x64-transposed64, got {phi!r}")
+    return name, fused + FUSED_DEFAULT[len(fused):4] + (order or FUSED_DEFAULT[4], int(tile) if tile else None)
 
 
 class Problem:
     """World, params, controller and reference of one closed loop (``phi``: "constant", "dnn", "dnn_table": the
     same DNN with its first layer's feature part precomputed on the map, `magic_jax.networks.first_layer_table`, or
-    "dnn_fused[:BxWxC[xS][-ORDER]]": the same DNN loop run by `envs.tracked_fused` (``self.fused`` its setting); the NumPy loop
-    of both is the DNN's)."""
+    "dnn_fused[:BxWxC[xS][-ORDER]]": the same DNN loop run by `envs.tracked_fused` (``self.fused`` its setting);
+    the NumPy loop of both is the DNN's)."""
 
     def __init__(self, phi: str, steps: int):
         self.fused = parse_phi(phi)[1]
@@ -184,7 +185,8 @@ class Problem:
         else:
             b = cp.basis
             p = b.params
-            out["mlp"] = [(f32(p[f"dense_{i}"]["kernel"]), f32(p[f"dense_{i}"]["bias"])) for i in range(len(HIDDEN) + 1)]
+            out["mlp"] = [(f32(p[f"dense_{i}"]["kernel"]), f32(p[f"dense_{i}"]["bias"]))
+                          for i in range(len(HIDDEN) + 1)]
             out.update(x_mean=f32(b.x_mean), x_std=f32(b.x_std), e_mean=f32(b.e_mean), e_std=f32(b.e_std))
         return out
 

@@ -204,3 +204,20 @@ def test_refusals():
         fused_monte_carlo(world, wp, cp, ref, keys, 0)
     with pytest.raises(ValueError, match="samples"):
         fused_monte_carlo(world, wp, cp, ref, keys, 9)
+
+
+def test_bench_settings_parse():
+    """bench_rollout's ``dnn_fused:SETTING`` strings: missing fields from the default, an order with an optional
+    tile, and a clear error for anything else."""
+    from experiments.bench_rollout import FUSED_DEFAULT, parse_phi
+
+    assert parse_phi("dnn_fused") == ("dnn_fused", FUSED_DEFAULT)
+    assert parse_phi("dnn_fused:64x8") == ("dnn_fused", (64, 8) + FUSED_DEFAULT[2:])
+    assert parse_phi("dnn_fused:128x4x32")[1][3:] == FUSED_DEFAULT[3:]
+    assert parse_phi("dnn_fused:128x4x32x2-loop")[1] == (128, 4, 32, 2, "loop", None)
+    assert parse_phi("dnn_fused:128x4x64-transposed64")[1] == (128, 4, 64, 1, "transposed", 64)
+    assert parse_phi("dnn_fused:128x4x32-tiled")[1] == (128, 4, 32, 1, "tiled", None)
+    assert parse_phi("dnn") == ("dnn", None)
+    for bad in ("dnn_fused:128", "dnn_fused:128x4-ring", "dnn_fused:128x4-loop64", "dnn_fused:axb", "dnn:128x4"):
+        with pytest.raises(ValueError):
+            parse_phi(bad)

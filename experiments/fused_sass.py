@@ -1,0 +1,134 @@
+"""The fused kernel (`envs.tracked_fused`) as Triton compiles it for an H100/H200, without a GPU: registers, spills,
+shared memory and SASS instructions per step, for a kernel setting.
+
+    python -m experiments.fused_sass 128x4x64-transposed64 [--triton-python /tmp/tv/bin/python] [--out DIR]
+
+Pallas lowers the kernel for CUDA on this CPU (its Triton IR); a Triton from pip (not a project dependency: install
+``triton==3.6.0`` into a separate virtual environment, e.g. ``python -m venv /tmp/tv && /tmp/tv/bin/pip install
+triton==3.6.0``, and pass its python) compiles that IR for sm_90a, and its bundled ``ptxas -v`` and ``cuobjdump
+-sass`` report on the result. Pip's Triton is not the one inside XLA that compiles the kernel on the GPU (on the
+fifteenth session's kernel it reported a 1 344-byte stack where Nsight Compute measured 1 168), so read the numbers
+as directions for a change, and time the change on a GPU (BENCHMARKS.md, sixteenth session).
+
+Prints one JSON line: the setting, shared memory, registers, stack and spill bytes (ptxas), and the SASS
+instructions per warp and step: the time loop's body with its innermost loop counted once per trip (``trips``: the
+tile loop's, pads[2] / tile; the loop order's, its chunks but the first; else 1), by opcode.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+
+COMPILE = r"""
+import sys, triton
+from triton.backends.compiler import GPUTarget
+path, warps, stages = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+k = triton.compile(path, target=GPUTarget("cuda", 90, 32), options={"num_warps": warps, "num_stages": stages})
+open(path + ".ptx", "w").write(k.asm["ptx"])
+open(path + ".ttgir", "w").write(k.asm["ttgir"])
+print(k.metadata.shared)
+import os; print(os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin"))
+"""
+
+
+def triton_ir(setting: str, steps: int = 1200) -> tuple[str, tuple]:
+    """The kernel's Triton IR (text, no locations) for ``setting`` on the bench's DNN problem, lowered for CUDA."""
+    import jax._src.pallas.triton.pallas_call_registration as registration
+
+    import envs.tracked_fused as tf
+    from experiments.bench_rollout import Problem, parse_phi
+
+    _, fused = parse_phi("dnn_fused:" + setting)
+    block, warps, chunk, stages, order, tile = fused
+    lower, modules = registration.lowering.lower_jaxpr_to_triton_module, []
+
+    def capture(*args, **kwargs):
+        result = lower(*args, **kwargs)
+        modules.append(result.module.operation.get_asm(enable_debug_info=False))
+        return result
+
+    registration.lowering.lower_jaxpr_to_triton_module = capture
+    try:
+        problem = Problem("dnn", steps=steps)
+        program = tf._fused_program(problem.world, problem.make_reference, steps, block, warps, chunk, stages, order,
+                                    tile, False)
+        program.trace(problem.wp, problem.cp, problem.keys(block)).lower(lowering_platforms=("cuda",))
+    finally:
+        registration.lowering.lower_jaxpr_to_triton_module = lower
+    return modules[-1], fused
+
+
+def sass_per_step(sass: str, trips: int) -> collections.Counter:
+    """SASS opcodes per step: the outermost backward branch's body (the time loop) with the innermost one's body
+    counted ``trips`` times."""
+    ins = [(int(m.group(1), 16), m.group(2).strip()) for m in re.finditer(r"/\*([0-9a-f]{4,})\*/\s+([^;]*);", sass)]
+    loops = sorted(((int(m.group(1), 16), a) for a, t in ins if (m := re.search(r"BRA (0x[0-9a-f]+)", t))
+                    and int(m.group(1), 16) < a - 0x200), key=lambda span: span[1] - span[0])
+    if not loops:
+        raise ValueError("no loop found in the SASS")
+
+    def opcodes(lo, hi):
+        return collections.Counter((t.split()[1] if t.startswith("@") else t.split()[0]).split(".")[0]
+                                   for a, t in ins if lo <= a <= hi)
+
+    outer = opcodes(*loops[-1])
+    inner = opcodes(*loops[0]) if len(loops) > 1 else collections.Counter()
+    return collections.Counter({op: outer[op] + (trips - 1) * inner[op] for op in outer})
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("setting", help="BLOCKxWARPSxCHUNK[xSTAGES][-ORDER], as bench_rollout's dnn_fused:SETTING")
+    p.add_argument("--triton-python", default=os.environ.get("TRITON_PYTHON", "/tmp/tv/bin/python"),
+                   help="a python with triton==3.6.0 installed (default $TRITON_PYTHON or /tmp/tv/bin/python)")
+    p.add_argument("--out", default=None, help="folder for the IR, TTGIR, PTX and SASS (default: a temporary one)")
+    args = p.parse_args(argv)
+    if not os.path.exists(args.triton_python):
+        p.error(f"no python at {args.triton_python}: install triton==3.6.0 into a virtual environment and pass "
+                "--triton-python (see this module's docstring)")
+    ir, (block, warps, chunk, stages, order, tile) = triton_ir(args.setting)
+    out = args.out or tempfile.mkdtemp(prefix="fused_sass_")
+    os.makedirs(out, exist_ok=True)
+    path = os.path.join(out, "kernel.ttir")
+    with open(path, "w") as fh:
+        fh.write(ir)
+    done = subprocess.run([args.triton_python, "-c", COMPILE, path, str(warps), str(stages)], capture_output=True,
+                          text=True)
+    if done.returncode:
+        sys.exit(f"triton could not compile the kernel:\n{done.stderr[-2000:]}")
+    shared, bin_dir = done.stdout.split()[-2:]
+    ptxas = subprocess.run([os.path.join(bin_dir, "ptxas"), "-arch=sm_90a", "-v", path + ".ptx", "-o",
+                            path + ".cubin"], capture_output=True, text=True, check=True).stderr
+    sass = subprocess.run([os.path.join(bin_dir, "cuobjdump"), "-sass", path + ".cubin"], capture_output=True,
+                          text=True, check=True).stdout
+    with open(path + ".sass", "w") as fh:
+        fh.write(sass)
+    number = lambda pattern: int(m.group(1)) if (m := re.search(pattern, ptxas)) else None   # noqa: E731
+    if order in ("tiled", "transposed"):
+        from envs.tracked_fused import _padded_network
+        from experiments.bench_rollout import Problem
+        pads = _padded_network(Problem("dnn", steps=2).cp.basis, chunk, tile, order == "transposed")[3]
+        trips = pads[2] // (tile or chunk)
+    elif order == "loop":
+        from envs.tracked_fused import _padded_network
+        from experiments.bench_rollout import Problem
+        trips = max(_padded_network(Problem("dnn", steps=2).cp.basis, chunk)[3][1] // chunk - 1, 1)
+    else:
+        trips = 1
+    per_step = sass_per_step(sass, trips)
+    row = {"setting": args.setting, "shared_bytes": int(shared), "registers": number(r"Used (\d+) registers"),
+           "stack_bytes": number(r"(\d+) bytes stack frame"), "spill_store_bytes": number(r"(\d+) bytes spill stores"),
+           "spill_load_bytes": number(r"(\d+) bytes spill loads"), "inner_trips": trips,
+           "sass_per_warp_step": sum(per_step.values()), "top_opcodes": dict(per_step.most_common(12)), "files": out}
+    print(json.dumps(row))
+    return row
+
+
+if __name__ == "__main__":
+    main()
