@@ -58,7 +58,8 @@ def triton_ir(setting: str, steps: int = 1200) -> tuple[str, tuple]:
         problem = Problem("dnn", steps=steps)
         program = tf._fused_program(problem.world, problem.make_reference, steps, block, warps, chunk, stages, order,
                                     tile, False)
-        program.trace(problem.wp, problem.cp, problem.keys(block)).lower(lowering_platforms=("cuda",))
+        # several instances: with one, Triton compiles another kernel (a 632-byte stack, not 320, for the default)
+        program.trace(problem.wp, problem.cp, problem.keys(8 * block)).lower(lowering_platforms=("cuda",))
     finally:
         registration.lowering.lower_jaxpr_to_triton_module = lower
     return modules[-1], fused

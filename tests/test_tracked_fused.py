@@ -145,7 +145,8 @@ def test_the_orders_of_phis_products_agree():
 def test_the_transposed_order_equals_monte_carlo():
     """The transposed order (W^T z^T, the first layer's bias folded into W0^T as hi + lo columns against inputs of
     1) on the bench problem with random biases in every layer (the bench's are zero): chunks of 32 with output tiles
-    of 64 (the second layer padded to a multiple of the tile, 256, not of the chunk), and the default setting."""
+    of 64 (the second layer padded to a multiple of the tile, 256, not of the chunk; the bench problem's test runs
+    the default setting, 64 and 64)."""
     problem = Problem("dnn", steps=25)
     world, wp, cp, ref = problem.world, problem.wp, problem.cp, problem.make_reference
     params = dict(cp.basis.params)
@@ -156,9 +157,8 @@ def test_the_transposed_order_equals_monte_carlo():
     cp = cp.replace(basis=cp.basis.replace(params=params))
     keys = problem.keys(24)
     traj, err = _library(world, wp, cp, ref, keys, 24)
-    for kwargs in (dict(chunk=32, tile=64), dict()):
-        _assert_same(fused_monte_carlo(world, wp, cp, ref, keys, 24, block=16, order="transposed", **kwargs), traj,
-                     err, 24)
+    out = fused_monte_carlo(world, wp, cp, ref, keys, 24, block=16, chunk=32, order="transposed", tile=64)
+    _assert_same(out, traj, err, 24)
 
 
 def test_refusals():
@@ -221,3 +221,22 @@ def test_bench_settings_parse():
     for bad in ("dnn_fused:128", "dnn_fused:128x4-ring", "dnn_fused:128x4-loop64", "dnn_fused:axb", "dnn:128x4"):
         with pytest.raises(ValueError):
             parse_phi(bad)
+
+
+def test_fused_sass_counts_the_time_loop_with_its_inner_loop_per_trip():
+    """experiments.fused_sass's SASS count: the outermost backward branch's body, the innermost's counted per trip
+    (a made-up listing: 4 instructions before the loops, a time loop of 3 + an inner loop of 2)."""
+    from experiments.fused_sass import sass_per_step
+
+    def ins(addr, text):
+        return f"        /*{addr:04x}*/                   {text} ;   /* 0x0 */"
+
+    lines = [ins(0x0000, "MOV R1, R2"), ins(0x0010, "MOV R1, R2"), ins(0x0020, "MOV R1, R2"), ins(0x0030, "MOV R1, R2")]
+    lines += [ins(0x1000, "FADD R1, R2, R3"), ins(0x1010, "@P0 HGMMA.64x128x8 R0, gdesc"), ins(0x1020, "FMUL R1, R2, R3")]
+    lines += [ins(0x1400, "FFMA R1, R2, R3, R4"), ins(0x1410, "@P1 BRA 0x1000")]   # inner: 0x1000 .. 0x1410
+    lines += [ins(0x2000, "IADD3 R1, R2, R3, RZ"), ins(0x2010, "@P2 BRA 0x800")]   # outer: 0x800 .. 0x2010
+    counts = sass_per_step("\n".join(lines), trips=4)
+    assert counts["FADD"] == 4 and counts["HGMMA"] == 4 and counts["FFMA"] == 4 and counts["BRA"] == 5
+    assert counts["IADD3"] == 1 and "MOV" not in counts
+    with pytest.raises(ValueError, match="no loop"):
+        sass_per_step(ins(0, "MOV R1, R2"), trips=1)
