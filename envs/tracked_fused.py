@@ -37,9 +37,11 @@ interpreter on the CPU, against ``monte_carlo``.
 
 Layout: each per-seed scalar is a vector over the block's seeds (``block``, a power of 2 >= 16); the network's
 widths are padded with zeros (the padding adds exact zeros): the input and output to powers of 2 (>= 16), the hidden
-widths to a power of 2 up to ``chunk`` and to a multiple of ``chunk`` above it (200 -> 224 for 32); the features
-are gathered as rows of a (cells, width) table whose first ``x_dim`` columns are zero, so the input z = [x, E] is
-one row per seed.
+widths to a power of 2 up to ``chunk`` and to a multiple of ``chunk`` above it (200 -> 224 for 32; the second to a
+multiple of ``tile`` in the tiled and transposed orders); the features are gathered as rows of a (cells, width)
+table whose first ``x_dim`` columns are zero, so the input z = [x, E] is one row per seed. In the transposed order
+the input has two more columns, of ones (the table's), against which W0^T holds the first layer's bias
+(`_bias_columns`).
 """
 from __future__ import annotations
 
@@ -213,7 +215,8 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
     weight tile would stay in shared memory for the whole run, 352 KB for the bench's 42-200-200-16 network, more
     than an H100/H200 has (227 KB; the first GPU run failed so).
 
-    ``order`` (`MLP_ORDERS`) arranges the products, always with the same sums in the same order:
+    ``order`` (`MLP_ORDERS`) arranges the products, with the same sums in the same order as "stream" (but for the
+    transposed order's first-layer bias, added inside its product):
     * "stream": unrolled, the second layer's sums over all its output chunks live at once (block x 224 floats for
       the bench's network);
     * "loop": the same with the streamed first layer as a ``lax.fori_loop`` over its chunks (a loop whose weight
@@ -455,7 +458,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
 # --------------------------------------------------------------------------------------------- the entry point
 
 def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, block: int = 128, num_warps: int = 4,
-                      chunk: int = 64, num_stages: int = 1, order: str = "transposed",
+                      chunk: int = 64, num_stages: int = 1, order: str | None = None,
                       tile: int | None = None, interpret: bool | None = None) -> dict:
     """``monte_carlo(world, wp, cp, make_reference, keys, n_steps)``'s per-seed metrics from one fused kernel.
 
@@ -471,7 +474,8 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
     software-pipelining depth (1: none); ``order``: how Phi's products are arranged (`_mlp_chunks`: "stream",
     "loop", "tiled" or "transposed"; the same sums, the transposed order with the first layer's bias inside its
     product); ``tile``: the tiled and transposed orders' output tile (a power of 2 >= 16; default ``chunk``). The
-    defaults (128 seeds, 4 warps, chunks of 64, transposed) were the fastest of the settings timed on H100s and
+    defaults (128 seeds, 4 warps, chunks of 64; ``order=None``: transposed for an MLP with two hidden layers, stream
+    otherwise) were the fastest of the settings timed on H100s and
     H200s (BENCHMARKS.md, sixteenth session). ``interpret`` runs Pallas's interpreter (default: on a CPU), for
     tests. Call it with concrete params: it checks their values (`check_fusable`), then runs `fused_program`'s
     jitted program.
@@ -483,7 +487,7 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
 
 
 def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 128, num_warps: int = 4,
-                  chunk: int = 64, num_stages: int = 1, order: str = "transposed", tile: int | None = None,
+                  chunk: int = 64, num_stages: int = 1, order: str | None = None, tile: int | None = None,
                   interpret: bool | None = None):
     """The jitted ``(wp, cp, keys) -> metrics`` of `fused_monte_carlo` after checking ``wp`` and ``cp`` (pass
     params with the same settings to it: it does not check them again). One program per world, reference maker,
@@ -497,6 +501,8 @@ def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 1
         raise ValueError(f"chunk must be a power of 2 >= 16, got {chunk}")
     if not isinstance(num_stages, (int, np.integer)) or num_stages < 1:
         raise ValueError(f"num_stages must be an integer >= 1, got {num_stages}")
+    if order is None:   # the fastest measured for two hidden layers (BENCHMARKS.md, sixteenth session)
+        order = "transposed" if len(cp.basis.hidden) == 2 else "stream"
     if order not in MLP_ORDERS:
         raise ValueError(f"order must be one of {MLP_ORDERS}, got {order!r}")
     if order in ("tiled", "transposed") and len(cp.basis.hidden) != 2:
@@ -561,7 +567,7 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
                           substeps=world.substeps, block=block, order=order, tile=tile)
 
     whole = lambda x: pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)   # noqa: E731  every instance reads all of x
-    zero = jnp.zeros((max(n_steps, pads[2]),), jnp.int32)   # one 0 per step (and per tile), read in the loops
+    zero = jnp.zeros((max(n_steps, pads[-2]),), jnp.int32)   # one 0 per step (and per tile), read in the loops
     inputs = [consts, zero, q0, ref, feats, eta, e_mean, e_std, *layers]
     in_specs = [whole(consts), whole(zero), pl.BlockSpec((4, block), lambda i: (0, i)),
                 pl.BlockSpec((n_steps, 4, block), lambda i: (0, 0, i)), whole(feats), whole(eta), whole(e_mean),

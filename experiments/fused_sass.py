@@ -115,7 +115,7 @@ def main(argv=None) -> dict:
         from envs.tracked_fused import _padded_network
         from experiments.bench_rollout import Problem
         pads = _padded_network(Problem("dnn", steps=2).cp.basis, chunk, tile, order == "transposed")[3]
-        trips = pads[2] // (tile or chunk)
+        trips = max(1, -(-pads[2] // (tile or chunk)))
     elif order == "loop":
         from envs.tracked_fused import _padded_network
         from experiments.bench_rollout import Problem

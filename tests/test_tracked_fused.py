@@ -69,8 +69,8 @@ class _Ref:
 def test_fused_loop_equals_monte_carlo_on_a_variant():
     """No wrap (starts at the map's edge, so positions leave it and read the border), x_icr != 0, a coupled
     non-symmetric law model that differs from the world's, R not a multiple of I, theta_prior != theta0, u_max
-    clipping, x_mean != 0, a reference that does not start from rest; tanh with three hidden layers in tiles of 16
-    columns (the first streamed into the second, then a layer of tiles)."""
+    clipping, x_mean != 0, a reference that does not start from rest; tanh with three hidden layers (random biases)
+    in tiles of 16 columns (the first streamed into the second, then a layer of tiles)."""
     steps, dt = 40, 0.05
     world = TrackedAnalyticWorld(dt=dt, feature_dim=6, wrap_map=False)
     ids = block_layout((8, 12), (2, 3), 3)
@@ -88,14 +88,15 @@ def test_fused_loop_equals_monte_carlo_on_a_variant():
     cp = make_controller(A, B, dt, basis, k_d=[0.5, 0.8], gamma0=0.05, Q=[0.5, 1.0, 2.0],
                          R=np.array([[0.2, 0.05], [0.05, 0.1]]), lam=0.05, theta0=jnp.array([0.3, -0.2, 0.1]),
                          theta_prior=jnp.zeros(3), u_max=0.6)
+    cp = _with_random_biases(cp, seed=4)                                    # biases in all four layers
     keys = jax.random.split(jax.random.key(5), 17)
     make_reference = _Ref(steps + 1, dt)
     traj, err = _library(world, wp, cp, make_reference, keys, steps)
     assert np.asarray(traj.saturated).any()                                  # the limits clip u somewhere
     x = np.asarray(traj.pose[..., 0]) - (-1.0)
     assert (x < 0).any()                                                    # and the robots leave the map
-    out = fused_monte_carlo(world, wp, cp, make_reference, keys, steps, block=16, chunk=16,   # 3 x 2 tiles, then 2 x 2
-                            order="stream")
+    out = fused_monte_carlo(world, wp, cp, make_reference, keys, steps, block=16, chunk=16)   # 3 x 2, then 2 x 2 tiles
+    # (order None: stream, the MLP has three hidden layers)
     _assert_same(out, traj, err, steps)
 
 
@@ -128,11 +129,24 @@ def test_the_kernel_lowers_to_triton(order, stages, tile):
     assert "__gpu$xla.gpu.triton" in text
 
 
+def _with_random_biases(cp, seed=3):
+    """cp with biases of std 0.3 in every layer of its MLP (init_mlp_basis's are zero, which would hide a bias added
+    twice, in the wrong place or not at all)."""
+    params = dict(cp.basis.params)
+    for i, key in enumerate(jax.random.split(jax.random.key(seed), len(params))):
+        layer = dict(params[f"dense_{i}"])
+        layer["bias"] = 0.3 * jax.random.normal(key, layer["bias"].shape)
+        params[f"dense_{i}"] = layer
+    return cp.replace(basis=cp.basis.replace(params=params))
+
+
 def test_the_orders_of_phis_products_agree():
-    """"loop" and "tiled" make the same sums in the same order as "stream": bit-identical in the interpreter (a
-    wider output tile than the chunk is checked against the library in the transposed order's test)."""
+    """"loop" and "tiled" make the same sums in the same order as "stream", biases included: bit-identical in the
+    interpreter (a wider output tile than the chunk is checked against the library in the transposed order's
+    test)."""
     problem = Problem("dnn", steps=13)
-    world, wp, cp, ref = problem.world, problem.wp, problem.cp, problem.make_reference
+    world, wp, ref = problem.world, problem.wp, problem.make_reference
+    cp = _with_random_biases(problem.cp)
     keys = problem.keys(16)
     run = lambda **kw: fused_monte_carlo(world, wp, cp, ref, keys, 12, block=16, chunk=32, **kw)   # noqa: E731
     stream = run(order="stream")
@@ -146,15 +160,11 @@ def test_the_transposed_order_equals_monte_carlo():
     """The transposed order (W^T z^T, the first layer's bias folded into W0^T as hi + lo columns against inputs of
     1) on the bench problem with random biases in every layer (the bench's are zero): chunks of 32 with output tiles
     of 64 (the second layer padded to a multiple of the tile, 256, not of the chunk; the bench problem's test runs
-    the default setting, 64 and 64)."""
+    the default setting, 64 and 64). The interpreter multiplies in float32, so this checks that hi + lo make the
+    bias, not the TF32 rounding the split is for."""
     problem = Problem("dnn", steps=25)
     world, wp, cp, ref = problem.world, problem.wp, problem.cp, problem.make_reference
-    params = dict(cp.basis.params)
-    for i, key in enumerate(jax.random.split(jax.random.key(3), 3)):
-        layer = dict(params[f"dense_{i}"])
-        layer["bias"] = 0.3 * jax.random.normal(key, layer["bias"].shape)
-        params[f"dense_{i}"] = layer
-    cp = cp.replace(basis=cp.basis.replace(params=params))
+    cp = _with_random_biases(cp)
     keys = problem.keys(24)
     traj, err = _library(world, wp, cp, ref, keys, 24)
     out = fused_monte_carlo(world, wp, cp, ref, keys, 24, block=16, chunk=32, order="transposed", tile=64)
@@ -232,7 +242,8 @@ def test_fused_sass_counts_the_time_loop_with_its_inner_loop_per_trip():
         return f"        /*{addr:04x}*/                   {text} ;   /* 0x0 */"
 
     lines = [ins(0x0000, "MOV R1, R2"), ins(0x0010, "MOV R1, R2"), ins(0x0020, "MOV R1, R2"), ins(0x0030, "MOV R1, R2")]
-    lines += [ins(0x1000, "FADD R1, R2, R3"), ins(0x1010, "@P0 HGMMA.64x128x8 R0, gdesc"), ins(0x1020, "FMUL R1, R2, R3")]
+    lines += [ins(0x1000, "FADD R1, R2, R3"), ins(0x1010, "@P0 HGMMA.64x128x8 R0, gdesc"),
+              ins(0x1020, "FMUL R1, R2, R3")]
     lines += [ins(0x1400, "FFMA R1, R2, R3, R4"), ins(0x1410, "@P1 BRA 0x1000")]   # inner: 0x1000 .. 0x1410
     lines += [ins(0x2000, "IADD3 R1, R2, R3, RZ"), ins(0x2010, "@P2 BRA 0x800")]   # outer: 0x800 .. 0x2010
     counts = sass_per_step("\n".join(lines), trips=4)
