@@ -204,6 +204,7 @@ def _solve_2x2(a, b, c, d, r0, r1, sigma_floor):
 
 
 MLP_ORDERS = ("stream", "loop", "tiled", "transposed")
+TILED_ORDERS = ("tiled", "transposed")   # the orders with an output tile, for two hidden layers only
 
 
 def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None, zero_at=None):
@@ -255,24 +256,21 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
             raise ValueError(f"the transposed order needs two hidden layers, got {depth - 1}")
         outs = spans(pads[2], tile or chunk)
         size, finals = outs[0][1], spans(pads[3])
-        zT = z.T
-
-        def Wt(i, rows, cols, zero=zero):
-            return layer_refs[2 * i][pl.ds(rows[0] + zero, rows[1]), pl.ds(cols[0], cols[1])]
+        zT = z.T   # layer_refs hold W^T, so W(i, rows, cols) reads W^T's rows (outputs) and columns (inputs)
 
         def bt(i, rows, zero=zero):
             return layer_refs[2 * i + 1][pl.ds(rows[0] + zero, rows[1]), :]
 
         def firstT(c, zj):   # W0^T read in the tile loop too: hoisted, its tiles would hold 64 KB of shared memory
-            return dot(Wt(0, c, (0, pads[0]), zj), zT)   # the bias is in W0^T (`_padded_network`)
+            return dot(W(0, c, (0, pads[0]), zj), zT)   # the bias is in W0^T (`_padded_network`)
 
         def tileT(j, out):
             o, zj = (j * size, size), zero_at(j)
-            a = dot(Wt(1, o, ins[0], zj), act(firstT(ins[0], zj))) + bt(1, o, zj)
+            a = dot(W(1, o, ins[0], zj), act(firstT(ins[0], zj))) + bt(1, o, zj)
             for c in ins[1:]:
-                a = dot(Wt(1, o, c, zj), act(firstT(c, zj))) + a
+                a = dot(W(1, o, c, zj), act(firstT(c, zj))) + a
             h = act(a)
-            return tuple(y + dot(Wt(2, f, o, zj), h) for y, f in zip(out, finals))
+            return tuple(y + dot(W(2, f, o, zj), h) for y, f in zip(out, finals))
 
         out = jax.lax.fori_loop(0, len(outs), tileT,
                                 tuple(jnp.zeros((f[1], z.shape[0]), jnp.float32) for f in finals))
@@ -505,9 +503,9 @@ def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 1
         order = "transposed" if len(cp.basis.hidden) == 2 else "stream"
     if order not in MLP_ORDERS:
         raise ValueError(f"order must be one of {MLP_ORDERS}, got {order!r}")
-    if order in ("tiled", "transposed") and len(cp.basis.hidden) != 2:
+    tiled = order in TILED_ORDERS
+    if tiled and len(cp.basis.hidden) != 2:
         raise ValueError(f"the {order} order needs an MLP with two hidden layers, got {len(cp.basis.hidden)}")
-    tiled = order in ("tiled", "transposed")
     if tile is not None and (not tiled or not isinstance(tile, (int, np.integer)) or tile < 16 or tile & (tile - 1)):
         raise ValueError(f"tile must be a power of 2 >= 16 and only with order 'tiled' or 'transposed', got {tile!r} "
                          f"with {order!r}")

@@ -78,7 +78,7 @@ def parse_phi(phi: str) -> tuple:
         return name, None
     if not setting:
         return name, FUSED_DEFAULT
-    from envs.tracked_fused import MLP_ORDERS
+    from envs.tracked_fused import MLP_ORDERS, TILED_ORDERS
 
     numbers, dash, mode = setting.partition("-")
     try:
@@ -86,8 +86,7 @@ def parse_phi(phi: str) -> tuple:
     except ValueError:
         fused = ()
     order, tile = mode.rstrip("0123456789"), mode[len(mode.rstrip("0123456789")):]
-    tiled = order in ("tiled", "transposed")
-    if len(fused) not in (2, 3, 4) or (dash and order not in MLP_ORDERS) or (tile and not tiled):
+    if len(fused) not in (2, 3, 4) or (dash and order not in MLP_ORDERS) or (tile and order not in TILED_ORDERS):
         raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK[xSTAGES]][-ORDER] with ORDER one of "
                          f"{MLP_ORDERS} (tiled and transposed with an optional output tile, tiled128), e.g. "
                          f"dnn_fused:128x4x32 or dnn_fused:128x4x64-transposed64, got {phi!r}")

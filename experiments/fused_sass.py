@@ -37,8 +37,9 @@ import os; print(os.path.join(os.path.dirname(triton.__file__), "backends", "nvi
 """
 
 
-def triton_ir(setting: str, steps: int = 1200) -> tuple[str, tuple]:
-    """The kernel's Triton IR (text, no locations) for ``setting`` on the bench's DNN problem, lowered for CUDA."""
+def triton_ir(setting: str, steps: int = 1200) -> tuple[str, tuple, object]:
+    """(the kernel's Triton IR, text without locations, for ``setting`` on the bench's DNN problem, lowered for CUDA;
+    the parsed setting; the problem's MLPBasis)."""
     import jax._src.pallas.triton.pallas_call_registration as registration
 
     import envs.tracked_fused as tf
@@ -62,7 +63,18 @@ def triton_ir(setting: str, steps: int = 1200) -> tuple[str, tuple]:
         program.trace(problem.wp, problem.cp, problem.keys(8 * block)).lower(lowering_platforms=("cuda",))
     finally:
         registration.lowering.lower_jaxpr_to_triton_module = lower
-    return modules[-1], fused
+    return modules[-1], fused, problem.cp.basis
+
+
+def inner_trips(basis, chunk: int, order: str, tile: int | None) -> int:
+    """Trips of the step's innermost loop: the tile loop's (the second layer's padded width over the tile), the
+    loop order's (its chunks but the first), else 1."""
+    from envs.tracked_fused import TILED_ORDERS, _padded_network
+
+    pads = _padded_network(basis, chunk, tile, order == "transposed")[3]
+    if order in TILED_ORDERS:
+        return max(1, -(-pads[2] // (tile or chunk)))
+    return max(1, pads[1] // chunk - 1) if order == "loop" else 1
 
 
 def sass_per_step(sass: str, trips: int) -> collections.Counter:
@@ -93,7 +105,7 @@ def main(argv=None) -> dict:
     if not os.path.exists(args.triton_python):
         p.error(f"no python at {args.triton_python}: install triton==3.6.0 into a virtual environment and pass "
                 "--triton-python (see this module's docstring)")
-    ir, (block, warps, chunk, stages, order, tile) = triton_ir(args.setting)
+    ir, (block, warps, chunk, stages, order, tile), basis = triton_ir(args.setting)
     out = args.out or tempfile.mkdtemp(prefix="fused_sass_")
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, "kernel.ttir")
@@ -111,17 +123,7 @@ def main(argv=None) -> dict:
     with open(path + ".sass", "w") as fh:
         fh.write(sass)
     number = lambda pattern: int(m.group(1)) if (m := re.search(pattern, ptxas)) else None   # noqa: E731
-    if order in ("tiled", "transposed"):
-        from envs.tracked_fused import _padded_network
-        from experiments.bench_rollout import Problem
-        pads = _padded_network(Problem("dnn", steps=2).cp.basis, chunk, tile, order == "transposed")[3]
-        trips = max(1, -(-pads[2] // (tile or chunk)))
-    elif order == "loop":
-        from envs.tracked_fused import _padded_network
-        from experiments.bench_rollout import Problem
-        trips = max(_padded_network(Problem("dnn", steps=2).cp.basis, chunk)[3][1] // chunk - 1, 1)
-    else:
-        trips = 1
+    trips = inner_trips(basis, chunk, order, tile)
     per_step = sass_per_step(sass, trips)
     row = {"setting": args.setting, "shared_bytes": int(shared), "registers": number(r"Used (\d+) registers"),
            "stack_bytes": number(r"(\d+) bytes stack frame"), "spill_store_bytes": number(r"(\d+) bytes spill stores"),

@@ -20,8 +20,8 @@ case $budget in
   short) B=1024,65536,262144,1048576; BC=65536;                    R=2; SP=1000; TS=60;;
   tiny)  B=65536;                   BC=;                          R=2; SP=1000; TS=0;;
   micro) B=65536;                   BC=;                          R=1; SP=1000; TS=0;;
-  kernel) ;;    # the fused kernel's diagnostics: tools present, settings timed with the PTX dumped, ptxas's
-                # registers and spills per setting, Nsight Compute sections where ncu exists (~450 s)
+  kernel) ;;    # the fused kernel's diagnostics: tools present, settings timed, Nsight Compute sections on the
+                # best where ncu exists (~300 s; registers and SASS without a GPU: experiments/fused_sass.py)
   fused) ;;     # the fused kernel (envs.tracked_fused): parity, settings at 262 144 seeds, bench rows beside dnn (~400 s)
   profile) ;;   # the DNN loop with MAGIC_JAX_SMALL_OPS=0 and =1: rows, device kernels, optimised HLO (420 s)
   *) echo "budget must be full, short, tiny, micro, kernel, fused or profile, got $budget" >&2; exit 2;;
@@ -42,26 +42,16 @@ el "installed"
 if [ "$budget" = kernel ]; then
   # FS=<settings> (BLOCKxWARPSxCHUNK[xSTAGES][-ORDER], comma-separated), FT=<s> the timing step's timeout, NS=<settings>
   # the ncu step's (first two launches of each)
-  { command -v ncu nsys ptxas; ls -d /usr/local/cuda*/bin /opt/nvidia* 2>/dev/null; nvidia-smi --query-gpu=name,clocks.max.sm --format=csv
+  { command -v ncu nsys; ls -d /usr/local/cuda*/bin /opt/nvidia* 2>/dev/null; nvidia-smi --query-gpu=name,clocks.max.sm --format=csv
     python3 -c "import triton, os; print('triton', triton.__version__, os.path.dirname(triton.__file__))"
-    timeout 40 find / -xdev \( -name ptxas -o -name ncu \) -type f 2>/dev/null | head -8 >$O/found.txt; cat $O/found.txt
+    timeout 40 find / -xdev -name ncu -type f 2>/dev/null | head -8 >$O/found.txt; cat $O/found.txt
   } 2>&1 | tee $O/tools.txt
-  PTXAS=$(command -v ptxas || grep -m1 '/ptxas$' $O/found.txt); NCU=$(command -v ncu || grep -m1 '/ncu$' $O/found.txt)
-  el "tools: ptxas=$PTXAS ncu=$NCU"
-  FS=${FS:-128x4x32,128x4x32x2-loop,128x4x32x3-loop,128x4x32-tiled,128x4x32x3-tiled,128x4x64x3-tiled,256x8x32x3-tiled}
-  XLA_FLAGS=--xla_dump_to=$O/dump timeout ${FT:-320} python3 -m experiments.bench_fused --batch 262144 --settings $FS \
+  NCU=$(command -v ncu || grep -m1 '/ncu$' $O/found.txt)
+  el "tools: ncu=$NCU"
+  FS=${FS:-128x4x64-transposed64,128x4x32-tiled,128x4x32-stream}
+  timeout ${FT:-320} python3 -m experiments.bench_fused --batch 262144 --settings $FS \
     --parity-seeds ${PS:-4096} --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-600
   el "fused rc=${PIPESTATUS[0]}"; tail -3 $O/fused.err
-  mkdir -p $O/ptx
-  find $O/dump -type f | sed 's/.*\.//' | sort | uniq -c | sort -rn | head -8   # what the dump holds, by extension
-  # per function of the dumped PTX modules that hold the kernel: registers, stack, spills (ptxas -v)
-  for f in $(grep -rl tracked_fused $O/dump --include='*.ptx' 2>/dev/null | head -12); do
-    arch=$(grep -m1 -oE '^\.target sm_[0-9a-z]+' $f | cut -d' ' -f2)
-    echo "== $(basename $f) $arch $(wc -c <$f) bytes"; cp $f $O/ptx/
-    [ -n "$PTXAS" ] && timeout 60 $PTXAS -arch=$arch -v $f -o /dev/null 2>&1 | \
-      awk '/Compiling entry function/ {fn=$NF} /spill/ {sp=$0} /Used/ {print fn, $0, sp}' | grep -i "tracked\|fused"
-  done 2>&1 | tee $O/ptxas.txt | cut -c1-400
-  rm -rf $O/dump; el "ptxas"
   if [ -n "$NCU" ]; then
     export XLA_PYTHON_CLIENT_PREALLOCATE=false
     $NCU --version | tail -1
@@ -70,7 +60,7 @@ if [ "$budget" = kernel ]; then
         >$O/ncu_probe.txt 2>&1; echo "probe $n $tp rc=$?"; grep -E "==PROF==|==ERROR==|8.0|Duration" $O/ncu_probe.txt | head -4
       grep -q "Duration" $O/ncu_probe.txt && { NCU=$n; NTP=$tp; break 2; }
     done; done
-    for s in $(echo ${NS:-128x4x32,$(cat $O/best.txt 2>/dev/null)} | tr , ' ' | awk '!seen[$0]++'); do
+    for s in $(echo ${NS:-$(cat $O/best.txt 2>/dev/null)} | tr , ' ' | awk '!seen[$0]++'); do
       [ -n "$NTP" ] || break
       timeout 120 $NCU --target-processes $NTP -k regex:tracked -c 2 --section SpeedOfLight --section Occupancy \
         --section LaunchStats --section WarpStateStats --section SchedulerStats --section ComputeWorkloadAnalysis \
