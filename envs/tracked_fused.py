@@ -50,6 +50,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax.experimental import pallas as pl
+from jax.extend.core import Primitive
+from jax.interpreters import mlir
 
 from envs.tracked_analytic import TrackedAnalyticWorld
 from magic_jax.adaptation import _forgetting_integral
@@ -144,11 +146,13 @@ def _padded_width(d: int, chunk: int) -> int:
     return _pow2(d) if d <= chunk else -(-d // chunk) * chunk
 
 
-def _padded_network(basis: MLPBasis, chunk: int, tile: int | None = None, transposed: bool = False):
+def _padded_network(basis: MLPBasis, chunk: int, tile: int | None = None, transposed: bool = False,
+                    tf32: bool = False):
     """Weights and biases padded with zeros (`_padded_width`; the second hidden layer's width to a multiple of
     ``tile`` if given; ``transposed``: each layer's W^T and b as a column, for the transposed order, and the first
     layer's bias folded into W0^T as two more input columns, `_bias_columns`), the feature normalisation as (1,
-    width) rows laid out as the input z = [x, E] (x's columns: mean 0, std 1; padding: mean 0, std 1)."""
+    width) rows laid out as the input z = [x, E] (x's columns: mean 0, std 1; padding: mean 0, std 1); ``tf32``: the
+    weights rounded to TF32 (`_round_tf32`), for ``rounding="kernel"``."""
     p = basis.params
     depth = len(basis.hidden) + 1
     dims = [basis.x_dim + basis.feature_dim, *basis.hidden, basis.n * basis.m * basis.n_theta]
@@ -165,6 +169,8 @@ def _padded_network(basis: MLPBasis, chunk: int, tile: int | None = None, transp
             hi, lo = _bias_columns(b)
             Wp = Wp.at[dims[0], :dims[1]].set(hi).at[dims[0] + 1, :dims[1]].set(lo)
             bp = jnp.zeros_like(bp)
+        if tf32:   # rounded once here, as XLA's pipeline would round them in every product (`_mlp_chunks`)
+            Wp = _round_tf32(Wp)
         layers += [Wp.T, bp.T] if transposed else [Wp, bp]
     x_dim = basis.x_dim
     e_mean = jnp.zeros((1, pads[0]), jnp.float32).at[0, x_dim:dims[0]].set(basis.e_mean)
@@ -190,6 +196,62 @@ def _feature_table(terrain, width: int, x_dim: int, ones: int | None = None):
     return table if ones is None else table.at[:, ones:ones + 2].set(1.0)
 
 
+# --------------------------------------------------------------------------------------------- TF32 operands
+
+ROUNDINGS = ("kernel", "xla")
+
+
+def _round_tf32(x):
+    """x (float32) rounded to TF32 (10 mantissa bits), to nearest with ties away from zero, in two integer
+    operations: what ``cvt.rna.tf32.f32`` gives for finite x and infinities (a NaN whose payload is only in the low 13
+    bits would become an infinity)."""
+    u = jax.lax.bitcast_convert_type(x, jnp.uint32)
+    return jax.lax.bitcast_convert_type((u + jnp.uint32(0x1000)) & jnp.uint32(0xFFFFE000), jnp.float32)
+
+
+def _tf32_dot_impl(a, b):
+    return jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST, preferred_element_type=jnp.float32)
+
+
+# a @ b of operands already rounded to TF32 (`_round_tf32`): on the GPU a TF32 product that XLA does not round again;
+# elsewhere (Pallas's interpreter) the float32 product, which is exact for TF32 operands but for its sums
+_tf32_dot_p = Primitive("tracked_fused_tf32_dot")
+_tf32_dot_p.def_impl(_tf32_dot_impl)
+_tf32_dot_p.def_abstract_eval(lambda a, b: jax.core.ShapedArray((a.shape[0], b.shape[1]), jnp.float32))
+mlir.register_lowering(_tf32_dot_p, mlir.lower_fun(_tf32_dot_impl, multiple_results=False))
+_TRITON_RULE: list = []
+
+
+def _register_tf32_dot_for_triton() -> None:
+    """The Pallas Triton lowering of `_tf32_dot_p`: a ``tt.dot`` at TF32 marked ``tf32_arguments_rounded``.
+
+    XLA's Triton pipeline rounds both operands of every TF32 ``tt.dot`` to TF32 before anything else, one inline
+    ``cvt.rna.tf32.f32`` per element (3 SASS instructions on sm_90), unless the product carries that mark
+    (xla/backends/gpu/codegen/triton/transforms/round_f32_to_tf32_for_tf32_dot_pass.cc). In this kernel that is per
+    product, so the weights were rounded on every step and the first layer's input once per output tile: about 2 600
+    roundings per thread and step, 43 % of the step's instructions (``experiments.fused_sass``). With ``rounding=
+    "kernel"`` the weights are rounded once on the host and each activation once where it is made (`_round_tf32`,
+    the same numbers), and the products are marked. Pallas has no public hook for this, so the rule is registered in
+    its (private) table of Triton lowering rules, once, when a GPU program is first built."""
+    if _TRITON_RULE:
+        return
+    from jax._src.lib.mlir import ir
+    from jax._src.lib.mlir.dialects import arith
+    from jax._src.lib.triton import dialect as tt_dialect
+    from jax._src.pallas.triton import lowering as triton_lowering
+
+    def rule(ctx, a, b):
+        (out,) = ctx.avals_out
+        f32 = ir.F32Type.get()
+        zeros = tt_dialect.splat(ir.RankedTensorType.get(out.shape, f32), arith.constant(f32, 0.0))
+        product = tt_dialect.dot(a, b, zeros, input_precision=tt_dialect.InputPrecision.TF32)
+        product.owner.attributes["tf32_arguments_rounded"] = ir.UnitAttr.get()
+        return product
+
+    triton_lowering.register_lowering(_tf32_dot_p)(rule)
+    _TRITON_RULE.append(rule)
+
+
 # --------------------------------------------------------------------------------------------- the kernel
 
 def _solve_2x2(a, b, c, d, r0, r1, sigma_floor):
@@ -207,7 +269,7 @@ MLP_ORDERS = ("stream", "loop", "tiled", "transposed")
 TILED_ORDERS = ("tiled", "transposed")   # the orders with an output tile, for two hidden layers only
 
 
-def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None, zero_at=None):
+def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None, zero_at=None, rounding="xla"):
     """The MLP on a block of inputs z (block, pads[0]) with every hidden layer in column chunks of at most ``chunk``
     (each product a (block, chunk) x (chunk, chunk) tile, so no operand outgrows shared memory), the first hidden
     layer streamed: each of its chunks goes into the second layer's sums as soon as it is made. Returns the output
@@ -231,8 +293,18 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
     * "transposed" (two hidden layers only): the tiled order on the transposed layers, h^T = W^T z^T, the seeds as
       the products' columns, so that the weights are the left operand (read from shared memory) and z^T and each
       chunk of the first layer the right one (also in shared memory), not registers; ``layer_refs`` hold W^T and
-      the biases as columns (`_padded_network`)."""
+      the biases as columns (`_padded_network`).
+
+    ``rounding`` (`ROUNDINGS`): "xla" leaves the products' TF32 rounding of their operands to XLA (every product
+    rounds both, `_register_tf32_dot_for_triton`); "kernel" rounds z and each activation once where it is made
+    (`_round_tf32`; the weights come rounded, ``_padded_network(tf32=True)``) and takes the products as `_tf32_dot_p`,
+    which XLA does not round again. The numbers are the same on the GPU."""
     depth = len(pads) - 1
+    if rounding == "kernel":
+        z, act = _round_tf32(z), (lambda x, act=act: _round_tf32(act(x)))
+        dot = _tf32_dot_p.bind
+    else:
+        dot = lambda a, w: jnp.dot(a, w, preferred_element_type=jnp.float32)  # noqa: E731
 
     def spans(width, chunk=chunk):
         size = min(width, chunk)
@@ -244,7 +316,6 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
     def b(i, cols, zero=zero):
         return layer_refs[2 * i + 1][:, pl.ds(cols[0] + zero, cols[1])]
 
-    dot = lambda a, w: jnp.dot(a, w, preferred_element_type=jnp.float32)  # noqa: E731
     first = lambda c, bz=zero: dot(z, W(0, (0, pads[0]), c)) + b(0, c, bz)  # noqa: E731
     if depth == 1:
         return first((0, pads[1]))
@@ -315,7 +386,8 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
     return acc[0] if len(acc) == 1 else jnp.concatenate(acc, axis=1)
 
 
-def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap, substeps, block, order, tile):
+def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap, substeps, block, order, tile,
+                 rounding):
     n, m = 2, 2
     rows, cols = map_shape
     act = ACTIVATIONS[activation]
@@ -364,7 +436,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
                 z = (E - e_mean_ref[:, pl.ds(zero, width)]) / e_std_ref[:, pl.ds(zero, width)]
                 z = jnp.where(z_cols == 0, ((v0 - x_mean[0]) / x_std[0])[:, None], z)
                 z = jnp.where(z_cols == 1, ((v1 - x_mean[1]) / x_std[1])[:, None], z)
-                z = _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order, tile, lambda j: zero_ref[j])
+                z = _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order, tile, lambda j: zero_ref[j], rounding)
                 col = lambda j: jnp.sum(jnp.where(out_cols == j, z, 0.0), axis=1)  # noqa: E731
                 return [[[col(a * m * k + b * k + j) for j in range(k)] for b in range(m)] for a in range(n)]
 
@@ -457,7 +529,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
 
 def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, block: int = 128, num_warps: int = 4,
                       chunk: int = 64, num_stages: int = 1, order: str | None = None,
-                      tile: int | None = None, interpret: bool | None = None) -> dict:
+                      tile: int | None = None, rounding: str = "kernel", interpret: bool | None = None) -> dict:
     """``monte_carlo(world, wp, cp, make_reference, keys, n_steps)``'s per-seed metrics from one fused kernel.
 
     Each key gives the start pose (``world.reset`` on the first half of ``split(key)``) and, through
@@ -471,7 +543,9 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
     Phi's hidden layers (a power of 2 >= 16; hidden widths are padded to a multiple of it). ``num_stages``: Triton's
     software-pipelining depth (1: none); ``order``: how Phi's products are arranged (`_mlp_chunks`: "stream",
     "loop", "tiled" or "transposed"; the same sums, the transposed order with the first layer's bias inside its
-    product); ``tile``: the tiled and transposed orders' output tile (a power of 2 >= 16; default ``chunk``). The
+    product); ``tile``: the tiled and transposed orders' output tile (a power of 2 >= 16; default ``chunk``);
+    ``rounding`` (`ROUNDINGS`): where the TF32 products' operands are rounded, "kernel" (each once: the weights on the
+    host, each activation where it is made) or "xla" (XLA's pipeline, in every product; `_mlp_chunks`). The
     defaults (128 seeds, 4 warps, chunks of 64; ``order=None``: transposed for an MLP with two hidden layers, stream
     otherwise) were the fastest of the settings timed on H100s and
     H200s (BENCHMARKS.md, sixteenth session). ``interpret`` runs Pallas's interpreter (default: on a CPU), for
@@ -480,13 +554,13 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
     """
     keys = check_keys(keys)
     program = fused_program(world, wp, cp, make_reference, n_steps, block=block, num_warps=num_warps, chunk=chunk,
-                            num_stages=num_stages, order=order, tile=tile, interpret=interpret)
+                            num_stages=num_stages, order=order, tile=tile, rounding=rounding, interpret=interpret)
     return program(wp, cp, keys)
 
 
 def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 128, num_warps: int = 4,
                   chunk: int = 64, num_stages: int = 1, order: str | None = None, tile: int | None = None,
-                  interpret: bool | None = None):
+                  rounding: str = "kernel", interpret: bool | None = None):
     """The jitted ``(wp, cp, keys) -> metrics`` of `fused_monte_carlo` after checking ``wp`` and ``cp`` (pass
     params with the same settings to it: it does not check them again). One program per world, reference maker,
     ``n_steps`` and kernel setting."""
@@ -509,18 +583,21 @@ def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 1
     if tile is not None and (not tiled or not isinstance(tile, (int, np.integer)) or tile < 16 or tile & (tile - 1)):
         raise ValueError(f"tile must be a power of 2 >= 16 and only with order 'tiled' or 'transposed', got {tile!r} "
                          f"with {order!r}")
+    if rounding not in ROUNDINGS:
+        raise ValueError(f"rounding must be one of {ROUNDINGS}, got {rounding!r}")
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     interpret = jax.default_backend() == "cpu" if interpret is None else bool(interpret)
     return _fused_program(world, make_reference, int(n_steps), int(block), int(num_warps), int(chunk),
-                          int(num_stages), order, None if tile is None else int(tile), interpret)
+                          int(num_stages), order, None if tile is None else int(tile), interpret, rounding)
 
 
 _PROGRAMS: dict = {}
 
 
-def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret):
-    key = (world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret)
+def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret,
+                   rounding="kernel"):
+    key = (world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret, rounding)
     try:
         return _PROGRAMS[key]
     except TypeError:   # a reference maker that cannot be hashed: a program of its own, not cached
@@ -528,14 +605,14 @@ def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, num_
     except KeyError:
         pass
     program = jax.jit(lambda wp, cp, keys: _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps,
-                                                      chunk, num_stages, order, tile, interpret))
+                                                      chunk, num_stages, order, tile, interpret, rounding))
     if key is not None:
         _PROGRAMS[key] = program
     return program
 
 
 def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, chunk, num_stages, order, tile,
-               interpret):
+               interpret, rounding):
     n_seeds = keys.shape[0]
 
     reference = draw_references(make_reference, keys)
@@ -553,7 +630,8 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     ref = jnp.concatenate([reference.v[:, :n_steps], reference.v_dot[:, :n_steps]], axis=-1).astype(jnp.float32)
     ref = jnp.transpose(pad(ref), (1, 2, 0))                          # (T, 4, N): one row per step and channel
     basis, terrain = cp.basis, wp.terrain
-    layers, e_mean, e_std, pads = _padded_network(basis, chunk, tile, transposed=order == "transposed")
+    layers, e_mean, e_std, pads = _padded_network(basis, chunk, tile, transposed=order == "transposed",
+                                                  tf32=rounding == "kernel")
     feats = _feature_table(terrain, pads[0], basis.x_dim,
                            basis.x_dim + basis.feature_dim if order == "transposed" else None)
     eta = jnp.asarray(terrain.eta, jnp.float32)[jnp.asarray(terrain.terrain_ids).reshape(-1)]
@@ -562,7 +640,7 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     out_rows = _pow2(2 * k + 1, 8)
     kernel = _make_kernel(steps=n_steps, k=k, pads=pads, chunk=chunk, activation=basis.activation,
                           offsets=offsets, map_shape=tuple(terrain.terrain_ids.shape), wrap=world.wrap_map,
-                          substeps=world.substeps, block=block, order=order, tile=tile)
+                          substeps=world.substeps, block=block, order=order, tile=tile, rounding=rounding)
 
     whole = lambda x: pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)   # noqa: E731  every instance reads all of x
     zero = jnp.zeros((max(n_steps, pads[-2]),), jnp.int32)   # one 0 per step (and per tile), read in the loops
@@ -572,6 +650,8 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
                 whole(e_std), *[whole(x) for x in layers]]
     params = {}
     if not interpret:
+        if rounding == "kernel":
+            _register_tf32_dot_for_triton()
         from jax.experimental.pallas import triton as pl_triton
         params = {"compiler_params": pl_triton.CompilerParams(num_warps=num_warps, num_stages=num_stages)}
     out = pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((out_rows, padded), jnp.float32),

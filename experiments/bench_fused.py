@@ -3,7 +3,7 @@ per kernel setting (seeds per instance x Triton warps x column tile of Phi's lay
 the products, with an optional output tile]), on the bench's DNN-Phi problem (`experiments.bench_rollout`).
 
     python -m experiments.bench_fused [--batch 262144] [--steps 1200] [--settings 128x4x64-transposed64,128x4x32-tiled]
-                                      [--parity-seeds 4096] [--repeats 2] [--best-file PATH]
+                                      [--parity-seeds 4096] [--repeats 2] [--best-file PATH] [--compare A,B]
 
 Prints one JSON line per measurement:
 * ``parity``: both loops on the same ``--parity-seeds`` seeds x ``--steps`` steps; the relative difference of the
@@ -12,6 +12,7 @@ Prints one JSON line per measurement:
   test, `tests/test_tracked_fused.py`, checks 2e-5);
 * ``fused``: per setting, the compile and the best of ``--repeats`` calls at ``--batch`` seeds, as steps/s and ns per
   seed-step (a setting that fails to compile is reported with its error);
+* ``fused_compare`` (``--compare A,B``): two settings on the parity seeds, bit-identical or how far apart;
 * ``best``: the fastest setting (also written to ``--best-file``, for a later ``bench_rollout --phi dnn_fused:S``).
 It is meant for a GPU: on a CPU the kernel runs in Pallas's interpreter (use a small batch).
 """
@@ -50,11 +51,27 @@ def parity(problem: Problem, seeds: int, against: str = "library") -> dict:
             "finite": bool(np.isfinite(np.asarray(err)).all() and np.isfinite(np.asarray(theta)).all())}
 
 
+def compare(a: str, b: str, seeds: int, steps: int) -> dict:
+    """Two fused settings on the same seeds: whether their outputs are bit-identical, and how far apart they are
+    (e.g. ``128x4x64-transposed64`` against ``128x4x64-transposed64-xla``: the same products, the operands rounded
+    to TF32 in the kernel or by XLA's pipeline)."""
+    pa, pb = Problem(f"dnn_fused:{a}", steps), Problem(f"dnn_fused:{b}", steps)
+    keys = pa.keys(seeds)
+    (ta, ea), (tb, eb) = [jax.tree.map(np.asarray, jax.block_until_ready(p.jax_metrics()(p.wp, p.cp, keys)))
+                          for p in (pa, pb)]
+    rel = np.abs(ea - eb) / np.abs(eb)
+    return {"bench": "fused_compare", "settings": [a, b], "seeds": seeds, "steps": steps,
+            "bit_identical": bool(np.array_equal(ta, tb) and np.array_equal(ea, eb)),
+            "seeds_differing": int((np.any(ta != tb, axis=-1) | (ea != eb)).sum()),
+            "cumulative_error_rel_max": float(rel.max()), "cumulative_error_rel_median": float(np.median(rel)),
+            "theta_abs_max": float(np.abs(ta - tb).max())}
+
+
 def time_setting(setting: str, batch: int, steps: int, repeats: int) -> dict:
     problem = Problem(f"dnn_fused:{setting}", steps)
-    block, warps, chunk, stages, order, tile = problem.fused
+    block, warps, chunk, stages, order, tile, rounding = problem.fused
     row = {"bench": "fused", "setting": setting, "block": block, "num_warps": warps, "chunk": chunk,
-           "num_stages": stages, "order": order, "tile": tile, "batch": batch, "steps": steps}
+           "num_stages": stages, "order": order, "tile": tile, "rounding": rounding, "batch": batch, "steps": steps}
     keys = problem.keys(batch)
     try:
         f = problem.jax_metrics()
@@ -84,6 +101,8 @@ def main(argv=None) -> list:
     p.add_argument("--parity-seeds", type=int, default=4096, help="0: no parity run")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--best-file", default=None)
+    p.add_argument("--compare", default=None, metavar="A,B",
+                   help="two settings run on the parity seeds: bit-identical or how far apart")
     p.add_argument("--precision-check", action="store_true",
                    help="also the library's loop at default against highest matmul precision, same seeds")
     args = p.parse_args(argv)
@@ -105,6 +124,12 @@ def main(argv=None) -> list:
             emit(parity(Problem(f"dnn_fused:{best}", args.steps), args.parity_seeds))
         except Exception as e:  # noqa: BLE001  reported, and the best setting is still written
             emit({"bench": "fused_parity", "setting": best, "error": f"{type(e).__name__}: {str(e)[:400]}"})
+    if args.compare and args.parity_seeds:
+        a, b = args.compare.split(",")
+        try:
+            emit(compare(a, b, args.parity_seeds, args.steps))
+        except Exception as e:  # noqa: BLE001
+            emit({"bench": "fused_compare", "settings": [a, b], "error": f"{type(e).__name__}: {str(e)[:400]}"})
     if args.precision_check and args.parity_seeds:
         emit(parity(Problem("dnn", args.steps), args.parity_seeds, against="highest"))
     timed = [r for r in rows if r["bench"] == "fused" and "seconds" in r]

@@ -59,9 +59,10 @@ MAP_ETA = (0.7, 1.0, 0.4)           # experiments.config.BlockMapConfig's sand /
 START_BOX = (10.0, 50.0, 5.0, 25.0)  # inside the map, as the training world
 CPU_BATCHES = (1, 4, 16, 40, 256, 1024)
 PHIS = ("constant", "dnn", "dnn_table", "dnn_fused")
-# dnn_fused's seeds per kernel instance, Triton warps, column tile, pipeline stages and order of Phi's products
-# ("dnn_fused:BxWxC[xS][-ORDER]", `envs.tracked_fused.fused_program`)
-FUSED_DEFAULT = (128, 4, 64, 1, "transposed", None)   # the last: the output tile (None: CHUNK; "-tiled128")
+# dnn_fused's seeds per kernel instance, Triton warps, column tile, pipeline stages, order of Phi's products, output
+# tile (None: CHUNK; "-tiled128") and where the TF32 products' operands are rounded
+# ("dnn_fused:BxWxC[xS][-ORDER[TILE]][-ROUNDING]", `envs.tracked_fused.fused_program`)
+FUSED_DEFAULT = (128, 4, 64, 1, "transposed", None, "kernel")
 GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 
@@ -69,8 +70,8 @@ GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 def parse_phi(phi: str) -> tuple:
     """(name, fused setting or None) of a ``--phi`` entry: one of PHIS, or ``dnn_fused:BLOCKxWARPS[xCHUNK[xSTAGES]]``
-    with an optional ``-ORDER`` (the fused kernel's settings, `envs.tracked_fused.fused_program`; missing fields from
-    FUSED_DEFAULT); ``ValueError`` for anything else."""
+    with an optional ``-ORDER[TILE]`` and an optional ``-ROUNDING`` (the fused kernel's settings,
+    `envs.tracked_fused.fused_program`; missing fields from FUSED_DEFAULT); ``ValueError`` for anything else."""
     name, _, setting = phi.partition(":")
     if name not in PHIS or (setting and name != "dnn_fused"):
         raise ValueError(f"phi must be one of {PHIS} (dnn_fused:BLOCKxWARPSxCHUNK to set the kernel), got {phi!r}")
@@ -78,25 +79,30 @@ def parse_phi(phi: str) -> tuple:
         return name, None
     if not setting:
         return name, FUSED_DEFAULT
-    from envs.tracked_fused import MLP_ORDERS, TILED_ORDERS
+    from envs.tracked_fused import MLP_ORDERS, ROUNDINGS, TILED_ORDERS
 
-    numbers, dash, mode = setting.partition("-")
+    numbers, *modes = setting.split("-")
     try:
         fused = tuple(int(x) for x in numbers.split("x"))
     except ValueError:
         fused = ()
+    rounding = modes.pop() if modes and modes[-1] in ROUNDINGS else FUSED_DEFAULT[6]
+    mode = modes[0] if len(modes) == 1 else ""
     order, tile = mode.rstrip("0123456789"), mode[len(mode.rstrip("0123456789")):]
-    if len(fused) not in (2, 3, 4) or (dash and order not in MLP_ORDERS) or (tile and order not in TILED_ORDERS):
-        raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK[xSTAGES]][-ORDER] with ORDER one of "
-                         f"{MLP_ORDERS} (tiled and transposed with an optional output tile, tiled128), e.g. "
-                         f"dnn_fused:128x4x32 or dnn_fused:128x4x64-transposed64, got {phi!r}")
-    return name, fused + FUSED_DEFAULT[len(fused):4] + (order or FUSED_DEFAULT[4], int(tile) if tile else None)
+    if (len(fused) not in (2, 3, 4) or len(modes) > 1 or (modes and order not in MLP_ORDERS)
+            or (tile and order not in TILED_ORDERS)):
+        raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK[xSTAGES]][-ORDER[TILE]][-ROUNDING] with "
+                         f"ORDER one of {MLP_ORDERS} (tiled and transposed with an optional output tile, tiled128) "
+                         f"and ROUNDING one of {ROUNDINGS}, e.g. dnn_fused:128x4x32 or "
+                         f"dnn_fused:128x4x64-transposed64-xla, got {phi!r}")
+    return name, (fused + FUSED_DEFAULT[len(fused):4] + (order or FUSED_DEFAULT[4], int(tile) if tile else None)
+                  + (rounding,))
 
 
 class Problem:
     """World, params, controller and reference of one closed loop (``phi``: "constant", "dnn", "dnn_table": the
     same DNN with its first layer's feature part precomputed on the map, `magic_jax.networks.first_layer_table`, or
-    "dnn_fused[:BxWxC[xS][-ORDER]]": the same DNN loop run by `envs.tracked_fused` (``self.fused`` its setting);
+    "dnn_fused[:BxWxC[xS][-ORDER][-ROUNDING]]": the same DNN loop run by `envs.tracked_fused` (``self.fused`` its setting);
     the NumPy loop of both is the DNN's)."""
 
     def __init__(self, phi: str, steps: int):
@@ -141,9 +147,9 @@ class Problem:
         if self.fused:
             from envs.tracked_fused import fused_program
 
-            block, warps, chunk, stages, order, tile = self.fused
+            block, warps, chunk, stages, order, tile, rounding = self.fused
             program = fused_program(world, self.wp, self.cp, make_ref, steps, block=block, num_warps=warps,
-                                    chunk=chunk, num_stages=stages, order=order, tile=tile)
+                                    chunk=chunk, num_stages=stages, order=order, tile=tile, rounding=rounding)
 
             def fused(wp, cp, keys):
                 out = program(wp, cp, keys)

@@ -28,13 +28,59 @@ import tempfile
 COMPILE = r"""
 import sys, triton
 from triton.backends.compiler import GPUTarget
-path, warps, stages = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+from triton._C.libtriton import ir, passes
+path, warps, stages, xla = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1"
+if xla:   # XLA's make_ttir (a Triton IR file skips pip Triton's): canonicalise, combine dot + add, CSE, unroll
+    from triton.backends.nvidia.compiler import CUDABackend
+    ctx = ir.context()
+    ir.load_dialects(ctx)
+    CUDABackend.load_dialects(None, ctx)
+    mod = ir.parse_mlir_module(path, ctx)
+    pm = ir.pass_manager(ctx)
+    passes.common.add_inliner(pm)
+    passes.ttir.add_rewrite_tensor_pointer(pm)
+    passes.common.add_canonicalizer(pm)
+    passes.ttir.add_combine(pm)
+    passes.ttir.add_reorder_broadcast(pm)
+    passes.common.add_cse(pm)
+    passes.common.add_symbol_dce(pm)
+    passes.ttir.add_loop_unroll(pm)
+    pm.run(mod, "make_ttir")
+    path = path + ".xla.ttir"
+    open(path, "w").write(str(mod))
 k = triton.compile(path, target=GPUTarget("cuda", 90, 32), options={"num_warps": warps, "num_stages": stages})
 open(path + ".ptx", "w").write(k.asm["ptx"])
 open(path + ".ttgir", "w").write(k.asm["ttgir"])
+print(path)
 print(k.metadata.shared)
 import os; print(os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin"))
 """
+
+# XLA's Triton pipeline (xla/backends/gpu/codegen/triton/compilation_pipeline_cuda.cc, MakeTTIR) first rounds both
+# operands of every TF32 dot to TF32, element by element (round_f32_to_tf32_for_tf32_dot_pass.cc: an inline
+# ``cvt.rna.tf32.f32`` per element, 3 SASS instructions on sm_90; its marker string is in jax-cuda12-pjrt 0.10.2's
+# xla_cuda_plugin.so). `xla_ttir` writes the same rounding into the Pallas IR, so that pip's Triton compiles what XLA
+# does.
+DOT = re.compile(r"^(\s*)(%[\w.$]+) = tt\.dot (%[\w.$]+), (%[\w.$]+), (%[\w.$]+), inputPrecision = tf32 : "
+                 r"(tensor<[^>]+>) \* (tensor<[^>]+>) -> (tensor<[^>]+>)(.*)$")
+ROUND = ('{pad}{new} = tt.elementwise_inline_asm "cvt.rna.tf32.f32 $0, $1;" {{constraints = "=r,r", '
+         'packed_element = 1 : i32, pure = true}} {old} : {type} -> {type}')
+
+
+def xla_ttir(ir: str) -> str:
+    """The Triton IR with both operands of each TF32 ``tt.dot`` rounded to TF32 first, as XLA's pipeline does."""
+    out, n = [], 0
+    for line in ir.splitlines():
+        m = DOT.match(line)
+        if m:
+            pad, res, a, b, c, ta, tb, tr, rest = m.groups()
+            ra, rb, n = f"%xla_tf32_{n}", f"%xla_tf32_{n + 1}", n + 2
+            out += [ROUND.format(pad=pad, new=ra, old=a, type=ta), ROUND.format(pad=pad, new=rb, old=b, type=tb),
+                    f"{pad}{res} = tt.dot {ra}, {rb}, {c}, inputPrecision = tf32 {{tf32_arguments_rounded}} : "
+                    f"{ta} * {tb} -> {tr}{rest}"]
+        else:
+            out.append(line)
+    return "\n".join(out) + "\n"
 
 
 def triton_ir(setting: str, steps: int = 1200) -> tuple[str, tuple, object]:
@@ -46,7 +92,7 @@ def triton_ir(setting: str, steps: int = 1200) -> tuple[str, tuple, object]:
     from experiments.bench_rollout import Problem, parse_phi
 
     _, fused = parse_phi("dnn_fused:" + setting)
-    block, warps, chunk, stages, order, tile = fused
+    block, warps, chunk, stages, order, tile, rounding = fused
     lower, modules = registration.lowering.lower_jaxpr_to_triton_module, []
 
     def capture(*args, **kwargs):
@@ -58,7 +104,7 @@ def triton_ir(setting: str, steps: int = 1200) -> tuple[str, tuple, object]:
     try:
         problem = Problem("dnn", steps=steps)
         program = tf._fused_program(problem.world, problem.make_reference, steps, block, warps, chunk, stages, order,
-                                    tile, False)
+                                    tile, False, rounding)
         # several instances: with one, Triton compiles another kernel (a 632-byte stack, not 320, for the default)
         program.trace(problem.wp, problem.cp, problem.keys(8 * block)).lower(lowering_platforms=("cuda",))
     finally:
@@ -97,25 +143,29 @@ def sass_per_step(sass: str, trips: int) -> collections.Counter:
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("setting", help="BLOCKxWARPSxCHUNK[xSTAGES][-ORDER], as bench_rollout's dnn_fused:SETTING")
+    p.add_argument("setting", help="BLOCKxWARPSxCHUNK[xSTAGES][-ORDER[TILE]][-ROUNDING], as bench_rollout's "
+                                   "dnn_fused:SETTING")
     p.add_argument("--triton-python", default=os.environ.get("TRITON_PYTHON", "/tmp/tv/bin/python"),
                    help="a python with triton==3.6.0 installed (default $TRITON_PYTHON or /tmp/tv/bin/python)")
     p.add_argument("--out", default=None, help="folder for the IR, TTGIR, PTX and SASS (default: a temporary one)")
+    p.add_argument("--pip-pipeline", action="store_true",
+                   help="compile the IR as pip's Triton does an IR file (no TF32 rounding, no make_ttir passes), "
+                        "not as XLA does")
     args = p.parse_args(argv)
     if not os.path.exists(args.triton_python):
         p.error(f"no python at {args.triton_python}: install triton==3.6.0 into a virtual environment and pass "
                 "--triton-python (see this module's docstring)")
-    ir, (block, warps, chunk, stages, order, tile), basis = triton_ir(args.setting)
+    ir, (block, warps, chunk, stages, order, tile, rounding), basis = triton_ir(args.setting)
     out = args.out or tempfile.mkdtemp(prefix="fused_sass_")
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, "kernel.ttir")
     with open(path, "w") as fh:
-        fh.write(ir)
-    done = subprocess.run([args.triton_python, "-c", COMPILE, path, str(warps), str(stages)], capture_output=True,
-                          text=True)
+        fh.write(ir if args.pip_pipeline else xla_ttir(ir))
+    done = subprocess.run([args.triton_python, "-c", COMPILE, path, str(warps), str(stages),
+                           "0" if args.pip_pipeline else "1"], capture_output=True, text=True)
     if done.returncode:
         sys.exit(f"triton could not compile the kernel:\n{done.stderr[-2000:]}")
-    shared, bin_dir = done.stdout.split()[-2:]
+    path, shared, bin_dir = done.stdout.split()[-3:]
     ptxas = subprocess.run([os.path.join(bin_dir, "ptxas"), "-arch=sm_90a", "-v", path + ".ptx", "-o",
                             path + ".cubin"], capture_output=True, text=True, check=True).stderr
     sass = subprocess.run([os.path.join(bin_dir, "cuobjdump"), "-sass", path + ".cubin"], capture_output=True,

@@ -40,8 +40,8 @@ export PYTHONPATH=/tmp/site
 python3 -c "import jax, jaxlib, numpy, flax, optax; print('jax', jax.__version__, 'jaxlib', jaxlib.__version__, 'numpy', numpy.__version__, 'flax', flax.__version__, 'optax', optax.__version__, jax.devices())" 2>&1 | tail -3 | tee $O/env.txt
 el "installed"
 if [ "$budget" = kernel ]; then
-  # FS=<settings> (BLOCKxWARPSxCHUNK[xSTAGES][-ORDER], comma-separated), FT=<s> the timing step's timeout, NS=<settings>
-  # the ncu step's (first two launches of each)
+  # FS=<settings> (BLOCKxWARPSxCHUNK[xSTAGES][-ORDER[TILE]][-ROUNDING], comma-separated), FT=<s> the timing step's
+  # timeout, FC=<A,B> two settings compared on the parity seeds, NS=<settings> the ncu step's (first two launches of each)
   { command -v ncu nsys; ls -d /usr/local/cuda*/bin /opt/nvidia* 2>/dev/null; nvidia-smi --query-gpu=name,clocks.max.sm --format=csv
     python3 -c "import triton, os; print('triton', triton.__version__, os.path.dirname(triton.__file__))"
     timeout 40 find / -xdev -name ncu -type f 2>/dev/null | head -8 >$O/found.txt; cat $O/found.txt
@@ -50,7 +50,7 @@ if [ "$budget" = kernel ]; then
   el "tools: ncu=$NCU"
   FS=${FS:-128x4x64-transposed64,128x4x32-tiled,128x4x32-stream}
   timeout ${FT:-320} python3 -m experiments.bench_fused --batch 262144 --settings $FS \
-    --parity-seeds ${PS:-4096} --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-600
+    --parity-seeds ${PS:-4096} ${FC:+--compare $FC} --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-600
   el "fused rc=${PIPESTATUS[0]}"; tail -3 $O/fused.err
   if [ -n "$NCU" ]; then
     export XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -74,9 +74,9 @@ fi
 if [ "$budget" = fused ]; then
   # FS=<settings> overrides the kernel settings tried (BLOCKxWARPSxCHUNK, comma-separated); ROWS=0 skips the
   # bench_rollout rows and the profile
-  # PS=<seeds> the parity run's (0: none), PC=0 skips the precision check
+  # PS=<seeds> the parity run's (0: none), PC=0 skips the precision check, FC=<A,B> two settings compared on them
   timeout ${FT:-300} python3 -m experiments.bench_fused --batch 262144 \
-    --settings ${FS:-128x4x64-transposed64,128x4x32-tiled,128x4x32-stream} --parity-seeds ${PS:-4096} \
+    --settings ${FS:-128x4x64-transposed64,128x4x32-tiled,128x4x32-stream} --parity-seeds ${PS:-4096} ${FC:+--compare $FC} \
     $([ "${PC:-1}" = 1 ] && echo --precision-check) --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-600
   el "fused rc=${PIPESTATUS[0]}"; tail -5 $O/fused.err
   [ "${ROWS:-1}" = 0 ] && { finish; exit 0; }

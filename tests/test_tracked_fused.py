@@ -46,7 +46,8 @@ def test_fused_loop_equals_monte_carlo_on_the_bench_problem():
     keys = problem.keys(20)
     traj, err = _library(problem.world, wp, problem.cp, problem.make_reference, keys, 40)
     assert (np.asarray(traj.pose[:, :40, 0]) < 0).any()                  # positions that wrap
-    out = fused_monte_carlo(problem.world, wp, problem.cp, problem.make_reference, keys, 40, block=16)
+    out = fused_monte_carlo(problem.world, wp, problem.cp, problem.make_reference, keys, 40, block=16,
+                            rounding="xla")   # the interpreter's products in float32 (TF32: the next tests)
     _assert_same(out, traj, err, 40)
     assert out["theta"].shape == (20, 4) and out["cumulative_error"].shape == (20,)
 
@@ -95,7 +96,8 @@ def test_fused_loop_equals_monte_carlo_on_a_variant():
     assert np.asarray(traj.saturated).any()                                  # the limits clip u somewhere
     x = np.asarray(traj.pose[..., 0]) - (-1.0)
     assert (x < 0).any()                                                    # and the robots leave the map
-    out = fused_monte_carlo(world, wp, cp, make_reference, keys, steps, block=16, chunk=16)   # 3 x 2, then 2 x 2 tiles
+    out = fused_monte_carlo(world, wp, cp, make_reference, keys, steps, block=16, chunk=16,   # 3 x 2, then 2 x 2 tiles
+                            rounding="xla")
     # (order None: stream, the MLP has three hidden layers)
     _assert_same(out, traj, err, steps)
 
@@ -127,6 +129,43 @@ def test_the_kernel_lowers_to_triton(order, stages, tile):
     program = _fused_program(problem.world, problem.make_reference, 8, 128, 4, 32, stages, order, tile, False)
     text = program.trace(problem.wp, problem.cp, problem.keys(256)).lower(lowering_platforms=("cuda",)).as_text()
     assert "__gpu$xla.gpu.triton" in text
+
+
+@pytest.mark.parametrize("rounding", ["kernel", "xla"])
+def test_the_products_are_marked_rounded_only_when_the_kernel_rounds(rounding):
+    """rounding="kernel": every product in the Triton IR carries ``tf32_arguments_rounded``, so XLA's pipeline does
+    not round its operands again (`envs.tracked_fused._register_tf32_dot_for_triton`); "xla": none does. And
+    experiments.fused_sass's copy of XLA's rounding pass rounds exactly the unmarked products' operands."""
+    from experiments.fused_sass import triton_ir, xla_ttir
+
+    with jax.default_matmul_precision("default"):   # the suite's is "highest" (conftest), whose products are not TF32
+        ir = triton_ir("128x4x64-transposed64-" + rounding, steps=4)[0]
+    dots = ir.count("tt.dot ")
+    assert dots == 9     # per step: the 4 x 2 products of the tile loop and the output layer's
+    marked = ir.count("tf32_arguments_rounded")
+    assert marked == (dots if rounding == "kernel" else 0)
+    assert xla_ttir(ir).count("cvt.rna.tf32.f32") == 2 * (dots - marked)
+
+
+def test_round_tf32_rounds_to_nearest_with_ties_away_from_zero():
+    """`_round_tf32` (the kernel's and the host's TF32 rounding) against float64 arithmetic on normal numbers of
+    every scale, on exact ties, and on zeros and infinities: what cvt.rna.tf32.f32 gives."""
+    from envs.tracked_fused import _round_tf32
+
+    rng = np.random.default_rng(0)
+    x = (rng.normal(size=20000) * 10.0 ** rng.uniform(-30, 30, 20000)).astype(np.float32)
+    ties = (np.float32(1.0) + np.float32(2.0 ** -11) * np.arange(1, 200, 2, dtype=np.float32)) \
+        * np.where(np.arange(100) % 2, 1, -1).astype(np.float32)          # (1 + odd / 2^11): halfway between TF32s
+    x = np.concatenate([x, ties])
+    m, e = np.frexp(x.astype(np.float64))
+    want = (np.sign(m) * np.floor(np.abs(m) * 2.0 ** 11 + 0.5) * 2.0 ** -11 * 2.0 ** e).astype(np.float32)
+    got = np.asarray(_round_tf32(jnp.asarray(x)))
+    np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
+    assert np.all(np.abs(got[-100:]) > np.abs(x[-100:]))                    # ties away from zero
+    assert np.all(np.asarray(_round_tf32(jnp.asarray(got))) == got)          # rounding twice changes nothing
+    special = np.array([0.0, -0.0, np.inf, -np.inf], np.float32)
+    np.testing.assert_array_equal(np.asarray(_round_tf32(jnp.asarray(special))).view(np.uint32),
+                                  special.view(np.uint32))
 
 
 def _with_random_biases(cp, seed=3):
@@ -167,8 +206,16 @@ def test_the_transposed_order_equals_monte_carlo():
     cp = _with_random_biases(cp)
     keys = problem.keys(24)
     traj, err = _library(world, wp, cp, ref, keys, 24)
-    out = fused_monte_carlo(world, wp, cp, ref, keys, 24, block=16, chunk=32, order="transposed", tile=64)
+    out = fused_monte_carlo(world, wp, cp, ref, keys, 24, block=16, chunk=32, order="transposed", tile=64,
+                            rounding="xla")
     _assert_same(out, traj, err, 24)
+    # rounding="kernel" (the default): the products' operands rounded to TF32 in the kernel, exact products in the
+    # interpreter, so TF32's error and no more (theta 1.2e-4 of its scale, the cumulative error 7e-4 when written)
+    tf32 = fused_monte_carlo(world, wp, cp, ref, keys, 24, block=16, chunk=32, order="transposed", tile=64)
+    theta = np.asarray(traj.theta[:, 23])
+    d_theta = np.abs(tf32["theta"] - theta).max() / np.abs(theta).max()
+    d_err = np.abs(tf32["cumulative_error"] / err - 1).max()
+    assert 1e-6 < d_theta < 1e-3 and 1e-6 < d_err < 5e-3, (d_theta, d_err)
 
 
 def test_refusals():
@@ -201,7 +248,8 @@ def test_refusals():
             check_fusable(**args)
     for kwargs, word in [(dict(block=48), "block"), (dict(block=8), "block"), (dict(num_warps=3), "num_warps"),
                          (dict(chunk=24), "chunk"), (dict(num_stages=0), "num_stages"), (dict(order="ring"), "order"),
-                         (dict(tile=48, order="tiled"), "tile"), (dict(tile=64, order="stream"), "tile")]:
+                         (dict(tile=48, order="tiled"), "tile"), (dict(tile=64, order="stream"), "tile"),
+                         (dict(rounding="bf16"), "rounding")]:
         with pytest.raises(ValueError, match=word):
             fused_monte_carlo(world, wp, cp, ref, keys, 8, **kwargs)
     deep = cp.replace(basis=init_mlp_basis(jax.random.key(0), n=2, m=2, n_theta=4, x_dim=2, feature_dim=40,
@@ -224,11 +272,14 @@ def test_bench_settings_parse():
     assert parse_phi("dnn_fused") == ("dnn_fused", FUSED_DEFAULT)
     assert parse_phi("dnn_fused:64x8") == ("dnn_fused", (64, 8) + FUSED_DEFAULT[2:])
     assert parse_phi("dnn_fused:128x4x32")[1][3:] == FUSED_DEFAULT[3:]
-    assert parse_phi("dnn_fused:128x4x32x2-loop")[1] == (128, 4, 32, 2, "loop", None)
-    assert parse_phi("dnn_fused:128x4x64-transposed64")[1] == (128, 4, 64, 1, "transposed", 64)
-    assert parse_phi("dnn_fused:128x4x32-tiled")[1] == (128, 4, 32, 1, "tiled", None)
+    assert parse_phi("dnn_fused:128x4x32x2-loop")[1] == (128, 4, 32, 2, "loop", None, "kernel")
+    assert parse_phi("dnn_fused:128x4x64-transposed64")[1] == (128, 4, 64, 1, "transposed", 64, "kernel")
+    assert parse_phi("dnn_fused:128x4x32-tiled")[1] == (128, 4, 32, 1, "tiled", None, "kernel")
+    assert parse_phi("dnn_fused:128x4x64-transposed64-xla")[1] == (128, 4, 64, 1, "transposed", 64, "xla")
+    assert parse_phi("dnn_fused:128x4-xla")[1] == (128, 4) + FUSED_DEFAULT[2:6] + ("xla",)
     assert parse_phi("dnn") == ("dnn", None)
-    for bad in ("dnn_fused:128", "dnn_fused:128x4-ring", "dnn_fused:128x4-loop64", "dnn_fused:axb", "dnn:128x4"):
+    for bad in ("dnn_fused:128", "dnn_fused:128x4-ring", "dnn_fused:128x4-loop64", "dnn_fused:axb", "dnn:128x4",
+                "dnn_fused:128x4-xla-tiled", "dnn_fused:128x4-tiled-stream", "dnn_fused:128x4-tiled-bf16"):
         with pytest.raises(ValueError):
             parse_phi(bad)
 
