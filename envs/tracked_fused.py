@@ -265,8 +265,9 @@ def _solve_2x2(a, b, c, d, r0, r1, sigma_floor):
     return ct * w0 + st * w1, -st * w0 + ct * w1   # Rot(theta)^T w
 
 
-MLP_ORDERS = ("stream", "loop", "tiled", "transposed")
-TILED_ORDERS = ("tiled", "transposed")   # the orders with an output tile, for two hidden layers only
+MLP_ORDERS = ("stream", "loop", "tiled", "transposed", "resident")
+TILED_ORDERS = ("tiled", "transposed", "resident")   # the orders with an output tile, for two hidden layers only
+TRANSPOSED_ORDERS = ("transposed", "resident")       # the orders on W^T z^T (`_padded_network(transposed=True)`)
 
 
 def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None, zero_at=None, rounding="xla"):
@@ -293,7 +294,10 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
     * "transposed" (two hidden layers only): the tiled order on the transposed layers, h^T = W^T z^T, the seeds as
       the products' columns, so that the weights are the left operand (read from shared memory) and z^T and each
       chunk of the first layer the right one (also in shared memory), not registers; ``layer_refs`` hold W^T and
-      the biases as columns (`_padded_network`).
+      the biases as columns (`_padded_network`);
+    * "resident" (two hidden layers only): the transposed order with the first layer made once per step, before the
+      tile loop, not once per output tile: Triton keeps its chunks in shared memory for the loop (all of them: 128
+      KB for 128 seeds and the bench's 256 padded units, so one instance fits on an SM, not two).
 
     ``rounding`` (`ROUNDINGS`): "xla" leaves the products' TF32 rounding of their operands to XLA (every product
     rounds both, `_register_tf32_dot_for_triton`); "kernel" rounds z and each activation once where it is made
@@ -322,9 +326,9 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
     # layers 0 and 1: stream layer 0's chunks into layer 1's sums
     outs = spans(pads[2])
     ins = spans(pads[1])
-    if order == "transposed":
+    if order in TRANSPOSED_ORDERS:
         if depth != 3:
-            raise ValueError(f"the transposed order needs two hidden layers, got {depth - 1}")
+            raise ValueError(f"the {order} order needs two hidden layers, got {depth - 1}")
         outs = spans(pads[2], tile or chunk)
         size, finals = outs[0][1], spans(pads[3])
         zT = z.T   # layer_refs hold W^T, so W(i, rows, cols) reads W^T's rows (outputs) and columns (inputs)
@@ -335,11 +339,14 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
         def firstT(c, zj):   # W0^T read in the tile loop too: hoisted, its tiles would hold 64 KB of shared memory
             return dot(W(0, c, (0, pads[0]), zj), zT)   # the bias is in W0^T (`_padded_network`)
 
+        made = [act(firstT(c, zero)) for c in ins] if order == "resident" else None
+
         def tileT(j, out):
             o, zj = (j * size, size), zero_at(j)
-            a = dot(W(1, o, ins[0], zj), act(firstT(ins[0], zj))) + bt(1, o, zj)
-            for c in ins[1:]:
-                a = dot(W(1, o, c, zj), act(firstT(c, zj))) + a
+            h1 = (lambda i, c: made[i]) if made else (lambda i, c: act(firstT(c, zj)))   # noqa: E731
+            a = dot(W(1, o, ins[0], zj), h1(0, ins[0])) + bt(1, o, zj)
+            for i, c in enumerate(ins[1:], 1):
+                a = dot(W(1, o, c, zj), h1(i, c)) + a
             h = act(a)
             return tuple(y + dot(W(2, f, o, zj), h) for y, f in zip(out, finals))
 
@@ -630,10 +637,10 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     ref = jnp.concatenate([reference.v[:, :n_steps], reference.v_dot[:, :n_steps]], axis=-1).astype(jnp.float32)
     ref = jnp.transpose(pad(ref), (1, 2, 0))                          # (T, 4, N): one row per step and channel
     basis, terrain = cp.basis, wp.terrain
-    layers, e_mean, e_std, pads = _padded_network(basis, chunk, tile, transposed=order == "transposed",
+    layers, e_mean, e_std, pads = _padded_network(basis, chunk, tile, transposed=order in TRANSPOSED_ORDERS,
                                                   tf32=rounding == "kernel")
     feats = _feature_table(terrain, pads[0], basis.x_dim,
-                           basis.x_dim + basis.feature_dim if order == "transposed" else None)
+                           basis.x_dim + basis.feature_dim if order in TRANSPOSED_ORDERS else None)
     eta = jnp.asarray(terrain.eta, jnp.float32)[jnp.asarray(terrain.terrain_ids).reshape(-1)]
     offsets, consts = _constants(world, wp, cp)
     k = basis.n_theta

@@ -115,9 +115,9 @@ def triton_ir(setting: str, steps: int = 1200) -> tuple[str, tuple, object]:
 def inner_trips(basis, chunk: int, order: str, tile: int | None) -> int:
     """Trips of the step's innermost loop: the tile loop's (the second layer's padded width over the tile), the
     loop order's (its chunks but the first), else 1."""
-    from envs.tracked_fused import TILED_ORDERS, _padded_network
+    from envs.tracked_fused import TILED_ORDERS, TRANSPOSED_ORDERS, _padded_network
 
-    pads = _padded_network(basis, chunk, tile, order == "transposed")[3]
+    pads = _padded_network(basis, chunk, tile, order in TRANSPOSED_ORDERS)[3]
     if order in TILED_ORDERS:
         return max(1, -(-pads[2] // (tile or chunk)))
     return max(1, pads[1] // chunk - 1) if order == "loop" else 1

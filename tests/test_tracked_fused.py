@@ -121,7 +121,7 @@ def test_solve_2x2_equals_the_library_solve():
 
 
 @pytest.mark.parametrize("order,stages,tile", [("stream", 1, None), ("loop", 2, None), ("tiled", 1, 128),
-                                               ("transposed", 1, 64)])
+                                               ("transposed", 1, 64), ("resident", 1, 64)])
 def test_the_kernel_lowers_to_triton(order, stages, tile):
     """The GPU form (no interpreter) lowers to a Triton kernel in every order of Phi's products: every operation of
     the step has a Triton rule (cross-platform lowering on this CPU; the GPU's compiler takes it from there)."""
@@ -180,8 +180,8 @@ def _with_random_biases(cp, seed=3):
 
 
 def test_the_orders_of_phis_products_agree():
-    """"loop" and "tiled" make the same sums in the same order as "stream", biases included: bit-identical in the
-    interpreter (a wider output tile than the chunk is checked against the library in the transposed order's
+    """"loop" and "tiled" make the same sums in the same order as "stream", biases included, and "resident" those of
+    "transposed": bit-identical in the interpreter (a wider output tile than the chunk is checked against the library in the transposed order's
     test)."""
     problem = Problem("dnn", steps=13)
     world, wp, ref = problem.world, problem.wp, problem.make_reference
@@ -193,6 +193,10 @@ def test_the_orders_of_phis_products_agree():
         out = run(**kwargs)
         for name in stream:
             np.testing.assert_array_equal(out[name], stream[name], err_msg=f"{kwargs} {name}")
+    # "resident" makes the transposed order's sums, its first layer once per step: bit-identical to it
+    transposed, resident = run(order="transposed", tile=64), run(order="resident", tile=64)
+    for name in transposed:
+        np.testing.assert_array_equal(resident[name], transposed[name], err_msg=name)
 
 
 def test_the_transposed_order_equals_monte_carlo():
