@@ -420,7 +420,6 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
             size_x = jnp.float32(cols) * cell       # map_position's size, float32 as there
             size_y = jnp.float32(rows) * cell
             z_cols = jax.lax.broadcasted_iota(jnp.int32, (block, e_mean_ref.shape[1]), 1)
-            out_cols = jax.lax.broadcasted_iota(jnp.int32, (block, out_pad), 1)
 
             def cell_of(x, y):
                 col = jnp.clip(jnp.floor((x - ox) / cell).astype(jnp.int32), 0, cols - 1)
@@ -444,8 +443,10 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
                 z = jnp.where(z_cols == 0, ((v0 - x_mean[0]) / x_std[0])[:, None], z)
                 z = jnp.where(z_cols == 1, ((v1 - x_mean[1]) / x_std[1])[:, None], z)
                 z = _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order, tile, lambda j: zero_ref[j], rounding)
-                col = lambda j: jnp.sum(jnp.where(out_cols == j, z, 0.0), axis=1)  # noqa: E731
-                return [[[col(a * m * k + b * k + j) for j in range(k)] for b in range(m)] for a in range(n)]
+                # the output's columns as per-seed vectors: its rows split apart (Triton's split, in halves), not one
+                # masked sum per column (which took 1 100 of the step's 8 900 SASS instructions per warp)
+                cols_ = [r.reshape(block) for r in jnp.split(z.T, out_pad, axis=0)]
+                return [[[cols_[a * m * k + b * k + j] for j in range(k)] for b in range(m)] for a in range(n)]
 
             def f(px, py, psi, v0, v1, Bu0, Bu1):
                 cs, sn = jnp.cos(psi), jnp.sin(psi)
