@@ -537,7 +537,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
 
 def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, block: int = 128, num_warps: int = 4,
                       chunk: int = 64, num_stages: int = 1, order: str | None = None,
-                      tile: int | None = None, rounding: str = "kernel", interpret: bool | None = None) -> dict:
+                      tile: int | None = None, rounding: str = "xla", interpret: bool | None = None) -> dict:
     """``monte_carlo(world, wp, cp, make_reference, keys, n_steps)``'s per-seed metrics from one fused kernel.
 
     Each key gives the start pose (``world.reset`` on the first half of ``split(key)``) and, through
@@ -552,8 +552,10 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
     software-pipelining depth (1: none); ``order``: how Phi's products are arranged (`_mlp_chunks`: "stream",
     "loop", "tiled" or "transposed"; the same sums, the transposed order with the first layer's bias inside its
     product); ``tile``: the tiled and transposed orders' output tile (a power of 2 >= 16; default ``chunk``);
-    ``rounding`` (`ROUNDINGS`): where the TF32 products' operands are rounded, "kernel" (each once: the weights on the
-    host, each activation where it is made) or "xla" (XLA's pipeline, in every product; `_mlp_chunks`). The
+    ``rounding`` (`ROUNDINGS`): where the TF32 products' operands are rounded, "xla" (XLA's pipeline, in every
+    product) or "kernel" (each once: the weights on the host, each activation where it is made; `_mlp_chunks`:
+    about 30 % fewer instructions per step as compiled for sm_90a on this CPU, not yet timed on a GPU, so not the
+    default). The
     defaults (128 seeds, 4 warps, chunks of 64; ``order=None``: transposed for an MLP with two hidden layers, stream
     otherwise) were the fastest of the settings timed on H100s and
     H200s (BENCHMARKS.md, sixteenth session). ``interpret`` runs Pallas's interpreter (default: on a CPU), for
@@ -568,7 +570,7 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
 
 def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 128, num_warps: int = 4,
                   chunk: int = 64, num_stages: int = 1, order: str | None = None, tile: int | None = None,
-                  rounding: str = "kernel", interpret: bool | None = None):
+                  rounding: str = "xla", interpret: bool | None = None):
     """The jitted ``(wp, cp, keys) -> metrics`` of `fused_monte_carlo` after checking ``wp`` and ``cp`` (pass
     params with the same settings to it: it does not check them again). One program per world, reference maker,
     ``n_steps`` and kernel setting."""
@@ -604,7 +606,7 @@ _PROGRAMS: dict = {}
 
 
 def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret,
-                   rounding="kernel"):
+                   rounding="xla"):
     key = (world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret, rounding)
     try:
         return _PROGRAMS[key]

@@ -62,7 +62,7 @@ PHIS = ("constant", "dnn", "dnn_table", "dnn_fused")
 # dnn_fused's seeds per kernel instance, Triton warps, column tile, pipeline stages, order of Phi's products, output
 # tile (None: CHUNK; "-tiled128") and where the TF32 products' operands are rounded
 # ("dnn_fused:BxWxC[xS][-ORDER[TILE]][-ROUNDING]", `envs.tracked_fused.fused_program`)
-FUSED_DEFAULT = (128, 4, 64, 1, "transposed", None, "kernel")
+FUSED_DEFAULT = (128, 4, 64, 1, "transposed", None, "xla")
 GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 
@@ -94,7 +94,7 @@ def parse_phi(phi: str) -> tuple:
         raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK[xSTAGES]][-ORDER[TILE]][-ROUNDING] with "
                          f"ORDER one of {MLP_ORDERS} (tiled and transposed with an optional output tile, tiled128) "
                          f"and ROUNDING one of {ROUNDINGS}, e.g. dnn_fused:128x4x32 or "
-                         f"dnn_fused:128x4x64-transposed64-xla, got {phi!r}")
+                         f"dnn_fused:128x4x64-resident64-kernel, got {phi!r}")
     return name, (fused + FUSED_DEFAULT[len(fused):4] + (order or FUSED_DEFAULT[4], int(tile) if tile else None)
                   + (rounding,))
 
