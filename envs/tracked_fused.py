@@ -7,12 +7,12 @@ kernel runs a block of seeds through every step: the state (pose, velocity, thet
 u and H) stays on chip for the whole run, Phi's layers in registers and shared memory, and each step reads only
 the reference sample, the feature rows under the tracks, eta under the centre and the weights (from L2).
 
-Measured on an H100 (BENCHMARKS.md, sixteenth session), with the default setting (128 seeds x 4 warps, the
-transposed order in tiles of 64): 5.3e8 closed-loop steps/s at 65 536 seeds, 5.6e8 at 262 144 (2.3x the XLA loop in
-the same run) and 5.7e8 at 1 048 576, 18 % of the roofline. Its HBM traffic is a few floats per seed-step; it is
-bound by latency: 255 registers per thread (with spills) allow two blocks per SM, and each step's 32 warpgroup
-products (64 x 64 x 128, the first layer recomputed for each of the second layer's 4 output tiles) are waited on
-one by one. It is opt-in (``bench_rollout --phi dnn_fused``) and no experiment uses it;
+Measured on an H100 (BENCHMARKS.md, seventeenth session), with the default setting (128 seeds x 4 warps, the
+resident order in tiles of 64, the products' operands rounded in the kernel): 6.8e8 closed-loop steps/s at 65 536
+seeds, 7.3e8 at 262 144 (3.0x the XLA loop in the same run) and 7.5e8 at 1 048 576, 24.4 % of the roofline. Its HBM
+traffic is a few floats per seed-step; it is bound by latency: the first layer's chunks fill 128 KB of shared
+memory, so one block of 4 warps runs per SM, and each step's 20 warpgroup products (64 x 64 x 128) are waited on one
+by one. It is opt-in (``bench_rollout --phi dnn_fused``) and no experiment uses it;
 ``python -m experiments.fused_sass SETTING`` reports registers, spills and SASS per step without a GPU.
 
 It computes what ``monte_carlo`` computes for this one configuration, in other words:
@@ -302,7 +302,8 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
     ``rounding`` (`ROUNDINGS`): "xla" leaves the products' TF32 rounding of their operands to XLA (every product
     rounds both, `_register_tf32_dot_for_triton`); "kernel" rounds z and each activation once where it is made
     (`_round_tf32`; the weights come rounded, ``_padded_network(tf32=True)``) and takes the products as `_tf32_dot_p`,
-    which XLA does not round again. The numbers are the same on the GPU."""
+    which XLA does not round again. The numbers are the same on the GPU (bit-identical on an H100, BENCHMARKS.md,
+    seventeenth session)."""
     depth = len(pads) - 1
     if rounding == "kernel":
         z, act = _round_tf32(z), (lambda x, act=act: _round_tf32(act(x)))
@@ -537,7 +538,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
 
 def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, block: int = 128, num_warps: int = 4,
                       chunk: int = 64, num_stages: int = 1, order: str | None = None,
-                      tile: int | None = None, rounding: str = "xla", interpret: bool | None = None) -> dict:
+                      tile: int | None = None, rounding: str = "kernel", interpret: bool | None = None) -> dict:
     """``monte_carlo(world, wp, cp, make_reference, keys, n_steps)``'s per-seed metrics from one fused kernel.
 
     Each key gives the start pose (``world.reset`` on the first half of ``split(key)``) and, through
@@ -552,13 +553,13 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
     software-pipelining depth (1: none); ``order``: how Phi's products are arranged (`_mlp_chunks`: "stream",
     "loop", "tiled" or "transposed"; the same sums, the transposed order with the first layer's bias inside its
     product); ``tile``: the tiled and transposed orders' output tile (a power of 2 >= 16; default ``chunk``);
-    ``rounding`` (`ROUNDINGS`): where the TF32 products' operands are rounded, "xla" (XLA's pipeline, in every
-    product) or "kernel" (each once: the weights on the host, each activation where it is made; `_mlp_chunks`:
-    about 30 % fewer instructions per step as compiled for sm_90a on this CPU, not yet timed on a GPU, so not the
-    default). The
-    defaults (128 seeds, 4 warps, chunks of 64; ``order=None``: transposed for an MLP with two hidden layers, stream
-    otherwise) were the fastest of the settings timed on H100s and
-    H200s (BENCHMARKS.md, sixteenth session). ``interpret`` runs Pallas's interpreter (default: on a CPU), for
+    ``rounding`` (`ROUNDINGS`): where the TF32 products' operands are rounded, "kernel" (each once: the weights on
+    the host, each activation where it is made) or "xla" (XLA's pipeline, in every product); the same numbers
+    (`_mlp_chunks`). The
+    defaults (128 seeds, 4 warps, chunks of 64, rounding in the kernel; ``order=None``: resident for an MLP with two
+    hidden layers whose first layer fits in 128 KB of shared memory, transposed for a wider one, stream for any other
+    depth) were the fastest of the settings timed on H100s and H200s (BENCHMARKS.md, sixteenth and seventeenth
+    sessions). ``interpret`` runs Pallas's interpreter (default: on a CPU), for
     tests. Call it with concrete params: it checks their values (`check_fusable`), then runs `fused_program`'s
     jitted program.
     """
@@ -570,7 +571,7 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
 
 def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 128, num_warps: int = 4,
                   chunk: int = 64, num_stages: int = 1, order: str | None = None, tile: int | None = None,
-                  rounding: str = "xla", interpret: bool | None = None):
+                  rounding: str = "kernel", interpret: bool | None = None):
     """The jitted ``(wp, cp, keys) -> metrics`` of `fused_monte_carlo` after checking ``wp`` and ``cp`` (pass
     params with the same settings to it: it does not check them again). One program per world, reference maker,
     ``n_steps`` and kernel setting."""
@@ -583,8 +584,11 @@ def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 1
         raise ValueError(f"chunk must be a power of 2 >= 16, got {chunk}")
     if not isinstance(num_stages, (int, np.integer)) or num_stages < 1:
         raise ValueError(f"num_stages must be an integer >= 1, got {num_stages}")
-    if order is None:   # the fastest measured for two hidden layers (BENCHMARKS.md, sixteenth session)
-        order = "transposed" if len(cp.basis.hidden) == 2 else "stream"
+    if order is None:   # the fastest measured for two hidden layers (BENCHMARKS.md, seventeenth session)
+        order = "stream"
+        if len(cp.basis.hidden) == 2:   # resident if the first layer's chunks fit in 128 KB of shared memory
+            width = _padded_width(cp.basis.hidden[0], chunk)
+            order = "resident" if 4 * width * block <= 128 * 1024 else "transposed"
     if order not in MLP_ORDERS:
         raise ValueError(f"order must be one of {MLP_ORDERS}, got {order!r}")
     tiled = order in TILED_ORDERS
@@ -606,7 +610,7 @@ _PROGRAMS: dict = {}
 
 
 def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret,
-                   rounding="xla"):
+                   rounding="kernel"):
     key = (world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret, rounding)
     try:
         return _PROGRAMS[key]

@@ -62,7 +62,7 @@ PHIS = ("constant", "dnn", "dnn_table", "dnn_fused")
 # dnn_fused's seeds per kernel instance, Triton warps, column tile, pipeline stages, order of Phi's products, output
 # tile (None: CHUNK; "-tiled128") and where the TF32 products' operands are rounded
 # ("dnn_fused:BxWxC[xS][-ORDER[TILE]][-ROUNDING]", `envs.tracked_fused.fused_program`)
-FUSED_DEFAULT = (128, 4, 64, 1, "transposed", None, "xla")
+FUSED_DEFAULT = (128, 4, 64, 1, "resident", None, "kernel")
 GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 

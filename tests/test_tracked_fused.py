@@ -188,7 +188,7 @@ def test_the_orders_of_phis_products_agree():
     cp = _with_random_biases(problem.cp)
     keys = problem.keys(16)
     run = lambda **kw: fused_monte_carlo(world, wp, cp, ref, keys, 12, block=16, chunk=32,   # noqa: E731
-                                         rounding="kernel", **kw)   # operands rounded to TF32 (the default's are not)
+                                         rounding="kernel", **kw)   # operands rounded to TF32, as by default
     stream = run(order="stream")
     for kwargs in (dict(order="loop"), dict(order="tiled")):
         out = run(**kwargs)
@@ -278,11 +278,11 @@ def test_bench_settings_parse():
     assert parse_phi("dnn_fused") == ("dnn_fused", FUSED_DEFAULT)
     assert parse_phi("dnn_fused:64x8") == ("dnn_fused", (64, 8) + FUSED_DEFAULT[2:])
     assert parse_phi("dnn_fused:128x4x32")[1][3:] == FUSED_DEFAULT[3:]
-    assert parse_phi("dnn_fused:128x4x32x2-loop")[1] == (128, 4, 32, 2, "loop", None, "xla")
-    assert parse_phi("dnn_fused:128x4x64-transposed64")[1] == (128, 4, 64, 1, "transposed", 64, "xla")
-    assert parse_phi("dnn_fused:128x4x32-tiled")[1] == (128, 4, 32, 1, "tiled", None, "xla")
+    assert parse_phi("dnn_fused:128x4x32x2-loop")[1] == (128, 4, 32, 2, "loop", None, "kernel")
+    assert parse_phi("dnn_fused:128x4x64-transposed64")[1] == (128, 4, 64, 1, "transposed", 64, "kernel")
+    assert parse_phi("dnn_fused:128x4x32-tiled")[1] == (128, 4, 32, 1, "tiled", None, "kernel")
     assert parse_phi("dnn_fused:128x4x64-resident64-kernel")[1] == (128, 4, 64, 1, "resident", 64, "kernel")
-    assert parse_phi("dnn_fused:128x4-kernel")[1] == (128, 4) + FUSED_DEFAULT[2:6] + ("kernel",)
+    assert parse_phi("dnn_fused:128x4-xla")[1] == (128, 4) + FUSED_DEFAULT[2:6] + ("xla",)
     assert parse_phi("dnn") == ("dnn", None)
     for bad in ("dnn_fused:128", "dnn_fused:128x4-ring", "dnn_fused:128x4-loop64", "dnn_fused:axb", "dnn:128x4",
                 "dnn_fused:128x4-xla-tiled", "dnn_fused:128x4-tiled-stream", "dnn_fused:128x4-tiled-bf16"):
