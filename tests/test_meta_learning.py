@@ -310,9 +310,11 @@ def test_training_recovers_known_basis():
     window cost falls >= 10x, and the learned Phi theta* reproduces Phi_true theta on held-out windows."""
     log, _, truth = dataset.synthetic_log(jax.random.key(7), num_trajectories=4, num_steps=4000, feature_dim=4,
                                           noise_std=0.01, theta_hold_s=60.0)
-    config = ml.TrainConfig(steps=600, hidden=(64, 64), window_max_s=10.0, chunk_s=20.0, chunks_per_step=8,
+    # 400 steps (measured: the held-out cost falls 51x and the relative error is 0.074; at 600 steps 58x and 0.067;
+    # at 250 steps 0.114, which fails)
+    config = ml.TrainConfig(steps=400, hidden=(64, 64), window_max_s=10.0, chunk_s=20.0, chunks_per_step=8,
                             batch_windows=64, val_windows=256, log_every=50, eval_every=100,
-                            checkpoint_every=600, learning_rate=5e-3)
+                            checkpoint_every=400, learning_rate=5e-3)
     result = ml.train(config, log)
     val = [h["val_loss"] for h in result.history if "val_loss" in h]
     assert val[-1] < val[0] / 10, val
