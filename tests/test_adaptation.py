@@ -339,6 +339,11 @@ def test_exact_and_euler_discretisations_are_both_first_order(law, sign):
             assert (np.abs(order - 1.0) < 0.15).all(), (discretisation, order)  # ... at first order
 
 
+# dt is an argument of the jitted step (a weak float32 scalar, as the Python float is eagerly): one compile per
+# discretisation for every step size, where the eager step compiled its lax.cond anew for each dt
+_jit_step = jax.jit(adaptation_step)
+
+
 @pytest.mark.parametrize("law", ["full", "diagonal"])
 def test_exact_step_keeps_gamma_positive_and_theta_contracting_at_any_step_size(law):
     """One prediction step (Kalman sign, lambda = 0, s = 0, no Q) from theta = 0 towards theta* = 1, at step sizes
@@ -354,8 +359,8 @@ def test_exact_step_keeps_gamma_positive_and_theta_contracting_at_any_step_size(
         out = {}
         for disc in ("exact", "euler"):
             cfg = AdaptationConfig(law=law, gamma_sign=-1, discretisation=disc)
-            st = adaptation_step(init_adaptation(jnp.zeros(k), gains), H, H @ theta_star, H, jnp.zeros(k), dt, gains,
-                                 cfg, jnp.zeros(k))
+            st = _jit_step(init_adaptation(jnp.zeros(k), gains), H, H @ theta_star, H, jnp.zeros(k), dt, gains,
+                           cfg, jnp.zeros(k))
             G = np.asarray(st.Gamma, np.float64)
             out[disc] = (np.linalg.eigvalsh(0.5 * (G + G.T)).min(), np.abs(np.asarray(st.theta) - 1.0).max(), G)
         eig, err, G = out["exact"]
