@@ -1,14 +1,17 @@
 """The fused kernel (`envs.tracked_fused`) as Triton compiles it for an H100/H200, without a GPU: registers, spills,
 shared memory and SASS instructions per step, for a kernel setting.
 
-    python -m experiments.fused_sass 128x4x64-transposed64 [--triton-python /tmp/tv/bin/python] [--out DIR]
+    python -m experiments.fused_sass 128x4x64-resident64-kernel [--triton-python /tmp/tv/bin/python] [--out DIR]
+                                     [--pip-pipeline]
 
 Pallas lowers the kernel for CUDA on this CPU (its Triton IR); a Triton from pip (not a project dependency: install
 ``triton==3.6.0`` into a separate virtual environment, e.g. ``python -m venv /tmp/tv && /tmp/tv/bin/pip install
-triton==3.6.0``, and pass its python) compiles that IR for sm_90a, and its bundled ``ptxas -v`` and ``cuobjdump
--sass`` report on the result. Pip's Triton is not the one inside XLA that compiles the kernel on the GPU (on the
-fifteenth session's kernel it reported a 1 344-byte stack where Nsight Compute measured 1 168), so read the numbers
-as directions for a change, and time the change on a GPU (BENCHMARKS.md, sixteenth session).
+triton==3.6.0``, and pass its python) compiles that IR for sm_90a as XLA's Triton pipeline does: first XLA's
+rounding of every unmarked TF32 product's operands (`xla_ttir`), then Triton's ``make_ttir`` passes (pip's Triton
+skips them for an IR file; ``--pip-pipeline`` compiles it so). Its bundled ``ptxas -v`` and ``cuobjdump -sass``
+report on the result. Pip's Triton is still not the one inside XLA (on the fifteenth session's kernel it reported a
+1 344-byte stack where Nsight Compute measured 1 168), so read the numbers as directions for a change, and time the
+change on a GPU (BENCHMARKS.md, sixteenth and seventeenth sessions).
 
 Prints one JSON line: the setting, shared memory, registers, stack and spill bytes (ptxas), and the SASS
 instructions per warp and step: the time loop's body with its innermost loop counted once per trip (``trips``: the
