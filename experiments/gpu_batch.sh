@@ -48,7 +48,7 @@ if [ "$budget" = kernel ]; then
   } 2>&1 | tee $O/tools.txt
   NCU=$(command -v ncu || grep -m1 '/ncu$' $O/found.txt)
   el "tools: ncu=$NCU"
-  FS=${FS:-128x4x64-transposed64,128x4x32-tiled,128x4x32-stream}
+  FS=${FS:-128x4x64-resident64-kernel,128x4x64-transposed64-kernel,128x4x64-transposed64-xla}
   timeout ${FT:-320} python3 -m experiments.bench_fused --batch 262144 --settings $FS \
     --parity-seeds ${PS:-4096} ${FC:+--compare $FC} --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-600
   el "fused rc=${PIPESTATUS[0]}"; tail -3 $O/fused.err
@@ -76,11 +76,11 @@ if [ "$budget" = fused ]; then
   # bench_rollout rows and the profile
   # PS=<seeds> the parity run's (0: none), PC=0 skips the precision check, FC=<A,B> two settings compared on them
   timeout ${FT:-300} python3 -m experiments.bench_fused --batch 262144 \
-    --settings ${FS:-128x4x64-transposed64,128x4x32-tiled,128x4x32-stream} --parity-seeds ${PS:-4096} ${FC:+--compare $FC} \
+    --settings ${FS:-128x4x64-resident64-kernel,128x4x64-transposed64-kernel,128x4x64-transposed64-xla} --parity-seeds ${PS:-4096} ${FC:+--compare $FC} \
     $([ "${PC:-1}" = 1 ] && echo --precision-check) --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-600
   el "fused rc=${PIPESTATUS[0]}"; tail -5 $O/fused.err
   [ "${ROWS:-1}" = 0 ] && { finish; exit 0; }
-  best=$(cat $O/best.txt 2>/dev/null || echo 128x4x64-transposed64)
+  best=$(cat $O/best.txt 2>/dev/null || echo 128x4x64-resident64-kernel)
   # the XLA loop's 1 048 576 seeds need 66 GB (more than an H100 has); the fused loop's about 40 GB
   timeout 150 python3 -m experiments.bench_rollout --phi dnn,dnn_fused:$best --batches 65536,262144 \
     --numpy-max 0 --repeats 2 2>$O/rollout_fused.err | tee $O/rollout_fused.jsonl | cut -c1-400
