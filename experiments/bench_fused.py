@@ -2,7 +2,8 @@
 per kernel setting (seeds per instance x Triton warps x column tile of Phi's layers [x pipeline stages][-ORDER of
 the products, with an optional output tile]), on the bench's DNN-Phi problem (`experiments.bench_rollout`).
 
-    python -m experiments.bench_fused [--batch 262144] [--steps 1200] [--settings 128x4x64-resident64-kernel,128x4x64-transposed64-xla]
+    python -m experiments.bench_fused [--batch 262144] [--steps 1200]
+                                      [--settings 128x4x64-resident64-kernel,128x4x64-transposed64-xla]
                                       [--parity-seeds 4096] [--repeats 2] [--best-file PATH] [--compare A,B]
 
 Prints one JSON line per measurement:
@@ -53,8 +54,8 @@ def parity(problem: Problem, seeds: int, against: str = "library") -> dict:
 
 def compare(a: str, b: str, seeds: int, steps: int) -> dict:
     """Two fused settings on the same seeds: whether their outputs are bit-identical, and how far apart they are
-    (e.g. ``128x4x64-transposed64-kernel`` against ``128x4x64-transposed64-xla``: the same products, the operands rounded
-    to TF32 in the kernel or by XLA's pipeline)."""
+    (e.g. ``128x4x64-transposed64-kernel`` against ``128x4x64-transposed64-xla``: the same products, the operands
+    rounded to TF32 in the kernel or by XLA's pipeline)."""
     pa, pb = Problem(f"dnn_fused:{a}", steps), Problem(f"dnn_fused:{b}", steps)
     keys = pa.keys(seeds)
     (ta, ea), (tb, eb) = [jax.tree.map(np.asarray, jax.block_until_ready(p.jax_metrics()(p.wp, p.cp, keys)))
@@ -97,7 +98,8 @@ def main(argv=None) -> list:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch", type=int, default=262144)
     p.add_argument("--steps", type=int, default=1200)
-    p.add_argument("--settings", default="128x4x64-resident64-kernel,128x4x64-transposed64-kernel,128x4x64-transposed64-xla")
+    p.add_argument("--settings",
+                   default="128x4x64-resident64-kernel,128x4x64-transposed64-kernel,128x4x64-transposed64-xla")
     p.add_argument("--parity-seeds", type=int, default=4096, help="0: no parity run")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--best-file", default=None)

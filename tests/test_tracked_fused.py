@@ -181,8 +181,8 @@ def _with_random_biases(cp, seed=3):
 
 def test_the_orders_of_phis_products_agree():
     """"loop" and "tiled" make the same sums in the same order as "stream", biases included, and "resident" those of
-    "transposed": bit-identical in the interpreter (a wider output tile than the chunk is checked against the library in the transposed order's
-    test)."""
+    "transposed": bit-identical in the interpreter (a wider output tile than the chunk is checked against the library
+    in the transposed order's test)."""
     problem = Problem("dnn", steps=13)
     world, wp, ref = problem.world, problem.wp, problem.make_reference
     cp = _with_random_biases(problem.cp)
