@@ -198,7 +198,7 @@ def _feature_table(terrain, width: int, x_dim: int, ones: int | None = None):
 
 # --------------------------------------------------------------------------------------------- TF32 operands
 
-ROUNDINGS = ("kernel", "xla")
+ROUNDINGS = ("kernel", "half", "xla")
 
 
 def _round_tf32(x):
@@ -207,6 +207,15 @@ def _round_tf32(x):
     bits would become an infinity)."""
     u = jax.lax.bitcast_convert_type(x, jnp.uint32)
     return jax.lax.bitcast_convert_type((u + jnp.uint32(0x1000)) & jnp.uint32(0xFFFFE000), jnp.float32)
+
+
+def _add_half_tf32_ulp(x):
+    """x (float32) plus half a TF32 ulp, in one integer addition: `_round_tf32` without its mask. A TF32 tensor-core
+    product reads only the top 19 bits of each float32 operand (it drops the low 13), so on the GPU it multiplies
+    the same TF32 numbers as on `_round_tf32`'s. For product operands only, on the GPU only (``rounding="half"``;
+    the interpreter multiplies all 32 bits and takes `_round_tf32`)."""
+    u = jax.lax.bitcast_convert_type(x, jnp.uint32)
+    return jax.lax.bitcast_convert_type(u + jnp.uint32(0x1000), jnp.float32)
 
 
 def _tf32_dot_impl(a, b):
@@ -265,9 +274,9 @@ def _solve_2x2(a, b, c, d, r0, r1, sigma_floor):
     return ct * w0 + st * w1, -st * w0 + ct * w1   # Rot(theta)^T w
 
 
-MLP_ORDERS = ("stream", "loop", "tiled", "transposed", "resident")
-TILED_ORDERS = ("tiled", "transposed", "resident")   # the orders with an output tile, for two hidden layers only
-TRANSPOSED_ORDERS = ("transposed", "resident")       # the orders on W^T z^T (`_padded_network(transposed=True)`)
+MLP_ORDERS = ("stream", "loop", "tiled", "transposed", "resident", "flipped")
+TILED_ORDERS = ("tiled", "transposed", "resident", "flipped")   # with an output tile, for two hidden layers only
+TRANSPOSED_ORDERS = ("transposed", "resident", "flipped")   # the orders on W^T z^T (`_padded_network(transposed=True)`)
 
 
 def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None, zero_at=None, rounding="xla"):
@@ -297,16 +306,21 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
       the biases as columns (`_padded_network`);
     * "resident" (two hidden layers only): the transposed order with the first layer made once per step, before the
       tile loop, not once per output tile: Triton keeps its chunks in shared memory for the loop (all of them: 128
-      KB for 128 seeds and the bench's 256 padded units, so one instance fits on an SM, not two).
+      KB for 128 seeds and the bench's 256 padded units, so one instance fits on an SM, not two);
+    * "flipped" (two hidden layers only): the resident order with the first layer made as z W0, the seeds the
+      product's rows, and transposed after: its outputs' pairs in a thread then run along the units, which are
+      contiguous in the second layer's operand, so they are stored to shared memory in pairs, not one by one.
 
     ``rounding`` (`ROUNDINGS`): "xla" leaves the products' TF32 rounding of their operands to XLA (every product
     rounds both, `_register_tf32_dot_for_triton`); "kernel" rounds z and each activation once where it is made
     (`_round_tf32`; the weights come rounded, ``_padded_network(tf32=True)``) and takes the products as `_tf32_dot_p`,
     which XLA does not round again. The numbers are the same on the GPU (bit-identical on an H100, BENCHMARKS.md,
-    seventeenth session)."""
+    seventeenth session). "half" is "kernel" with half a TF32 ulp added in place of the rounding
+    (`_add_half_tf32_ulp`): the tensor cores drop the low bits themselves."""
     depth = len(pads) - 1
-    if rounding == "kernel":
-        z, act = _round_tf32(z), (lambda x, act=act: _round_tf32(act(x)))
+    if rounding in ("kernel", "half"):
+        rnd = _round_tf32 if rounding == "kernel" else _add_half_tf32_ulp
+        z, act = rnd(z), (lambda x, act=act, rnd=rnd: rnd(act(x)))
         dot = _tf32_dot_p.bind
     else:
         dot = lambda a, w: jnp.dot(a, w, preferred_element_type=jnp.float32)  # noqa: E731
@@ -340,7 +354,14 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
         def firstT(c, zj):   # W0^T read in the tile loop too: hoisted, its tiles would hold 64 KB of shared memory
             return dot(W(0, c, (0, pads[0]), zj), zT)   # the bias is in W0^T (`_padded_network`)
 
-        made = [act(firstT(c, zero)) for c in ins] if order == "resident" else None
+        def first_flipped(c):   # (z W0)^T: the seeds the rows of the product, made and then transposed
+            return dot(z, W(0, c, (0, pads[0])).T).T
+
+        made = None
+        if order == "resident":
+            made = [act(firstT(c, zero)) for c in ins]
+        elif order == "flipped":
+            made = [act(first_flipped(c)) for c in ins]
 
         def tileT(j, out):
             o, zj = (j * size, size), zero_at(j)
@@ -645,7 +666,7 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     ref = jnp.transpose(pad(ref), (1, 2, 0))                          # (T, 4, N): one row per step and channel
     basis, terrain = cp.basis, wp.terrain
     layers, e_mean, e_std, pads = _padded_network(basis, chunk, tile, transposed=order in TRANSPOSED_ORDERS,
-                                                  tf32=rounding == "kernel")
+                                                  tf32=rounding != "xla")
     feats = _feature_table(terrain, pads[0], basis.x_dim,
                            basis.x_dim + basis.feature_dim if order in TRANSPOSED_ORDERS else None)
     eta = jnp.asarray(terrain.eta, jnp.float32)[jnp.asarray(terrain.terrain_ids).reshape(-1)]
@@ -654,7 +675,8 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     out_rows = _pow2(2 * k + 1, 8)
     kernel = _make_kernel(steps=n_steps, k=k, pads=pads, chunk=chunk, activation=basis.activation,
                           offsets=offsets, map_shape=tuple(terrain.terrain_ids.shape), wrap=world.wrap_map,
-                          substeps=world.substeps, block=block, order=order, tile=tile, rounding=rounding)
+                          substeps=world.substeps, block=block, order=order, tile=tile,
+                          rounding="kernel" if interpret and rounding == "half" else rounding)
 
     whole = lambda x: pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)   # noqa: E731  every instance reads all of x
     zero = jnp.zeros((max(n_steps, pads[-2]),), jnp.int32)   # one 0 per step (and per tile), read in the loops
@@ -664,7 +686,7 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
                 whole(e_std), *[whole(x) for x in layers]]
     params = {}
     if not interpret:
-        if rounding == "kernel":
+        if rounding != "xla":
             _register_tf32_dot_for_triton()
         from jax.experimental.pallas import triton as pl_triton
         params = {"compiler_params": pl_triton.CompilerParams(num_warps=num_warps, num_stages=num_stages)}

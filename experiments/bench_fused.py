@@ -4,7 +4,7 @@ the products, with an optional output tile]), on the bench's DNN-Phi problem (`e
 
     python -m experiments.bench_fused [--batch 262144] [--steps 1200]
                                       [--settings 128x4x64-resident64-kernel,128x4x64-transposed64-xla]
-                                      [--parity-seeds 4096] [--repeats 2] [--best-file PATH] [--compare A,B]
+                                      [--parity-seeds 4096] [--repeats 2] [--best-file PATH] [--compare A,B[,C...]]
 
 Prints one JSON line per measurement:
 * ``parity``: both loops on the same ``--parity-seeds`` seeds x ``--steps`` steps; the relative difference of the
@@ -13,7 +13,8 @@ Prints one JSON line per measurement:
   test, `tests/test_tracked_fused.py`, checks 2e-5);
 * ``fused``: per setting, the compile and the best of ``--repeats`` calls at ``--batch`` seeds, as steps/s and ns per
   seed-step (a setting that fails to compile is reported with its error);
-* ``fused_compare`` (``--compare A,B``): two settings on the parity seeds, bit-identical or how far apart;
+* ``fused_compare`` (``--compare A,B[,C...]``): each setting after the first against it on the parity seeds,
+  bit-identical or how far apart;
 * ``best``: the fastest setting (also written to ``--best-file``, for a later ``bench_rollout --phi dnn_fused:S``).
 It is meant for a GPU: on a CPU the kernel runs in Pallas's interpreter (use a small batch).
 """
@@ -103,8 +104,9 @@ def main(argv=None) -> list:
     p.add_argument("--parity-seeds", type=int, default=4096, help="0: no parity run")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--best-file", default=None)
-    p.add_argument("--compare", default=None, metavar="A,B",
-                   help="two settings run on the parity seeds: bit-identical or how far apart")
+    p.add_argument("--compare", default=None, metavar="A,B[,C...]",
+                   help="settings run on the parity seeds, each after the first against it: bit-identical or how "
+                        "far apart")
     p.add_argument("--precision-check", action="store_true",
                    help="also the library's loop at default against highest matmul precision, same seeds")
     args = p.parse_args(argv)
@@ -127,11 +129,12 @@ def main(argv=None) -> list:
         except Exception as e:  # noqa: BLE001  reported, and the best setting is still written
             emit({"bench": "fused_parity", "setting": best, "error": f"{type(e).__name__}: {str(e)[:400]}"})
     if args.compare and args.parity_seeds:
-        a, b = args.compare.split(",")
-        try:
-            emit(compare(a, b, args.parity_seeds, args.steps))
-        except Exception as e:  # noqa: BLE001
-            emit({"bench": "fused_compare", "settings": [a, b], "error": f"{type(e).__name__}: {str(e)[:400]}"})
+        a, *others = args.compare.split(",")
+        for b in others:
+            try:
+                emit(compare(a, b, args.parity_seeds, args.steps))
+            except Exception as e:  # noqa: BLE001
+                emit({"bench": "fused_compare", "settings": [a, b], "error": f"{type(e).__name__}: {str(e)[:400]}"})
     if args.precision_check and args.parity_seeds:
         emit(parity(Problem("dnn", args.steps), args.parity_seeds, against="highest"))
     timed = [r for r in rows if r["bench"] == "fused" and "seconds" in r]
