@@ -150,11 +150,12 @@ def test_mjx_matches_the_analytic_car_with_the_identified_stiffness_and_lag(car)
     aw = AckermannAnalyticWorld(dt=DT)
     ap = aw.default_params(terrain, [mu], car_p).replace(init_speed=jnp.float32(vs[1, 0, 0]))
     st = aw.reset(ap, jax.random.PRNGKey(0))
+    step = jax.jit(aw.step)     # one compile for the T steps (eagerly, each step compiled its lax.scan anew)
     out = []
     for u in us[1]:
         # the analytic servo follows the same rate-limited command; its speed command is the MJX car's
         # achieved speed ratio (rolling radius under sinkage) times u_v
-        st = aw.step(ap, st, jnp.asarray([u[0] * lag.gain, u[1]], jnp.float32))
+        st = step(ap, st, jnp.asarray([u[0] * lag.gain, u[1]], jnp.float32))
         out.append(np.asarray(st.v))
     out = np.array(out)
     rel = [np.sqrt(np.mean((out[:, j] - vs[1, 1:, j]) ** 2) / np.mean(vs[1, 1:, j] ** 2)) for j in (1, 2)]
