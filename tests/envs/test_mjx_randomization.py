@@ -95,27 +95,21 @@ def _variant(base, **kw):
     return base.replace(**d)
 
 
-def test_noise_gain_and_delay_act_on_the_world(world):
-    """One compiled rollout of three variants: none; sensor noise and servo gain 1.05; a 20 ms command delay."""
-    base = world.default_params()
+def test_noise_gain_and_delay_act_on_the_world():
+    """Four worlds through tests/envs/test_mjx_tracked.py's compiled rollout (flat concrete, 0.8 m/s straight, two
+    chunks of 20 steps): none; sensor noise and servo gain 1.05; a 20 ms command delay; none again (the batch is 4)."""
+    from tests.envs.test_mjx_tracked import B, run, tracked_sim
+
+    sim = tracked_sim()
+    base = sim[0].default_params()
     variants = [_variant(base),
                 _variant(base, pose_noise_std=[0.01, 0.01, 0.005], vel_noise_std=[0.02, 0.01],
                          servo_gain=1.05),
-                _variant(base, cmd_delay=0.02)]
-    P = jax.tree.map(lambda *a: jnp.stack(a), *variants)
-    us = jnp.tile(jnp.array([[0.8, 0.0]]), (40, 1))
-
-    def roll(p):
-        st = world.reset(p, jax.random.PRNGKey(0))
-
-        def f(st, u):
-            st = world.step(p, st, u)
-            o = world.observe(p, st)
-            return st, (o.pose, o.v, st.data.qpos[:2], world.wheel_surface_speed(st))
-
-        return jax.lax.scan(f, st, us)[1]
-
-    pose, v, q, wheels = (np.asarray(a) for a in jax.jit(jax.vmap(roll))(P))
+                _variant(base, cmd_delay=0.02),
+                _variant(base)]
+    assert len(variants) == B
+    _, log = run(sim, variants, np.tile([0.8, 0.0], (B, 1)), seconds=2)
+    pose, v, q, wheels = log["pose"], log["v"], log["qpos_xy"], log["wheels"]
     # sensor noise: the measured pose differs from the true one by about its std; without noise it is the truth
     np.testing.assert_array_equal(pose[0, :, :2], q[0])
     assert 0.005 < (pose[1, :, :2] - q[1]).std() < 0.02

@@ -4,6 +4,7 @@ Every closed-loop test here runs through ONE jitted, vmapped 1-second rollout (4
 on one flat scene, so the suite pays MJX's CPU compile time once; tests vary only the params' values.
 """
 import copy
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -20,8 +21,11 @@ NAMES = ("concrete", "grass", "sand", "ice")
 CONCRETE, ICE = 0, 3
 
 
-@pytest.fixture(scope="module")
-def sim():
+@functools.lru_cache(maxsize=None)
+def tracked_sim():
+    """(world, reset, chunk): the one compiled rollout of this module, also run by
+    tests/envs/test_mjx_randomization.py (same process: the same jitted functions; other xdist worker: the same
+    program, so a persistent-cache hit)."""
     world = MjxTrackedWorld(flat_scene(terrain_names=NAMES))
 
     def chunk(params, state, us):
@@ -29,13 +33,26 @@ def sim():
             s = world.step(params, s, u)
             o = world.observe(params, s)
             return s, dict(pose=o.pose, v=o.v, wheels=world.wheel_surface_speed(s), cmd=s.track_cmd,
-                           features=o.features, terrain=o.terrain)
+                           features=o.features, terrain=o.terrain, qpos_xy=s.data.qpos[:2])
         return jax.lax.scan(f, state, us)
 
     return world, jax.jit(jax.vmap(world.reset)), jax.jit(jax.vmap(chunk))
 
 
+@pytest.fixture(scope="module")
+def sim():
+    return tracked_sim()
+
+
+# The sensor and servo leaves in their full shapes and float32 (their defaults are weak-typed scalars), as
+# tests/envs/test_mjx_randomization.py sets them: the same values, and every caller's batch has the argument types
+# of the one compiled chunk.
+_SHAPED = dict(pose_noise_std=(3,), vel_noise_std=(2,), vel_bias=(2,), servo_gain=(), cmd_delay=())
+
+
 def batch(params_list):
+    params_list = [p.replace(**{k: jnp.broadcast_to(jnp.asarray(getattr(p, k), jnp.float32), shape)
+                                for k, shape in _SHAPED.items()}) for p in params_list]
     return jax.tree.map(lambda *x: jnp.stack(x), *params_list)
 
 
