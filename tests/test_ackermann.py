@@ -100,8 +100,9 @@ def test_kinematic_limit_at_low_speed():
     world, p = _world()
     p = p.replace(init_speed=jnp.float32(0.1))
     s = world.reset(p, jax.random.key(0))
+    step = jax.jit(world.step)     # one compile for the 40 steps (eagerly, each step compiled its lax.scan anew)
     for _ in range(40):
-        s = world.step(p, s, jnp.array([0.1, 0.3]))
+        s = step(p, s, jnp.array([0.1, 0.3]))
     np.testing.assert_allclose(s.v[2], s.v[0] * np.tan(0.3) / float(wheelbase(p.car)), rtol=0.02)
 
 
