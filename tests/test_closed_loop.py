@@ -93,8 +93,9 @@ def test_residual_filter_starts_at_the_first_measured_interval():
     v = jnp.array([1.0, 0.3])
     v_ref = jnp.array([1.0, 0.3])
     A, B, dt = np.asarray(cp.law.A), np.asarray(cp.law.B), float(cp.dt)
+    step = jax.jit(control)        # one compile for the 5 steps (eagerly, each step compiled its lax.cond anew)
     for _ in range(5):
-        u, state, info = control(cp, state, obs_of(v), ref_of(v_ref))
+        u, state, info = step(cp, state, obs_of(v), ref_of(v_ref))
         # the exact next velocity of v_dot = A v + B u with u held for dt (A diagonal)
         e = np.exp(np.diag(A) * dt)
         v = jnp.asarray(e * np.asarray(v) + (e - 1) / np.diag(A) * (B @ np.asarray(u)), jnp.float32)
