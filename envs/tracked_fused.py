@@ -141,22 +141,34 @@ def _constants(world, wp, cp):
     return offsets, jnp.pad(values, (0, _pow2(values.shape[0], 128) - values.shape[0]))
 
 
-def _padded_width(d: int, chunk: int) -> int:
-    """A width padded for the kernel: a power of 2 (>= 16) up to ``chunk``, else a multiple of ``chunk``."""
-    return _pow2(d) if d <= chunk else -(-d // chunk) * chunk
+def _padded_width(d: int, chunk: int, tail: bool = False) -> int:
+    """A width padded for the kernel: a power of 2 (>= 16) up to ``chunk``, else a multiple of ``chunk`` or
+    (``tail``) whole chunks and a power of 2 (>= 16) for the rest (200 with chunks of 64: 208, not 256)."""
+    if d <= chunk:
+        return _pow2(d)
+    rest = d % chunk
+    return -(-d // chunk) * chunk if not tail or rest == 0 else d - rest + min(chunk, _pow2(rest))
+
+
+def _spans(width: int, chunk: int) -> list:
+    """(start, size) of ``width``'s column chunks: whole chunks of ``chunk`` (or one of ``width``) and the rest."""
+    size = min(width, chunk)
+    return [(i, min(size, width - i)) for i in range(0, width, size)]
 
 
 def _padded_network(basis: MLPBasis, chunk: int, tile: int | None = None, transposed: bool = False,
-                    tf32: bool = False):
+                    tf32: bool = False, tail: bool = False):
     """Weights and biases padded with zeros (`_padded_width`; the second hidden layer's width to a multiple of
     ``tile`` if given; ``transposed``: each layer's W^T and b as a column, for the transposed order, and the first
     layer's bias folded into W0^T as two more input columns, `_bias_columns`), the feature normalisation as (1,
     width) rows laid out as the input z = [x, E] (x's columns: mean 0, std 1; padding: mean 0, std 1); ``tf32``: the
-    weights rounded to TF32 (`_round_tf32`), for ``rounding="kernel"``."""
+    weights rounded to TF32 (`_round_tf32`), for ``rounding="kernel"``; ``tail``: the first hidden layer's width as
+    whole chunks and a power of 2 for the rest (`_padded_width`), for ``padding="tail"``."""
     p = basis.params
     depth = len(basis.hidden) + 1
     dims = [basis.x_dim + basis.feature_dim, *basis.hidden, basis.n * basis.m * basis.n_theta]
-    pads = [_pow2(dims[0] + 2 * transposed), *[_padded_width(d, chunk) for d in dims[1:-1]], _pow2(dims[-1])]
+    pads = [_pow2(dims[0] + 2 * transposed), *[_padded_width(d, chunk, tail and i == 1) for i, d in
+                                                enumerate(dims[1:-1], 1)], _pow2(dims[-1])]
     if tile is not None:
         pads[2] = _padded_width(dims[2], tile)
     layers = []
@@ -199,6 +211,7 @@ def _feature_table(terrain, width: int, x_dim: int, ones: int | None = None):
 # --------------------------------------------------------------------------------------------- TF32 operands
 
 ROUNDINGS = ("kernel", "half", "xla")
+PADDINGS = ("chunks", "tail")   # the first hidden layer's width: whole chunks, or whole chunks and a narrower tail
 
 
 def _round_tf32(x):
@@ -326,8 +339,7 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
         dot = lambda a, w: jnp.dot(a, w, preferred_element_type=jnp.float32)  # noqa: E731
 
     def spans(width, chunk=chunk):
-        size = min(width, chunk)
-        return [(i, size) for i in range(0, width, size)]
+        return _spans(width, chunk)
 
     def W(i, rows, cols, zero=zero):
         return layer_refs[2 * i][pl.ds(rows[0] + zero, rows[1]), pl.ds(cols[0], cols[1])]
@@ -363,8 +375,7 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
         elif order == "flipped":
             made = [act(first_flipped(c)) for c in ins]
 
-        def tileT(j, out):
-            o, zj = (j * size, size), zero_at(j)
+        def tile_at(o, zj, out):
             h1 = (lambda i, c: made[i]) if made else (lambda i, c: act(firstT(c, zj)))   # noqa: E731
             a = dot(W(1, o, ins[0], zj), h1(0, ins[0])) + bt(1, o, zj)
             for i, c in enumerate(ins[1:], 1):
@@ -372,8 +383,11 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
             h = act(a)
             return tuple(y + dot(W(2, f, o, zj), h) for y, f in zip(out, finals))
 
-        out = jax.lax.fori_loop(0, len(outs), tileT,
+        whole = [o for o in outs if o[1] == size]   # the loop's tiles; a narrower last one (``tail``) after it
+        out = jax.lax.fori_loop(0, len(whole), lambda j, out: tile_at((j * size, size), zero_at(j), out),
                                 tuple(jnp.zeros((f[1], z.shape[0]), jnp.float32) for f in finals))
+        for o in outs[len(whole):]:
+            out = tile_at(o, zero_at(len(whole)), out)
         out = [y + bt(2, f) for y, f in zip(out, finals)]
         return (out[0] if len(out) == 1 else jnp.concatenate(out, axis=0)).T
     if order == "tiled":
@@ -559,7 +573,8 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
 
 def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, block: int = 128, num_warps: int = 4,
                       chunk: int = 64, num_stages: int = 1, order: str | None = None,
-                      tile: int | None = None, rounding: str = "kernel", interpret: bool | None = None) -> dict:
+                      tile: int | None = None, rounding: str = "kernel", padding: str | None = None,
+                      interpret: bool | None = None) -> dict:
     """``monte_carlo(world, wp, cp, make_reference, keys, n_steps)``'s per-seed metrics from one fused kernel.
 
     Each key gives the start pose (``world.reset`` on the first half of ``split(key)``) and, through
@@ -586,13 +601,14 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
     """
     keys = check_keys(keys)
     program = fused_program(world, wp, cp, make_reference, n_steps, block=block, num_warps=num_warps, chunk=chunk,
-                            num_stages=num_stages, order=order, tile=tile, rounding=rounding, interpret=interpret)
+                            num_stages=num_stages, order=order, tile=tile, rounding=rounding, padding=padding,
+                            interpret=interpret)
     return program(wp, cp, keys)
 
 
 def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 128, num_warps: int = 4,
                   chunk: int = 64, num_stages: int = 1, order: str | None = None, tile: int | None = None,
-                  rounding: str = "kernel", interpret: bool | None = None):
+                  rounding: str = "kernel", padding: str | None = None, interpret: bool | None = None):
     """The jitted ``(wp, cp, keys) -> metrics`` of `fused_monte_carlo` after checking ``wp`` and ``cp`` (pass
     params with the same settings to it: it does not check them again). One program per world, reference maker,
     ``n_steps`` and kernel setting."""
@@ -608,7 +624,7 @@ def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 1
     if order is None:   # the fastest measured for two hidden layers (BENCHMARKS.md, seventeenth session)
         order = "stream"
         if len(cp.basis.hidden) == 2:   # resident if the first layer's chunks fit in 128 KB of shared memory
-            width = _padded_width(cp.basis.hidden[0], chunk)
+            width = _padded_width(cp.basis.hidden[0], chunk, padding == "tail")
             order = "resident" if 4 * width * block <= 128 * 1024 else "transposed"
     if order not in MLP_ORDERS:
         raise ValueError(f"order must be one of {MLP_ORDERS}, got {order!r}")
@@ -620,19 +636,26 @@ def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 1
                          f"with {order!r}")
     if rounding not in ROUNDINGS:
         raise ValueError(f"rounding must be one of {ROUNDINGS}, got {rounding!r}")
+    if padding is None:
+        padding = "chunks"
+    if padding not in PADDINGS:
+        raise ValueError(f"padding must be one of {PADDINGS}, got {padding!r}")
+    if padding == "tail" and order not in TRANSPOSED_ORDERS:
+        raise ValueError(f"padding 'tail' needs one of the orders {TRANSPOSED_ORDERS}, got {order!r}")
     if int(n_steps) < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     interpret = jax.default_backend() == "cpu" if interpret is None else bool(interpret)
     return _fused_program(world, make_reference, int(n_steps), int(block), int(num_warps), int(chunk),
-                          int(num_stages), order, None if tile is None else int(tile), interpret, rounding)
+                          int(num_stages), order, None if tile is None else int(tile), interpret, rounding, padding)
 
 
 _PROGRAMS: dict = {}
 
 
 def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret,
-                   rounding="kernel"):
-    key = (world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret, rounding)
+                   rounding="kernel", padding="chunks"):
+    key = (world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret, rounding,
+           padding)
     try:
         return _PROGRAMS[key]
     except TypeError:   # a reference maker that cannot be hashed: a program of its own, not cached
@@ -640,14 +663,14 @@ def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, num_
     except KeyError:
         pass
     program = jax.jit(lambda wp, cp, keys: _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps,
-                                                      chunk, num_stages, order, tile, interpret, rounding))
+                                                      chunk, num_stages, order, tile, interpret, rounding, padding))
     if key is not None:
         _PROGRAMS[key] = program
     return program
 
 
 def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, chunk, num_stages, order, tile,
-               interpret, rounding):
+               interpret, rounding, padding):
     n_seeds = keys.shape[0]
 
     reference = draw_references(make_reference, keys)
@@ -666,7 +689,7 @@ def _fused_run(world, wp, cp, make_reference, keys, n_steps, block, num_warps, c
     ref = jnp.transpose(pad(ref), (1, 2, 0))                          # (T, 4, N): one row per step and channel
     basis, terrain = cp.basis, wp.terrain
     layers, e_mean, e_std, pads = _padded_network(basis, chunk, tile, transposed=order in TRANSPOSED_ORDERS,
-                                                  tf32=rounding != "xla")
+                                                  tf32=rounding != "xla", tail=padding == "tail")
     feats = _feature_table(terrain, pads[0], basis.x_dim,
                            basis.x_dim + basis.feature_dim if order in TRANSPOSED_ORDERS else None)
     eta = jnp.asarray(terrain.eta, jnp.float32)[jnp.asarray(terrain.terrain_ids).reshape(-1)]

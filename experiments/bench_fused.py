@@ -71,9 +71,10 @@ def compare(a: str, b: str, seeds: int, steps: int) -> dict:
 
 def time_setting(setting: str, batch: int, steps: int, repeats: int) -> dict:
     problem = Problem(f"dnn_fused:{setting}", steps)
-    block, warps, chunk, stages, order, tile, rounding = problem.fused
+    block, warps, chunk, stages, order, tile, rounding, padding = problem.fused
     row = {"bench": "fused", "setting": setting, "block": block, "num_warps": warps, "chunk": chunk,
-           "num_stages": stages, "order": order, "tile": tile, "rounding": rounding, "batch": batch, "steps": steps}
+           "num_stages": stages, "order": order, "tile": tile, "rounding": rounding, "padding": padding,
+           "batch": batch, "steps": steps}
     keys = problem.keys(batch)
     try:
         f = problem.jax_metrics()

@@ -61,8 +61,9 @@ CPU_BATCHES = (1, 4, 16, 40, 256, 1024)
 PHIS = ("constant", "dnn", "dnn_table", "dnn_fused")
 # dnn_fused's seeds per kernel instance, Triton warps, column tile, pipeline stages, order of Phi's products, output
 # tile (None: CHUNK; "-tiled128") and where the TF32 products' operands are rounded
-# ("dnn_fused:BxWxC[xS][-ORDER[TILE]][-ROUNDING]", `envs.tracked_fused.fused_program`)
-FUSED_DEFAULT = (128, 4, 64, 1, "resident", None, "kernel")
+# and how the first hidden layer is padded ("dnn_fused:BxWxC[xS][-ORDER[TILE]][-ROUNDING][-PADDING]",
+# `envs.tracked_fused.fused_program`)
+FUSED_DEFAULT = (128, 4, 64, 1, "resident", None, "kernel", "chunks")
 GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 
@@ -70,7 +71,7 @@ GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 def parse_phi(phi: str) -> tuple:
     """(name, fused setting or None) of a ``--phi`` entry: one of PHIS, or ``dnn_fused:BLOCKxWARPS[xCHUNK[xSTAGES]]``
-    with an optional ``-ORDER[TILE]`` and an optional ``-ROUNDING`` (the fused kernel's settings,
+    with an optional ``-ORDER[TILE]``, an optional ``-ROUNDING`` and an optional ``-PADDING`` (the fused kernel's settings,
     `envs.tracked_fused.fused_program`; missing fields from FUSED_DEFAULT); ``ValueError`` for anything else."""
     name, _, setting = phi.partition(":")
     if name not in PHIS or (setting and name != "dnn_fused"):
@@ -79,24 +80,26 @@ def parse_phi(phi: str) -> tuple:
         return name, None
     if not setting:
         return name, FUSED_DEFAULT
-    from envs.tracked_fused import MLP_ORDERS, ROUNDINGS, TILED_ORDERS
+    from envs.tracked_fused import MLP_ORDERS, PADDINGS, ROUNDINGS, TILED_ORDERS
 
     numbers, *modes = setting.split("-")
     try:
         fused = tuple(int(x) for x in numbers.split("x"))
     except ValueError:
         fused = ()
+    padding = modes.pop() if modes and modes[-1] in PADDINGS else FUSED_DEFAULT[7]
     rounding = modes.pop() if modes and modes[-1] in ROUNDINGS else FUSED_DEFAULT[6]
     mode = modes[0] if len(modes) == 1 else ""
     order, tile = mode.rstrip("0123456789"), mode[len(mode.rstrip("0123456789")):]
     if (len(fused) not in (2, 3, 4) or len(modes) > 1 or (modes and order not in MLP_ORDERS)
             or (tile and order not in TILED_ORDERS)):
-        raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK[xSTAGES]][-ORDER[TILE]][-ROUNDING] with "
-                         f"ORDER one of {MLP_ORDERS} (tiled and transposed with an optional output tile, tiled128) "
-                         f"and ROUNDING one of {ROUNDINGS}, e.g. dnn_fused:128x4x32 or "
+        raise ValueError(f"dnn_fused's setting must be BLOCKxWARPS[xCHUNK[xSTAGES]][-ORDER[TILE]][-ROUNDING]"
+                         f"[-PADDING] with ORDER one of {MLP_ORDERS} (tiled and transposed with an optional output "
+                         f"tile, tiled128), ROUNDING one of {ROUNDINGS} and PADDING one of {PADDINGS}, e.g. "
+                         f"dnn_fused:128x4x32 or "
                          f"dnn_fused:128x4x64-resident64-kernel, got {phi!r}")
     return name, (fused + FUSED_DEFAULT[len(fused):4] + (order or FUSED_DEFAULT[4], int(tile) if tile else None)
-                  + (rounding,))
+                  + (rounding, padding))
 
 
 class Problem:
@@ -147,9 +150,10 @@ class Problem:
         if self.fused:
             from envs.tracked_fused import fused_program
 
-            block, warps, chunk, stages, order, tile, rounding = self.fused
+            block, warps, chunk, stages, order, tile, rounding, padding = self.fused
             program = fused_program(world, self.wp, self.cp, make_ref, steps, block=block, num_warps=warps,
-                                    chunk=chunk, num_stages=stages, order=order, tile=tile, rounding=rounding)
+                                    chunk=chunk, num_stages=stages, order=order, tile=tile, rounding=rounding,
+                                    padding=padding)
 
             def fused(wp, cp, keys):
                 out = program(wp, cp, keys)

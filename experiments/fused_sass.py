@@ -95,7 +95,7 @@ def triton_ir(setting: str, steps: int = 1200) -> tuple[str, tuple, object]:
     from experiments.bench_rollout import Problem, parse_phi
 
     _, fused = parse_phi("dnn_fused:" + setting)
-    block, warps, chunk, stages, order, tile, rounding = fused
+    block, warps, chunk, stages, order, tile, rounding, padding = fused
     lower, modules = registration.lowering.lower_jaxpr_to_triton_module, []
 
     def capture(*args, **kwargs):
@@ -107,7 +107,7 @@ def triton_ir(setting: str, steps: int = 1200) -> tuple[str, tuple, object]:
     try:
         problem = Problem("dnn", steps=steps)
         program = tf._fused_program(problem.world, problem.make_reference, steps, block, warps, chunk, stages, order,
-                                    tile, False, rounding)
+                                    tile, False, rounding, padding)
         # several instances: with one, Triton compiles another kernel (a 632-byte stack, not 320, for the default)
         program.trace(problem.wp, problem.cp, problem.keys(8 * block)).lower(lowering_platforms=("cuda",))
     finally:
@@ -146,8 +146,8 @@ def sass_per_step(sass: str, trips: int) -> collections.Counter:
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("setting", help="BLOCKxWARPSxCHUNK[xSTAGES][-ORDER[TILE]][-ROUNDING], as bench_rollout's "
-                                   "dnn_fused:SETTING")
+    p.add_argument("setting", help="BLOCKxWARPSxCHUNK[xSTAGES][-ORDER[TILE]][-ROUNDING][-PADDING], as "
+                                   "bench_rollout's dnn_fused:SETTING")
     p.add_argument("--triton-python", default=os.environ.get("TRITON_PYTHON", "/tmp/tv/bin/python"),
                    help="a python with triton==3.6.0 installed (default $TRITON_PYTHON or /tmp/tv/bin/python)")
     p.add_argument("--out", default=None, help="folder for the IR, TTGIR, PTX and SASS (default: a temporary one)")
@@ -158,7 +158,7 @@ def main(argv=None) -> dict:
     if not os.path.exists(args.triton_python):
         p.error(f"no python at {args.triton_python}: install triton==3.6.0 into a virtual environment and pass "
                 "--triton-python (see this module's docstring)")
-    ir, (block, warps, chunk, stages, order, tile, rounding), basis = triton_ir(args.setting)
+    ir, (block, warps, chunk, stages, order, tile, rounding, padding), basis = triton_ir(args.setting)
     out = args.out or tempfile.mkdtemp(prefix="fused_sass_")
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, "kernel.ttir")
