@@ -120,21 +120,24 @@ def test_solve_2x2_equals_the_library_solve():
     assert scale[0] > 100 and scale[1] > 100    # the floor acts: 1 / 1e-3 along the singular directions
 
 
-@pytest.mark.parametrize("order,stages,tile", [("stream", 1, None), ("loop", 2, None), ("tiled", 1, 128),
-                                               ("transposed", 1, 64), ("resident", 1, 64)])
-def test_the_kernel_lowers_to_triton(order, stages, tile):
+@pytest.mark.parametrize("order,stages,tile,padding", [("stream", 1, None, "chunks"), ("loop", 2, None, "chunks"),
+                                                       ("tiled", 1, 128, "chunks"), ("transposed", 1, 64, "chunks"),
+                                                       ("resident", 1, 64, "tail"), ("flipped", 1, 64, "tail")])
+def test_the_kernel_lowers_to_triton(order, stages, tile, padding):
     """The GPU form (no interpreter) lowers to a Triton kernel in every order of Phi's products: every operation of
     the step has a Triton rule (cross-platform lowering on this CPU; the GPU's compiler takes it from there)."""
     problem = Problem("dnn", steps=8)
-    program = _fused_program(problem.world, problem.make_reference, 8, 128, 4, 32, stages, order, tile, False)
+    program = _fused_program(problem.world, problem.make_reference, 8, 128, 4, 32, stages, order, tile, False,
+                             "half" if padding == "tail" else "kernel", padding)
     text = program.trace(problem.wp, problem.cp, problem.keys(256)).lower(lowering_platforms=("cuda",)).as_text()
     assert "__gpu$xla.gpu.triton" in text
 
 
-@pytest.mark.parametrize("rounding", ["kernel", "xla"])
+@pytest.mark.parametrize("rounding", ["kernel", "half", "xla"])
 def test_the_products_are_marked_rounded_only_when_the_kernel_rounds(rounding):
-    """rounding="kernel": every product in the Triton IR carries ``tf32_arguments_rounded``, so XLA's pipeline does
-    not round its operands again (`envs.tracked_fused._register_tf32_dot_for_triton`); "xla": none does. And
+    """rounding="kernel" and "half": every product in the Triton IR carries ``tf32_arguments_rounded``, so XLA's
+    pipeline does not round its operands again (`envs.tracked_fused._register_tf32_dot_for_triton`); "xla": none
+    does. "half" adds half a TF32 ulp without `_round_tf32`'s mask (0xFFFFE000, -8192 as an i32). And
     experiments.fused_sass's copy of XLA's rounding pass rounds exactly the unmarked products' operands."""
     from experiments.fused_sass import triton_ir, xla_ttir
 
@@ -143,7 +146,9 @@ def test_the_products_are_marked_rounded_only_when_the_kernel_rounds(rounding):
     dots = ir.count("tt.dot ")
     assert dots == 9     # per step: the 4 x 2 products of the tile loop and the output layer's
     marked = ir.count("tf32_arguments_rounded")
-    assert marked == (dots if rounding == "kernel" else 0)
+    assert marked == (0 if rounding == "xla" else dots)
+    masks = ir.count("arith.constant dense<-8192>") + ir.count("arith.constant -8192")
+    assert (masks > 0) == (rounding == "kernel"), masks
     assert xla_ttir(ir).count("cvt.rna.tf32.f32") == 2 * (dots - marked)
 
 
@@ -181,23 +186,26 @@ def _with_random_biases(cp, seed=3):
 
 def test_the_orders_of_phis_products_agree():
     """"loop" and "tiled" make the same sums in the same order as "stream", biases included, and "resident" those of
-    "transposed": bit-identical in the interpreter (a wider output tile than the chunk is checked against the library
-    in the transposed order's test)."""
+    "transposed", as does "flipped" with the first layer padded to whole chunks and a tail (200 units: 6 x 32 + 16,
+    not 224) and rounding="half" (`_round_tf32` in the interpreter): bit-identical in the interpreter (a wider
+    output tile than the chunk is checked against the library in the transposed order's test)."""
     problem = Problem("dnn", steps=13)
     world, wp, ref = problem.world, problem.wp, problem.make_reference
     cp = _with_random_biases(problem.cp)
     keys = problem.keys(16)
-    run = lambda **kw: fused_monte_carlo(world, wp, cp, ref, keys, 12, block=16, chunk=32,   # noqa: E731
-                                         rounding="kernel", **kw)   # operands rounded to TF32, as by default
+    run = lambda rounding="kernel", **kw: fused_monte_carlo(   # noqa: E731  operands rounded to TF32, as by default
+        world, wp, cp, ref, keys, 12, block=16, chunk=32, rounding=rounding, **kw)
     stream = run(order="stream")
     for kwargs in (dict(order="loop"), dict(order="tiled")):
         out = run(**kwargs)
         for name in stream:
             np.testing.assert_array_equal(out[name], stream[name], err_msg=f"{kwargs} {name}")
     # "resident" makes the transposed order's sums, its first layer once per step: bit-identical to it
-    transposed, resident = run(order="transposed", tile=64), run(order="resident", tile=64)
-    for name in transposed:
-        np.testing.assert_array_equal(resident[name], transposed[name], err_msg=name)
+    transposed = run(order="transposed", tile=64)
+    for kwargs in (dict(order="resident"), dict(order="flipped", padding="tail", rounding="half")):
+        out = run(tile=64, **kwargs)
+        for name in transposed:
+            np.testing.assert_array_equal(out[name], transposed[name], err_msg=f"{kwargs} {name}")
 
 
 def test_the_transposed_order_equals_monte_carlo():
@@ -255,7 +263,8 @@ def test_refusals():
     for kwargs, word in [(dict(block=48), "block"), (dict(block=8), "block"), (dict(num_warps=3), "num_warps"),
                          (dict(chunk=24), "chunk"), (dict(num_stages=0), "num_stages"), (dict(order="ring"), "order"),
                          (dict(tile=48, order="tiled"), "tile"), (dict(tile=64, order="stream"), "tile"),
-                         (dict(rounding="bf16"), "rounding")]:
+                         (dict(rounding="bf16"), "rounding"), (dict(padding="wide"), "padding"),
+                         (dict(padding="tail", order="stream"), "padding")]:
         with pytest.raises(ValueError, match=word):
             fused_monte_carlo(world, wp, cp, ref, keys, 8, **kwargs)
     deep = cp.replace(basis=init_mlp_basis(jax.random.key(0), n=2, m=2, n_theta=4, x_dim=2, feature_dim=40,
@@ -278,14 +287,19 @@ def test_bench_settings_parse():
     assert parse_phi("dnn_fused") == ("dnn_fused", FUSED_DEFAULT)
     assert parse_phi("dnn_fused:64x8") == ("dnn_fused", (64, 8) + FUSED_DEFAULT[2:])
     assert parse_phi("dnn_fused:128x4x32")[1][3:] == FUSED_DEFAULT[3:]
-    assert parse_phi("dnn_fused:128x4x32x2-loop")[1] == (128, 4, 32, 2, "loop", None, "kernel")
-    assert parse_phi("dnn_fused:128x4x64-transposed64")[1] == (128, 4, 64, 1, "transposed", 64, "kernel")
-    assert parse_phi("dnn_fused:128x4x32-tiled")[1] == (128, 4, 32, 1, "tiled", None, "kernel")
-    assert parse_phi("dnn_fused:128x4x64-resident64-kernel")[1] == (128, 4, 64, 1, "resident", 64, "kernel")
-    assert parse_phi("dnn_fused:128x4-xla")[1] == (128, 4) + FUSED_DEFAULT[2:6] + ("xla",)
+    pad = FUSED_DEFAULT[7]
+    assert parse_phi("dnn_fused:128x4x32x2-loop")[1] == (128, 4, 32, 2, "loop", None, "kernel", pad)
+    assert parse_phi("dnn_fused:128x4x64-transposed64")[1] == (128, 4, 64, 1, "transposed", 64, "kernel", pad)
+    assert parse_phi("dnn_fused:128x4x32-tiled")[1] == (128, 4, 32, 1, "tiled", None, "kernel", pad)
+    assert parse_phi("dnn_fused:128x4x64-resident64-kernel")[1] == (128, 4, 64, 1, "resident", 64, "kernel", pad)
+    assert parse_phi("dnn_fused:128x4-xla")[1] == (128, 4) + FUSED_DEFAULT[2:6] + ("xla", pad)
+    assert parse_phi("dnn_fused:128x4x64-flipped64-half-tail")[1] == (128, 4, 64, 1, "flipped", 64, "half", "tail")
+    assert parse_phi("dnn_fused:128x4x64-resident64-chunks")[1] == (128, 4, 64, 1, "resident", 64, "kernel",
+                                                                    "chunks")
     assert parse_phi("dnn") == ("dnn", None)
     for bad in ("dnn_fused:128", "dnn_fused:128x4-ring", "dnn_fused:128x4-loop64", "dnn_fused:axb", "dnn:128x4",
-                "dnn_fused:128x4-xla-tiled", "dnn_fused:128x4-tiled-stream", "dnn_fused:128x4-tiled-bf16"):
+                "dnn_fused:128x4-xla-tiled", "dnn_fused:128x4-tiled-stream", "dnn_fused:128x4-tiled-bf16",
+                "dnn_fused:128x4-tail-xla"):
         with pytest.raises(ValueError):
             parse_phi(bad)
 
