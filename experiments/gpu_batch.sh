@@ -74,7 +74,8 @@ fi
 if [ "$budget" = fused ]; then
   # FS=<settings> overrides the kernel settings tried (BLOCKxWARPSxCHUNK, comma-separated); ROWS=0 skips the
   # bench_rollout rows and the profile
-  # PS=<seeds> the parity run's (0: none), PC=0 skips the precision check, FC=<A,B> two settings compared on them
+  # PS=<seeds> the parity run's (0: none), PC=0 skips the precision check, FC=<A,B[,C...]> settings compared on
+  # them (each with the first); XR=0 leaves the XLA loop out of the rows, KP=0 skips the profile
   timeout ${FT:-300} python3 -m experiments.bench_fused --batch 262144 \
     --settings ${FS:-128x4x64-resident64-kernel,128x4x64-transposed64-kernel,128x4x64-transposed64-xla} --parity-seeds ${PS:-4096} ${FC:+--compare $FC} \
     $([ "${PC:-1}" = 1 ] && echo --precision-check) --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-600
@@ -82,12 +83,15 @@ if [ "$budget" = fused ]; then
   [ "${ROWS:-1}" = 0 ] && { finish; exit 0; }
   best=$(cat $O/best.txt 2>/dev/null || echo 128x4x64-resident64-kernel)
   # the XLA loop's 1 048 576 seeds need 66 GB (more than an H100 has); the fused loop's about 40 GB
-  timeout 150 python3 -m experiments.bench_rollout --phi dnn,dnn_fused:$best --batches 65536,262144 \
+  # XR=0: the fused rows only, not the XLA loop's beside them
+  phis=$([ "${XR:-1}" = 1 ] && echo dnn,)dnn_fused:$best
+  timeout 150 python3 -m experiments.bench_rollout --phi $phis --batches 65536,262144 \
     --numpy-max 0 --repeats 2 2>$O/rollout_fused.err | tee $O/rollout_fused.jsonl | cut -c1-400
-  el "rollout dnn,dnn_fused:$best rc=${PIPESTATUS[0]}"; tail -5 $O/rollout_fused.err
+  el "rollout $phis rc=${PIPESTATUS[0]}"; tail -5 $O/rollout_fused.err
   timeout 100 python3 -m experiments.bench_rollout --phi dnn_fused:$best --batches 1048576 \
     --numpy-max 0 --repeats 2 2>$O/rollout_fused_1m.err | tee $O/rollout_fused_1m.jsonl | cut -c1-400
   el "rollout dnn_fused:$best 1048576 rc=${PIPESTATUS[0]}"; tail -5 $O/rollout_fused_1m.err
+  [ "${KP:-1}" = 0 ] && { finish; exit 0; }   # KP=0: no device-kernel profile
   XLA_FLAGS=--xla_gpu_enable_command_buffer= timeout 60 python3 -m experiments.profile_rollout --phi dnn_fused:$best \
     --kernels --batch 262144 --steps 1200 --top 20 --hlo $O/hlo_fused.txt 2>$O/kernels_fused.err \
     | tee $O/kernels_fused.jsonl | cut -c1-600
