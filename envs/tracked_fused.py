@@ -214,6 +214,12 @@ ROUNDINGS = ("kernel", "half", "xla")
 PADDINGS = ("chunks", "tail")   # the first hidden layer's width: whole chunks, or whole chunks and a narrower tail
 
 
+def default_padding(order: str) -> str:
+    """``padding=None``'s padding for ``order``: "tail" for the transposed orders (the faster on an H200,
+    BENCHMARKS.md, eighteenth session), else "chunks" (the only one the other orders take)."""
+    return "tail" if order in TRANSPOSED_ORDERS else "chunks"
+
+
 def _round_tf32(x):
     """x (float32) rounded to TF32 (10 mantissa bits), to nearest with ties away from zero, in two integer
     operations: what ``cvt.rna.tf32.f32`` gives for finite x and infinities (a NaN whose payload is only in the low 13
@@ -573,7 +579,7 @@ def _make_kernel(*, steps, k, pads, chunk, activation, offsets, map_shape, wrap,
 
 def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, block: int = 128, num_warps: int = 4,
                       chunk: int = 64, num_stages: int = 1, order: str | None = None,
-                      tile: int | None = None, rounding: str = "kernel", padding: str | None = None,
+                      tile: int | None = None, rounding: str = "half", padding: str | None = None,
                       interpret: bool | None = None) -> dict:
     """``monte_carlo(world, wp, cp, make_reference, keys, n_steps)``'s per-seed metrics from one fused kernel.
 
@@ -587,15 +593,18 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
     the last, whose outputs are dropped); ``num_warps``: Triton warps per instance; ``chunk``: the column tile of
     Phi's hidden layers (a power of 2 >= 16; hidden widths are padded to a multiple of it). ``num_stages``: Triton's
     software-pipelining depth (1: none); ``order``: how Phi's products are arranged (`_mlp_chunks`: "stream",
-    "loop", "tiled" or "transposed"; the same sums, the transposed order with the first layer's bias inside its
-    product); ``tile``: the tiled and transposed orders' output tile (a power of 2 >= 16; default ``chunk``);
-    ``rounding`` (`ROUNDINGS`): where the TF32 products' operands are rounded, "kernel" (each once: the weights on
-    the host, each activation where it is made) or "xla" (XLA's pipeline, in every product); the same numbers
-    (`_mlp_chunks`). The
-    defaults (128 seeds, 4 warps, chunks of 64, rounding in the kernel; ``order=None``: resident for an MLP with two
-    hidden layers whose first layer fits in 128 KB of shared memory, transposed for a wider one, stream for any other
-    depth) were the fastest of the settings timed on H100s and H200s (BENCHMARKS.md, sixteenth and seventeenth
-    sessions). ``interpret`` runs Pallas's interpreter (default: on a CPU), for
+    "loop", "tiled", "transposed", "resident" or "flipped"; the same sums, the transposed orders with the first
+    layer's bias inside its product); ``tile``: the tiled and transposed orders' output tile (a power of 2 >= 16;
+    default ``chunk``); ``rounding`` (`ROUNDINGS`): where the TF32 products' operands are rounded, "kernel" (each
+    once: the weights on the host, each activation where it is made), "half" (the same with half a TF32 ulp added
+    in place of the rounding, the tensor cores dropping the low bits) or "xla" (XLA's pipeline, in every product);
+    the same numbers on an H100/H200 (`_mlp_chunks`); ``padding`` (`PADDINGS`): the first hidden layer's width as
+    whole chunks ("chunks") or whole chunks and a power of 2 >= 16 for the rest ("tail", the transposed orders
+    only; None: `default_padding`). The defaults (128 seeds, 4 warps, chunks of 64, rounding="half", ``order=None``:
+    resident for an MLP with two hidden layers whose first layer fits in 128 KB of shared memory, transposed for a
+    wider one, stream for any other depth; the tail where the order takes it) were the fastest of the settings
+    timed on H100s and H200s (BENCHMARKS.md, sixteenth to eighteenth sessions). ``interpret`` runs Pallas's
+    interpreter (default: on a CPU), for
     tests. Call it with concrete params: it checks their values (`check_fusable`), then runs `fused_program`'s
     jitted program.
     """
@@ -608,7 +617,7 @@ def fused_monte_carlo(world, wp, cp, make_reference, keys, n_steps: int, *, bloc
 
 def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 128, num_warps: int = 4,
                   chunk: int = 64, num_stages: int = 1, order: str | None = None, tile: int | None = None,
-                  rounding: str = "kernel", padding: str | None = None, interpret: bool | None = None):
+                  rounding: str = "half", padding: str | None = None, interpret: bool | None = None):
     """The jitted ``(wp, cp, keys) -> metrics`` of `fused_monte_carlo` after checking ``wp`` and ``cp`` (pass
     params with the same settings to it: it does not check them again). One program per world, reference maker,
     ``n_steps`` and kernel setting."""
@@ -621,10 +630,10 @@ def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 1
         raise ValueError(f"chunk must be a power of 2 >= 16, got {chunk}")
     if not isinstance(num_stages, (int, np.integer)) or num_stages < 1:
         raise ValueError(f"num_stages must be an integer >= 1, got {num_stages}")
-    if order is None:   # the fastest measured for two hidden layers (BENCHMARKS.md, seventeenth session)
+    if order is None:   # the fastest measured for two hidden layers (BENCHMARKS.md, seventeenth and eighteenth)
         order = "stream"
         if len(cp.basis.hidden) == 2:   # resident if the first layer's chunks fit in 128 KB of shared memory
-            width = _padded_width(cp.basis.hidden[0], chunk, padding == "tail")
+            width = _padded_width(cp.basis.hidden[0], chunk, padding in (None, "tail"))
             order = "resident" if 4 * width * block <= 128 * 1024 else "transposed"
     if order not in MLP_ORDERS:
         raise ValueError(f"order must be one of {MLP_ORDERS}, got {order!r}")
@@ -636,8 +645,7 @@ def fused_program(world, wp, cp, make_reference, n_steps: int, *, block: int = 1
                          f"with {order!r}")
     if rounding not in ROUNDINGS:
         raise ValueError(f"rounding must be one of {ROUNDINGS}, got {rounding!r}")
-    if padding is None:
-        padding = "chunks"
+    padding = default_padding(order) if padding is None else padding
     if padding not in PADDINGS:
         raise ValueError(f"padding must be one of {PADDINGS}, got {padding!r}")
     if padding == "tail" and order not in TRANSPOSED_ORDERS:
@@ -653,7 +661,7 @@ _PROGRAMS: dict = {}
 
 
 def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret,
-                   rounding="kernel", padding="chunks"):
+                   rounding="half", padding="tail"):
     key = (world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret, rounding,
            padding)
     try:

@@ -3,7 +3,7 @@ per kernel setting (seeds per instance x Triton warps x column tile of Phi's lay
 the products, with an optional output tile]), on the bench's DNN-Phi problem (`experiments.bench_rollout`).
 
     python -m experiments.bench_fused [--batch 262144] [--steps 1200]
-                                      [--settings 128x4x64-resident64-kernel,128x4x64-transposed64-xla]
+                                      [--settings 128x4x64-resident64-half-tail,128x4x64-transposed64-xla-chunks]
                                       [--parity-seeds 4096] [--repeats 2] [--best-file PATH] [--compare A,B[,C...]]
 
 Prints one JSON line per measurement:
@@ -71,7 +71,10 @@ def compare(a: str, b: str, seeds: int, steps: int) -> dict:
 
 def time_setting(setting: str, batch: int, steps: int, repeats: int) -> dict:
     problem = Problem(f"dnn_fused:{setting}", steps)
+    from envs.tracked_fused import default_padding
+
     block, warps, chunk, stages, order, tile, rounding, padding = problem.fused
+    padding = padding or default_padding(order)
     row = {"bench": "fused", "setting": setting, "block": block, "num_warps": warps, "chunk": chunk,
            "num_stages": stages, "order": order, "tile": tile, "rounding": rounding, "padding": padding,
            "batch": batch, "steps": steps}
@@ -101,7 +104,8 @@ def main(argv=None) -> list:
     p.add_argument("--batch", type=int, default=262144)
     p.add_argument("--steps", type=int, default=1200)
     p.add_argument("--settings",
-                   default="128x4x64-resident64-kernel,128x4x64-transposed64-kernel,128x4x64-transposed64-xla")
+                   default="128x4x64-resident64-half-tail,128x4x64-resident64-kernel-chunks,"
+                           "128x4x64-transposed64-xla-chunks")
     p.add_argument("--parity-seeds", type=int, default=4096, help="0: no parity run")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--best-file", default=None)

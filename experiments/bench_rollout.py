@@ -63,7 +63,7 @@ PHIS = ("constant", "dnn", "dnn_table", "dnn_fused")
 # tile (None: CHUNK; "-tiled128") and where the TF32 products' operands are rounded
 # and how the first hidden layer is padded ("dnn_fused:BxWxC[xS][-ORDER[TILE]][-ROUNDING][-PADDING]",
 # `envs.tracked_fused.fused_program`)
-FUSED_DEFAULT = (128, 4, 64, 1, "resident", None, "kernel", "chunks")
+FUSED_DEFAULT = (128, 4, 64, 1, "resident", None, "half", None)   # padding None: the order's default
 GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 
@@ -71,8 +71,9 @@ GPU_BATCHES = (1024, 4096, 16384, 65536, 262144, 1048576)
 
 def parse_phi(phi: str) -> tuple:
     """(name, fused setting or None) of a ``--phi`` entry: one of PHIS, or ``dnn_fused:BLOCKxWARPS[xCHUNK[xSTAGES]]``
-    with an optional ``-ORDER[TILE]``, an optional ``-ROUNDING`` and an optional ``-PADDING`` (the fused kernel's settings,
-    `envs.tracked_fused.fused_program`; missing fields from FUSED_DEFAULT); ``ValueError`` for anything else."""
+    with an optional ``-ORDER[TILE]``, an optional ``-ROUNDING`` and an optional ``-PADDING`` (the fused kernel's
+    settings, `envs.tracked_fused.fused_program`; missing fields from FUSED_DEFAULT); ``ValueError`` for anything
+    else."""
     name, _, setting = phi.partition(":")
     if name not in PHIS or (setting and name != "dnn_fused"):
         raise ValueError(f"phi must be one of {PHIS} (dnn_fused:BLOCKxWARPSxCHUNK to set the kernel), got {phi!r}")
@@ -97,7 +98,7 @@ def parse_phi(phi: str) -> tuple:
                          f"[-PADDING] with ORDER one of {MLP_ORDERS} (tiled and transposed with an optional output "
                          f"tile, tiled128), ROUNDING one of {ROUNDINGS} and PADDING one of {PADDINGS}, e.g. "
                          f"dnn_fused:128x4x32 or "
-                         f"dnn_fused:128x4x64-resident64-kernel, got {phi!r}")
+                         f"dnn_fused:128x4x64-resident64-half-tail, got {phi!r}")
     return name, (fused + FUSED_DEFAULT[len(fused):4] + (order or FUSED_DEFAULT[4], int(tile) if tile else None)
                   + (rounding, padding))
 

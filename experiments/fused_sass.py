@@ -1,7 +1,7 @@
 """The fused kernel (`envs.tracked_fused`) as Triton compiles it for an H100/H200, without a GPU: registers, spills,
 shared memory and SASS instructions per step, for a kernel setting.
 
-    python -m experiments.fused_sass 128x4x64-resident64-kernel [--triton-python /tmp/tv/bin/python] [--out DIR]
+    python -m experiments.fused_sass 128x4x64-resident64-half-tail [--triton-python /tmp/tv/bin/python] [--out DIR]
                                      [--pip-pipeline]
 
 Pallas lowers the kernel for CUDA on this CPU (its Triton IR); a Triton from pip (not a project dependency: install
@@ -96,6 +96,7 @@ def triton_ir(setting: str, steps: int = 1200) -> tuple[str, tuple, object]:
 
     _, fused = parse_phi("dnn_fused:" + setting)
     block, warps, chunk, stages, order, tile, rounding, padding = fused
+    padding = padding or tf.default_padding(order)
     lower, modules = registration.lowering.lower_jaxpr_to_triton_module, []
 
     def capture(*args, **kwargs):

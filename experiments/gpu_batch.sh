@@ -48,7 +48,7 @@ if [ "$budget" = kernel ]; then
   } 2>&1 | tee $O/tools.txt
   NCU=$(command -v ncu || grep -m1 '/ncu$' $O/found.txt)
   el "tools: ncu=$NCU"
-  FS=${FS:-128x4x64-resident64-kernel,128x4x64-transposed64-kernel,128x4x64-transposed64-xla}
+  FS=${FS:-128x4x64-resident64-half-tail,128x4x64-resident64-kernel-chunks,128x4x64-transposed64-xla-chunks}
   timeout ${FT:-320} python3 -m experiments.bench_fused --batch 262144 --settings $FS \
     --parity-seeds ${PS:-4096} ${FC:+--compare $FC} --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-600
   el "fused rc=${PIPESTATUS[0]}"; tail -3 $O/fused.err
@@ -77,11 +77,11 @@ if [ "$budget" = fused ]; then
   # PS=<seeds> the parity run's (0: none), PC=0 skips the precision check, FC=<A,B[,C...]> settings compared on
   # them (each with the first); XR=0 leaves the XLA loop out of the rows, KP=0 skips the profile
   timeout ${FT:-300} python3 -m experiments.bench_fused --batch 262144 \
-    --settings ${FS:-128x4x64-resident64-kernel,128x4x64-transposed64-kernel,128x4x64-transposed64-xla} --parity-seeds ${PS:-4096} ${FC:+--compare $FC} \
+    --settings ${FS:-128x4x64-resident64-half-tail,128x4x64-resident64-kernel-chunks,128x4x64-transposed64-xla-chunks} --parity-seeds ${PS:-4096} ${FC:+--compare $FC} \
     $([ "${PC:-1}" = 1 ] && echo --precision-check) --best-file $O/best.txt 2>$O/fused.err | tee $O/fused.jsonl | cut -c1-600
   el "fused rc=${PIPESTATUS[0]}"; tail -5 $O/fused.err
   [ "${ROWS:-1}" = 0 ] && { finish; exit 0; }
-  best=$(cat $O/best.txt 2>/dev/null || echo 128x4x64-resident64-kernel)
+  best=$(cat $O/best.txt 2>/dev/null || echo 128x4x64-resident64-half-tail)
   # the XLA loop's 1 048 576 seeds need 66 GB (more than an H100 has); the fused loop's about 40 GB
   # XR=0: the fused rows only, not the XLA loop's beside them
   phis=$([ "${XR:-1}" = 1 ] && echo dnn,)dnn_fused:$best

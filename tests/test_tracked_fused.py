@@ -287,14 +287,14 @@ def test_bench_settings_parse():
     assert parse_phi("dnn_fused") == ("dnn_fused", FUSED_DEFAULT)
     assert parse_phi("dnn_fused:64x8") == ("dnn_fused", (64, 8) + FUSED_DEFAULT[2:])
     assert parse_phi("dnn_fused:128x4x32")[1][3:] == FUSED_DEFAULT[3:]
-    pad = FUSED_DEFAULT[7]
-    assert parse_phi("dnn_fused:128x4x32x2-loop")[1] == (128, 4, 32, 2, "loop", None, "kernel", pad)
-    assert parse_phi("dnn_fused:128x4x64-transposed64")[1] == (128, 4, 64, 1, "transposed", 64, "kernel", pad)
-    assert parse_phi("dnn_fused:128x4x32-tiled")[1] == (128, 4, 32, 1, "tiled", None, "kernel", pad)
-    assert parse_phi("dnn_fused:128x4x64-resident64-kernel")[1] == (128, 4, 64, 1, "resident", 64, "kernel", pad)
-    assert parse_phi("dnn_fused:128x4-xla")[1] == (128, 4) + FUSED_DEFAULT[2:6] + ("xla", pad)
+    assert FUSED_DEFAULT == (128, 4, 64, 1, "resident", None, "half", None)   # None: the order's padding
+    assert parse_phi("dnn_fused:128x4x32x2-loop")[1] == (128, 4, 32, 2, "loop", None, "half", None)
+    assert parse_phi("dnn_fused:128x4x64-transposed64")[1] == (128, 4, 64, 1, "transposed", 64, "half", None)
+    assert parse_phi("dnn_fused:128x4x32-tiled-kernel")[1] == (128, 4, 32, 1, "tiled", None, "kernel", None)
+    assert parse_phi("dnn_fused:128x4x64-resident64-kernel")[1] == (128, 4, 64, 1, "resident", 64, "kernel", None)
+    assert parse_phi("dnn_fused:128x4-xla")[1] == (128, 4) + FUSED_DEFAULT[2:6] + ("xla", None)
     assert parse_phi("dnn_fused:128x4x64-flipped64-half-tail")[1] == (128, 4, 64, 1, "flipped", 64, "half", "tail")
-    assert parse_phi("dnn_fused:128x4x64-resident64-chunks")[1] == (128, 4, 64, 1, "resident", 64, "kernel",
+    assert parse_phi("dnn_fused:128x4x64-resident64-chunks")[1] == (128, 4, 64, 1, "resident", 64, "half",
                                                                     "chunks")
     assert parse_phi("dnn") == ("dnn", None)
     for bad in ("dnn_fused:128", "dnn_fused:128x4-ring", "dnn_fused:128x4-loop64", "dnn_fused:axb", "dnn:128x4",
