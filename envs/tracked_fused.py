@@ -328,14 +328,18 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
       KB for 128 seeds and the bench's 256 padded units, so one instance fits on an SM, not two);
     * "flipped" (two hidden layers only): the resident order with the first layer made as z W0, the seeds the
       product's rows, and transposed after: its outputs' pairs in a thread then run along the units, which are
-      contiguous in the second layer's operand, so they are stored to shared memory in pairs, not one by one.
+      contiguous in the second layer's operand, so they are stored to shared memory in pairs, not one by one
+      (fewer stores, more uniform-register moves and spills: slower by `experiments.fused_sass`'s count).
+
+    The first hidden layer's chunks may end in a narrower one (``padding="tail"``, `_padded_width`: 64, 64, 64, 16
+    for 200 units); its products are then 16 rows, not 64.
 
     ``rounding`` (`ROUNDINGS`): "xla" leaves the products' TF32 rounding of their operands to XLA (every product
     rounds both, `_register_tf32_dot_for_triton`); "kernel" rounds z and each activation once where it is made
     (`_round_tf32`; the weights come rounded, ``_padded_network(tf32=True)``) and takes the products as `_tf32_dot_p`,
-    which XLA does not round again. The numbers are the same on the GPU (bit-identical on an H100, BENCHMARKS.md,
-    seventeenth session). "half" is "kernel" with half a TF32 ulp added in place of the rounding
-    (`_add_half_tf32_ulp`): the tensor cores drop the low bits themselves."""
+    which XLA does not round again. "half" is "kernel" with half a TF32 ulp added in place of the rounding
+    (`_add_half_tf32_ulp`): the tensor cores drop the low bits themselves. The numbers are the same on the GPU
+    (bit-identical: "kernel" on an H100, BENCHMARKS.md, seventeenth session; "half" on an H200, eighteenth)."""
     depth = len(pads) - 1
     if rounding in ("kernel", "half"):
         rnd = _round_tf32 if rounding == "kernel" else _add_half_tf32_ulp
@@ -389,11 +393,10 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
             h = act(a)
             return tuple(y + dot(W(2, f, o, zj), h) for y, f in zip(out, finals))
 
-        whole = [o for o in outs if o[1] == size]   # the loop's tiles; a narrower last one (``tail``) after it
-        out = jax.lax.fori_loop(0, len(whole), lambda j, out: tile_at((j * size, size), zero_at(j), out),
+        # (the second layer is padded to whole tiles: a narrower last tile, outside the loop, took 256 KB of shared
+        # memory with the bench's network, more than an SM has)
+        out = jax.lax.fori_loop(0, len(outs), lambda j, out: tile_at((j * size, size), zero_at(j), out),
                                 tuple(jnp.zeros((f[1], z.shape[0]), jnp.float32) for f in finals))
-        for o in outs[len(whole):]:
-            out = tile_at(o, zero_at(len(whole)), out)
         out = [y + bt(2, f) for y, f in zip(out, finals)]
         return (out[0] if len(out) == 1 else jnp.concatenate(out, axis=0)).T
     if order == "tiled":
