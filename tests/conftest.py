@@ -12,6 +12,29 @@ os.environ.setdefault("MAGIC_JAX_COMPILATION_CACHE", "0")
 # computed is the same up to float rounding; the suite passes both ways. JAX_DISABLE_MOST_OPTIMIZATIONS=0 compiles as
 # the experiments do.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+# And with XLA's CPU backend emitting fusions through its classic elemental IR emitters, not the MLIR fusion
+# emitters (--xla_cpu_use_fusion_emitters=false), for at most AVX (--xla_cpu_max_isa=AVX: no AVX2, so no fused
+# multiply-adds), in this process and in every subprocess (XLA_FLAGS is inherited; a test that builds a subprocess's
+# XLA_FLAGS itself passes them through ``with_test_xla_flags``). The MLIR emitters are most of the time XLA takes to
+# compile the suite's closed loops: one constant-Phi closed loop compiled in 5.3-6.7 s with them and 2.8-3.4 s without
+# (2026-12-23, 2-core CPU). The same HLO is compiled: XLA's graph passes, fusion decisions included, are unchanged.
+# Without the ISA cap the classic emitters contract a multiply and an add into an FMA in a fusion's vectorised loop
+# but not in its remainder, so the same per-seed computation rounds differently with the batch size (7 of the suite's
+# bit-for-bit tests fail: a sweep point vs the point run alone, chunked vs one call, ...); with it they pass. What is
+# computed is the same up to float rounding. MAGIC_JAX_TEST_FUSION_EMITTERS=1 compiles with XLA's default emitters
+# and ISA, as the experiments do.
+TEST_XLA_FLAGS = (() if os.environ.get("MAGIC_JAX_TEST_FUSION_EMITTERS", "0").strip() == "1"
+                  else ("--xla_cpu_use_fusion_emitters=false", "--xla_cpu_max_isa=AVX"))
+
+
+def with_test_xla_flags(flags: str = "") -> str:
+    """``flags`` (an XLA_FLAGS value) with the suite's XLA flags added, but for those ``flags`` sets itself."""
+    extra = [f for f in TEST_XLA_FLAGS if f.split("=")[0] not in flags]
+    return " ".join([flags.strip(), *extra]).strip()
+
+
+if with_test_xla_flags(os.environ.get("XLA_FLAGS", "")):
+    os.environ["XLA_FLAGS"] = with_test_xla_flags(os.environ.get("XLA_FLAGS", ""))
 import jax  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")

@@ -10,6 +10,8 @@ import sys
 
 import pytest
 
+from tests.conftest import with_test_xla_flags
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -18,6 +20,8 @@ def test_scaling_bench_runs_on_four_cpu_devices():
     # one device. (With the products as written, this size gives 3 of 32 runs 1.2e-7 apart: BENCHMARKS.md.)
     env = dict(os.environ, JAX_PLATFORMS="cpu", MAGIC_JAX_CPU_DEVICES="4", MAGIC_JAX_SMALL_OPS="1")
     env.pop("XLA_FLAGS", None)
+    if with_test_xla_flags():   # the suite's XLA flags (tests/conftest.py), without the caller's others
+        env["XLA_FLAGS"] = with_test_xla_flags()
     cmd = [sys.executable, "-m", "experiments.bench_scaling", "--points", "8", "--seeds", "4", "--steps", "100",
            "--runs-per-device", "8", "--skip-train"]
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=400)

@@ -14,6 +14,7 @@ import pytest
 import magic_jax
 from magic_jax.rollout import run_monte_carlo
 from magic_jax.sharding import shard_leading
+from tests.conftest import with_test_xla_flags
 from tests.helpers import velocity_reference_fn, world_and_controller
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -51,6 +52,8 @@ def test_on_one_device_shard_leading_changes_nothing():
 def _run(env_extra: dict, code: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, JAX_PLATFORMS="cpu", **env_extra)
     env.pop("XLA_FLAGS", None)
+    if with_test_xla_flags():   # the suite's XLA flags (tests/conftest.py), without the caller's others
+        env["XLA_FLAGS"] = with_test_xla_flags()
     return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, env=env,
                           cwd=ROOT, timeout=300)
 

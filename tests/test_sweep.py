@@ -14,6 +14,7 @@ import pytest
 from magic_jax.rollout import run_monte_carlo, trajectory_metrics
 from magic_jax.sweep import SweepStore, fingerprint, run_sweep, stack_points
 from tests.helpers import velocity_reference_fn, world_and_controller
+from tests.conftest import with_test_xla_flags
 
 DT, T = 0.05, 120
 R_VALUES = (0.1, 1.0, 10.0)
@@ -161,7 +162,7 @@ def test_a_sweep_sharded_over_four_devices_equals_one_device():
     world, wp, cps, make_ref, keys = _setup()
     single, _ = run_sweep(world, wp, cps, make_ref, keys, T, _metrics, chunk_points=2)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS=with_test_xla_flags("--xla_force_host_platform_device_count=4"), JAX_PLATFORMS="cpu")
     script = SHARDED_SCRIPT.format(root=root, dt=DT, T=T, r_values=R_VALUES)
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, cwd=root,
                          timeout=300)
