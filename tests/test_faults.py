@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from magic_jax import report
@@ -13,12 +14,36 @@ from magic_jax import report
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def write_tiny_log(path: str) -> None:
+    """A driving log of the shape ``kill_train.TINY`` collects (1 trajectory x 3000 steps of dt 0.05, x, u and y in
+    R^2, 40 texture features), made with NumPy: terrains held 5 s (one feature vector each, plus 5 % jitter), inputs
+    held 1 s, x a low-passed input and y = (eta(terrain) - 1) x u + noise, so training learns something. Collecting
+    it on the world (what every run would otherwise do first) compiles the world and the texture encoder."""
+    from magic_jax import dataset
+
+    rng = np.random.default_rng(3)
+    T, F = 3000, 40
+    terrain = np.repeat(rng.integers(0, 3, T // 100), 100)
+    E = rng.normal(size=(3, F))[terrain] + 0.05 * rng.normal(size=(T, F))
+    u = np.repeat(rng.uniform([0.0, -1.0], [1.0, 1.0], (T // 20, 2)), 20, axis=0)
+    x = np.zeros((T, 2))
+    for t in range(1, T):
+        x[t] = x[t - 1] + 0.05 * (u[t - 1] - x[t - 1])
+    y = (np.array([0.7, 1.0, 0.4])[terrain] - 1.0)[:, None] * u + 0.01 * rng.normal(size=(T, 2))
+    log = dataset.DrivingLog(x=x[None].astype(np.float32), u=u[None].astype(np.float32),
+                             E=E[None].astype(np.float32), y=y[None].astype(np.float32),
+                             lengths=np.array([T], np.int32), dt=0.05)
+    dataset.save_log(path, log)
+
+
 @pytest.mark.slow
 def test_kill_9_during_training_resumes_bit_identically(tmp_path):
     """The short version of ``tests/kill_train.py`` (which lands 20 kills anywhere): two SIGKILLs, each within
-    1 s of a complete checkpoint existing, then a run that completes and must equal the uninterrupted one."""
+    1 s of a complete checkpoint existing, then a run that completes and must equal the uninterrupted one. Every
+    run trains on one log written beforehand (``write_tiny_log``); kills in the collection are kill_train.py's."""
     from tests import kill_train
 
+    write_tiny_log(str(tmp_path / "log.npz"))
     rc = kill_train.main(["--kills", "2", "--after-checkpoint", "1", "--checkpoint-delay", "1.0", "--no-twin",
                           "--seed", "3",
                           "--log", str(tmp_path / "log.npz"), "--workdir", str(tmp_path / "work")])
