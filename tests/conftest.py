@@ -1,4 +1,5 @@
 import os
+import platform
 import shutil
 import tempfile
 
@@ -22,8 +23,9 @@ os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 # but not in its remainder, so the same per-seed computation rounds differently with the batch size (7 of the suite's
 # bit-for-bit tests fail: a sweep point vs the point run alone, chunked vs one call, ...); with it they pass. What is
 # computed is the same up to float rounding. MAGIC_JAX_TEST_FUSION_EMITTERS=1 compiles with XLA's default emitters
-# and ISA, as the experiments do.
+# and ISA, as the experiments do; so does a CPU other than x86-64 (AVX is an x86 ISA; untried elsewhere).
 TEST_XLA_FLAGS = (() if os.environ.get("MAGIC_JAX_TEST_FUSION_EMITTERS", "0").strip() == "1"
+                  or platform.machine().lower() not in ("x86_64", "amd64")
                   else ("--xla_cpu_use_fusion_emitters=false", "--xla_cpu_max_isa=AVX"))
 
 
