@@ -8,9 +8,10 @@ them step for step):
 * ``dnn``: an MLP basis as trained (x_dim 2 + feature_dim 40 -> 200 -> 200 -> 16, ReLU, random weights: the
   weights change values, not cost) on the 120 x 240-cell, 3-terrain block map with 40 features per cell,
   theta_0 = 1;
-* ``dnn_fused`` (opt-in, ``--phi dnn_fused`` or ``dnn_fused:BLOCKxWARPSxCHUNK``): the same DNN closed loop as one
-  Pallas kernel for the GPU (`envs.tracked_fused`; Pallas's interpreter on a CPU, slow), its per-seed state on chip
-  for the whole run. Its NumPy loop, FLOP count and roofline are the DNN's;
+* ``dnn_fused`` (run by default on a GPU; ``--phi dnn_fused`` or ``dnn_fused:BLOCKxWARPSxCHUNK``): the same DNN
+  closed loop as one Pallas kernel for the GPU (`envs.tracked_fused`; Pallas's interpreter on a CPU, slow, so not
+  by default there), its per-seed state on chip for the whole run. Its NumPy loop, FLOP count and roofline are the
+  DNN's;
 * ``dnn_table`` (opt-in, ``--phi dnn_table``): the same DNN with its first layer's feature part precomputed per
   cell (`magic_jax.networks.first_layer_table`; 200 numbers per cell instead of 40 features), the same closed loop
   to float32 rounding. Its NumPy loop and FLOP count are the DNN's (the network it stands for); its traffic model
@@ -25,7 +26,7 @@ both); best call of each. Roofline: FLOPs per closed-loop step (XLA's count of o
 analytic count) and bytes per step (a traffic model: per-seed state read and written, the reference sample, the
 feature gather; the weights stay in cache) over the device's peak, measured here (matmul GFLOP/s, copy GB/s).
 
-    python -m experiments.bench_rollout [--batches 1,4,16,40,256,1024] [--steps 1200] [--phi constant,dnn]
+    python -m experiments.bench_rollout [--batches 1,4,16,40,256,1024] [--steps 1200] [--phi constant,dnn[,dnn_fused]]
                                         [--sweep-points 1000 [--sweep-seeds 40] [--sweep-budget-gib 2]]
 
 Prints one JSON line per measurement and returns the records (``make bench`` writes them to
@@ -483,17 +484,18 @@ def main(argv=None) -> list:
     p.add_argument("--numpy-max", type=int, default=1024, help="largest batch with a NumPy row")
     p.add_argument("--steps", type=int, default=1200)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--phi", default="constant,dnn")
+    p.add_argument("--phi", default=None, help="default: constant,dnn on a CPU; constant,dnn,dnn_fused on a GPU")
     p.add_argument("--sweep-points", type=int, default=0, help="also time a DNN-Phi sweep of this many points")
     p.add_argument("--sweep-seeds", type=int, default=40)
     p.add_argument("--sweep-budget-gib", type=float, default=2.0, help="run_sweep's memory budget")
     args = p.parse_args(argv)
+    backend = jax.default_backend()
+    args.phi = args.phi or ("constant,dnn" if backend == "cpu" else "constant,dnn,dnn_fused")
     for phi in [x for x in args.phi.split(",") if x]:
         try:
             parse_phi(phi)
         except ValueError as e:
             p.error(str(e))
-    backend = jax.default_backend()
     batches = args.batches or ",".join(map(str, CPU_BATCHES if backend == "cpu" else GPU_BATCHES))
     peaks = measured_peaks()
     common = {"device": device_description(), "backend": backend, "cpu_count": os.cpu_count(),
