@@ -7,12 +7,13 @@ kernel runs a block of seeds through every step: the state (pose, velocity, thet
 u and H) stays on chip for the whole run, Phi's layers in registers and shared memory, and each step reads only
 the reference sample, the feature rows under the tracks, eta under the centre and the weights (from L2).
 
-Measured on an H100 (BENCHMARKS.md, seventeenth session), with the default setting (128 seeds x 4 warps, the
-resident order in tiles of 64, the products' operands rounded in the kernel): 6.8e8 closed-loop steps/s at 65 536
-seeds, 7.3e8 at 262 144 (3.0x the XLA loop in the same run) and 7.5e8 at 1 048 576, 24.4 % of the roofline. Its HBM
-traffic is a few floats per seed-step; it is bound by latency: the first layer's chunks fill 128 KB of shared
-memory, so one block of 4 warps runs per SM, and each step's 20 warpgroup products (64 x 64 x 128) are waited on one
-by one. It is opt-in (``bench_rollout --phi dnn_fused``) and no experiment uses it;
+Measured on an H100 (BENCHMARKS.md, eighteenth session), with the default setting (128 seeds x 4 warps, the
+resident order in tiles of 64, the products' operands given half a TF32 ulp in the kernel, the first layer padded
+to 208 units): 7.5e8 closed-loop steps/s at 65 536 seeds, 8.1e8 at 262 144 and 8.3e8 at 1 048 576, 25.6 % and
+26.4 % of the roofline (3.0x the XLA loop at 262 144 seeds in the seventeenth session). Its HBM traffic is a few
+floats per seed-step; it is bound by latency: the first layer's chunks fill 104 KB of shared memory (147 KB in
+all), so one block of 4 warps runs per SM, and each step's warpgroup products are waited on one by one. It is
+opt-in (``bench_rollout --phi dnn_fused``; by default on a GPU) and no experiment uses it;
 ``python -m experiments.fused_sass SETTING`` reports registers, spills and SASS per step without a GPU.
 
 It computes what ``monte_carlo`` computes for this one configuration, in other words:
@@ -148,12 +149,6 @@ def _padded_width(d: int, chunk: int, tail: bool = False) -> int:
         return _pow2(d)
     rest = d % chunk
     return -(-d // chunk) * chunk if not tail or rest == 0 else d - rest + min(chunk, _pow2(rest))
-
-
-def _spans(width: int, chunk: int) -> list:
-    """(start, size) of ``width``'s column chunks: whole chunks of ``chunk`` (or one of ``width``) and the rest."""
-    size = min(width, chunk)
-    return [(i, min(size, width - i)) for i in range(0, width, size)]
 
 
 def _padded_network(basis: MLPBasis, chunk: int, tile: int | None = None, transposed: bool = False,
@@ -348,8 +343,9 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
     else:
         dot = lambda a, w: jnp.dot(a, w, preferred_element_type=jnp.float32)  # noqa: E731
 
-    def spans(width, chunk=chunk):
-        return _spans(width, chunk)
+    def spans(width, chunk=chunk):   # whole chunks (or one of ``width``) and a narrower rest (``padding="tail"``)
+        size = min(width, chunk)
+        return [(i, min(size, width - i)) for i in range(0, width, size)]
 
     def W(i, rows, cols, zero=zero):
         return layer_refs[2 * i][pl.ds(rows[0] + zero, rows[1]), pl.ds(cols[0], cols[1])]
@@ -385,7 +381,8 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
         elif order == "flipped":
             made = [act(first_flipped(c)) for c in ins]
 
-        def tile_at(o, zj, out):
+        def tileT(j, out):
+            o, zj = (j * size, size), zero_at(j)
             h1 = (lambda i, c: made[i]) if made else (lambda i, c: act(firstT(c, zj)))   # noqa: E731
             a = dot(W(1, o, ins[0], zj), h1(0, ins[0])) + bt(1, o, zj)
             for i, c in enumerate(ins[1:], 1):
@@ -395,7 +392,7 @@ def _mlp_chunks(z, layer_refs, pads, chunk, act, zero, order="stream", tile=None
 
         # (the second layer is padded to whole tiles: a narrower last tile, outside the loop, took 256 KB of shared
         # memory with the bench's network, more than an SM has)
-        out = jax.lax.fori_loop(0, len(outs), lambda j, out: tile_at((j * size, size), zero_at(j), out),
+        out = jax.lax.fori_loop(0, len(outs), tileT,
                                 tuple(jnp.zeros((f[1], z.shape[0]), jnp.float32) for f in finals))
         out = [y + bt(2, f) for y, f in zip(out, finals)]
         return (out[0] if len(out) == 1 else jnp.concatenate(out, axis=0)).T
@@ -664,7 +661,7 @@ _PROGRAMS: dict = {}
 
 
 def _fused_program(world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret,
-                   rounding="half", padding="tail"):
+                   rounding, padding):
     key = (world, make_reference, n_steps, block, num_warps, chunk, num_stages, order, tile, interpret, rounding,
            padding)
     try:

@@ -107,8 +107,8 @@ def parse_phi(phi: str) -> tuple:
 class Problem:
     """World, params, controller and reference of one closed loop (``phi``: "constant", "dnn", "dnn_table": the
     same DNN with its first layer's feature part precomputed on the map, `magic_jax.networks.first_layer_table`, or
-    "dnn_fused[:BxWxC[xS][-ORDER][-ROUNDING]]": the same DNN loop run by `envs.tracked_fused` (``self.fused`` its
-    setting); the NumPy loop of both is the DNN's)."""
+    "dnn_fused[:BxWxC[xS][-ORDER][-ROUNDING][-PADDING]]": the same DNN loop run by `envs.tracked_fused`
+    (``self.fused`` its setting); the NumPy loop of both is the DNN's)."""
 
     def __init__(self, phi: str, steps: int):
         self.fused = parse_phi(phi)[1]
